@@ -1,0 +1,6 @@
+"""Entry point: `python app.py` runs the same CLI as the `rhalc-viz` console script."""
+
+from rhalc_viz._cli import main
+
+if __name__ == "__main__":
+    main()
