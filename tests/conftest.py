@@ -1,5 +1,10 @@
-import numpy as np
-import pytest
+import os
+
+# One BLAS thread: at these matrix sizes, on two shared cores, OpenBLAS threads only contend.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 
 @pytest.fixture
