@@ -1,0 +1,37 @@
+"""rhalc_viz: receding-horizon active learning and control with Gaussian processes (Le & Nghiem 2021).
+
+The numerical core (GP models, car, track, controller, scenarios, simulation loop) never imports
+the viewer; `rhalc_viz.viewer` is the web app on top of it.
+"""
+
+import os as _os
+
+# One BLAS thread unless the user says otherwise: at these matrix sizes threads only contend
+# (DESIGN §7); it must be set before numpy is first imported.
+_os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+from ._car import CarParams  # noqa: E402
+from ._controller import Controller, ControllerConfig, Plan, SCPParams  # noqa: E402
+from ._gp import GP, GPNumericalError, GPParams  # noqa: E402
+from ._models import Dataset, DynamicsModels  # noqa: E402
+from ._sim import SimConfig, Simulation, Snapshot  # noqa: E402
+from ._track import Track, TrackFileError, available_tracks  # noqa: E402
+
+__all__ = [
+    "CarParams",
+    "Controller",
+    "ControllerConfig",
+    "Dataset",
+    "DynamicsModels",
+    "GP",
+    "GPNumericalError",
+    "GPParams",
+    "Plan",
+    "SCPParams",
+    "SimConfig",
+    "Simulation",
+    "Snapshot",
+    "Track",
+    "TrackFileError",
+    "available_tracks",
+]

@@ -1,0 +1,149 @@
+"""Training data and the three GP models of the car's increments (paper Sec. IV-A)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from ._gp import GP, GPParams
+
+GP_NAMES = ("gp_x", "gp_y", "gp_theta")
+
+
+@dataclasses.dataclass(frozen=True)
+class Dataset:
+    """GP training data: features and the observed increments, one row per collected step."""
+
+    xp: np.ndarray
+    """(N, 4) inputs of GP_x and GP_y: [cos theta, sin theta, v, alpha]."""
+    dx: np.ndarray
+    """(N,) observed x increments."""
+    dy: np.ndarray
+    """(N,) observed y increments."""
+    dtheta: np.ndarray
+    """(N,) observed heading increments."""
+    collected: np.ndarray
+    """(N,) True where the run collected the row, False for initial data."""
+
+    def __post_init__(self) -> None:
+        n = len(self.xp)
+        if np.ndim(self.xp) != 2 or np.shape(self.xp)[1] != 4:
+            raise ValueError(f"Dataset.xp must have shape (N, 4), got {np.shape(self.xp)}")
+        for name in ("dx", "dy", "dtheta", "collected"):
+            if np.shape(getattr(self, name)) != (n,):
+                raise ValueError(f"Dataset.{name} must have shape ({n},) to match xp, got {np.shape(getattr(self, name))}")
+        for name in ("xp", "dx", "dy", "dtheta"):
+            if not np.all(np.isfinite(getattr(self, name))):
+                raise ValueError(f"Dataset.{name} holds non-finite values")
+
+    @property
+    def xa(self) -> np.ndarray:
+        """(N, 2) inputs of GP_theta: [v, alpha]."""
+        return self.xp[:, 2:]
+
+    def __len__(self) -> int:
+        return len(self.xp)
+
+    @classmethod
+    def empty(cls) -> "Dataset":
+        return cls(np.zeros((0, 4)), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool))
+
+    def append(self, xp, dx, dy, dtheta, collected: bool) -> "Dataset":
+        xp = np.atleast_2d(np.asarray(xp, dtype=float))
+        m = len(xp)
+        return Dataset(
+            np.vstack([self.xp, xp]),
+            np.concatenate([self.dx, np.broadcast_to(dx, (m,))]),
+            np.concatenate([self.dy, np.broadcast_to(dy, (m,))]),
+            np.concatenate([self.dtheta, np.broadcast_to(dtheta, (m,))]),
+            np.concatenate([self.collected, np.full(m, collected)]),
+        )
+
+    def subset(self, index) -> "Dataset":
+        return Dataset(self.xp[index], self.dx[index], self.dy[index], self.dtheta[index], self.collected[index])
+
+    def targets(self, name: str) -> np.ndarray:
+        return {"gp_x": self.dx, "gp_y": self.dy, "gp_theta": self.dtheta}[name]
+
+    def inputs(self, name: str) -> np.ndarray:
+        return self.xa if name == "gp_theta" else self.xp
+
+    def save(self, path: str | Path) -> None:
+        """Write an .npz with arrays xp, xa, dx, dy, dtheta, collected (atomically)."""
+        from ._io import atomic_write
+
+        with atomic_write(path, "wb") as f:
+            np.savez(f, xp=self.xp, xa=self.xa, dx=self.dx, dy=self.dy, dtheta=self.dtheta, collected=self.collected)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Dataset":
+        """Read a dataset written by `save`; errors name the file, the array and the fix."""
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except FileNotFoundError:
+            raise ValueError(f"{path}: no such dataset file") from None
+        except Exception as exc:  # zipfile.BadZipFile, ValueError, OSError ...
+            raise ValueError(f"{path}: not a readable .npz dataset ({exc}); write one with `app.py run --out DIR`") from None
+        missing = [k for k in ("xp", "dx", "dy", "dtheta") if k not in arrays]
+        if missing:
+            raise ValueError(f"{path}: missing array(s) {', '.join(missing)}; expected xp (N x 4), dx, dy, dtheta (N)")
+        collected = arrays.get("collected", np.zeros(len(arrays["xp"]), dtype=bool))
+        try:
+            return cls(
+                np.asarray(arrays["xp"], dtype=float),
+                np.asarray(arrays["dx"], dtype=float),
+                np.asarray(arrays["dy"], dtype=float),
+                np.asarray(arrays["dtheta"], dtype=float),
+                np.asarray(collected, dtype=bool),
+            )
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"{path}: {exc}") from None
+
+
+@dataclasses.dataclass(frozen=True)
+class DynamicsModels:
+    """GP_x, GP_y (inputs x_p) and GP_theta (inputs x_a), each conditioned on the same dataset."""
+
+    gp_x: GP
+    gp_y: GP
+    gp_theta: GP
+
+    def __iter__(self):
+        return iter((self.gp_x, self.gp_y, self.gp_theta))
+
+    @property
+    def n_data(self) -> int:
+        return self.gp_x.n
+
+    @classmethod
+    def fit(
+        cls,
+        data: Dataset,
+        *,
+        init: "DynamicsModels | None" = None,
+        restarts: int = 2,
+        seed: int = 0,
+    ) -> "DynamicsModels":
+        """Fit each GP's hyperparameters by maximum marginal likelihood (warm start from `init`)."""
+        gps = {}
+        for i, name in enumerate(GP_NAMES):
+            start = getattr(init, name).params if init is not None else None
+            gps[name] = GP.fit(data.inputs(name), data.targets(name), init=start, restarts=restarts, seed=seed + i)
+        return cls(**gps)
+
+    @classmethod
+    def with_params(cls, data: Dataset, params: dict[str, GPParams]) -> "DynamicsModels":
+        return cls(**{name: GP(data.inputs(name), data.targets(name), params[name]) for name in GP_NAMES})
+
+    def condition_on(self, xp: np.ndarray, dx, dy, dtheta) -> "DynamicsModels":
+        """Add rows without refitting hyperparameters (cheap Cholesky update)."""
+        xp = np.atleast_2d(xp)
+        return DynamicsModels(
+            self.gp_x.condition_on(xp, np.atleast_1d(dx)),
+            self.gp_y.condition_on(xp, np.atleast_1d(dy)),
+            self.gp_theta.condition_on(xp[:, 2:], np.atleast_1d(dtheta)),
+        )

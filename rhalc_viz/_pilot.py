@@ -1,0 +1,44 @@
+"""Simple automatic drivers: a speed loop with pure-pursuit steering.
+
+They drive the weakly exciting initial-data runs (DESIGN §5) and give the SCP a second starting
+guess (DESIGN §10). They use only the car's geometry and the track, never a learned model.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._car import CarParams, THETA, V, X, Y, step
+
+
+def speed_loop(v: float, v_ref: float, params: CarParams, gain: float = 2.0) -> float:
+    """a = clip(gain * (v_ref - v), a_min, a_max)."""
+    return float(np.clip(gain * (v_ref - v), params.a_min, params.a_max))
+
+
+def pure_pursuit_steer(state: np.ndarray, target: np.ndarray, params: CarParams) -> float:
+    """Steering toward `target`: alpha = atan(2 L sin(eta) / l_d) (Coulter 1992), clipped."""
+    dx, dy = target[0] - state[X], target[1] - state[Y]
+    eta = np.arctan2(dy, dx) - state[THETA]
+    l_d = max(np.hypot(dx, dy), 1e-6)
+    wheelbase = params.l_f + params.l_r
+    alpha = np.arctan(2.0 * wheelbase * np.sin(eta) / l_d)
+    return float(np.clip(alpha, params.steer_min, params.steer_max))
+
+
+def lookahead_distance(v: float) -> float:
+    """Pure-pursuit look-ahead that grows with speed (m)."""
+    return 0.4 + 0.4 * max(v, 0.0)
+
+
+def pursuit_inputs(state, track, s_hint, v_ref, dt, horizon, params: CarParams) -> np.ndarray:
+    """(horizon, 2) inputs of the pure-pursuit / speed-loop driver, rolled out on the nominal car."""
+    s = np.array(state, dtype=float)
+    hint = s_hint
+    inputs = np.empty((horizon, 2))
+    for k in range(horizon):
+        hint = track.project(s[[X, Y]], hint).s
+        target = track.point(hint + lookahead_distance(s[V]))
+        inputs[k] = speed_loop(s[V], v_ref, params), pure_pursuit_steer(s, target, params)
+        s = step(s, inputs[k], dt, params, substeps=1)
+    return inputs

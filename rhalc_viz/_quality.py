@@ -1,0 +1,41 @@
+"""Model quality as in the paper's Table I: GP means against the true increments on a grid."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+
+from ._car import CarParams, features_p, true_increments
+
+GRID_POINTS = 20
+"""Points per input (paper: 20 linearly spaced points in the region of interest)."""
+
+
+@functools.lru_cache(maxsize=4)
+def quality_grid(params: CarParams, dt: float = 0.2, n: int = GRID_POINTS):
+    """(x_p grid (n^3, 4), true dx, true dy; x_a grid (n^2, 2), true dtheta), with a = 0 (DESIGN §5)."""
+    theta = np.linspace(-np.pi, np.pi, n)
+    v = np.linspace(0.0, params.v_max, n)
+    alpha = np.linspace(params.steer_min, params.steer_max, n)
+    T, Vg, A = np.meshgrid(theta, v, alpha, indexing="ij")
+    xp = features_p(T.ravel(), Vg.ravel(), A.ravel())
+    dx, dy, _ = true_increments(xp, dt, params)
+    Vv, Aa = np.meshgrid(v, alpha, indexing="ij")
+    xa_p = features_p(np.zeros(Vv.size), Vv.ravel(), Aa.ravel())
+    _, _, dth = true_increments(xa_p, dt, params)
+    return xp, dx, dy, xa_p[:, 2:], dth
+
+
+def model_quality(models, params: CarParams = CarParams(), dt: float = 0.2) -> dict[str, dict[str, float]]:
+    """{gp_x | gp_y | gp_theta: {rmse, mae}}; mae is the maximum absolute error, as in the paper."""
+    xp, dx, dy, xa, dth = quality_grid(params, dt)
+    out = {}
+    for name, gp, X, truth in (
+        ("gp_x", models.gp_x, xp, dx),
+        ("gp_y", models.gp_y, xp, dy),
+        ("gp_theta", models.gp_theta, xa, dth),
+    ):
+        err = gp.mean(X) - truth
+        out[name] = {"rmse": float(np.sqrt(np.mean(err**2))), "mae": float(np.max(np.abs(err)))}
+    return out

@@ -1,0 +1,123 @@
+"""One headless run: a scenario in, four files out (pure: config in, files out)."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ._io import atomic_write, write_json
+from ._sim import SimConfig, Simulation, StepRecord
+
+TRAJECTORY_COLUMNS = (
+    "step", "time", "x", "y", "theta", "v", "a", "alpha", "s", "lateral", "phase", "track", "crashed",
+)
+PHASE_COLOURS = {"initial": "#7f7f7f", "learning": "#d62728", "racing": "#1f77b4", "test": "#2ca02c"}
+
+
+def run_scenario(config: SimConfig, out: str | Path, progress: bool = False) -> dict:
+    """Run `config` to the end and write metrics.json, dataset.npz, trajectory.csv, trajectory.png.
+
+    metrics.json is written last, so its presence marks a finished run.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    sim = Simulation(config)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=None, desc=f"{config.scenario} seed {config.seed}", unit="step", leave=False)
+
+    def tick(s: Simulation) -> None:
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(phase=s.phase.name, data=len(s.data), crashes=len(s.crashes), refresh=False)
+
+    try:
+        sim.run(progress=tick)
+    finally:
+        if bar is not None:
+            bar.close()
+    metrics = sim.metrics()
+    metrics["config"] = _jsonable(dataclasses.asdict(config))
+    sim.data.save(out / "dataset.npz")
+    write_trajectory_csv(sim.records, out / "trajectory.csv")
+    plot_trajectory(sim, out / "trajectory.png")
+    write_json(out / "metrics.json", _jsonable(metrics))
+    return metrics
+
+
+def write_trajectory_csv(records: list[StepRecord], path: Path) -> None:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(TRAJECTORY_COLUMNS)
+    for r in records:
+        w.writerow([getattr(r, c) if not isinstance(getattr(r, c), float) else f"{getattr(r, c):.6g}" for c in TRAJECTORY_COLUMNS])
+    with atomic_write(path) as f:
+        f.write(buf.getvalue())
+
+
+def plot_trajectory(sim: Simulation, path: Path) -> None:
+    """The paper-style picture: one panel per track (or free area), path coloured by phase."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    records = sim.records
+    tracks = list(dict.fromkeys(r.track for r in records)) or ["free-area"]
+    fig, axes = plt.subplots(1, len(tracks), figsize=(5.5 * len(tracks), 5.2), squeeze=False)
+    for ax, name in zip(axes[0], tracks):
+        draw_track(ax, sim.track_named(name) if name != "free-area" else None)
+        rows = [r for r in records if r.track == name]
+        for phase, colour in PHASE_COLOURS.items():
+            pts = np.array([(r.x, r.y) if r.phase == phase else (np.nan, np.nan) for r in rows])
+            if pts.size and np.isfinite(pts).any():
+                ax.plot(pts[:, 0], pts[:, 1], color=colour, lw=1.4, label=phase)
+        crashes = np.array([(r.x, r.y) for r in rows if r.crashed]).reshape(-1, 2)
+        if len(crashes):
+            ax.plot(crashes[:, 0], crashes[:, 1], "kx", ms=9, mew=2, label="crash")
+        ax.set_title(f"{sim.config.scenario}, seed {sim.config.seed}: {name}")
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    with atomic_write(path, "wb") as f:
+        fig.savefig(f, format="png", dpi=110)
+    plt.close(fig)
+
+
+def draw_track(ax, track) -> None:
+    if track is None:
+        return
+    left, right = track.borders(600)
+    centre = track.centre_line(600)
+    for line in (left, right):
+        closed = np.vstack([line, line[:1]])
+        ax.plot(closed[:, 0], closed[:, 1], color="black", lw=1.0)
+    closed = np.vstack([centre, centre[:1]])
+    ax.plot(closed[:, 0], closed[:, 1], color="#bbbbbb", lw=0.8, ls="--")
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, (np.floating, float)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    return obj

@@ -1,0 +1,551 @@
+"""The simulation loop: one object owns the true car, the data, the models, the controller and the phase.
+
+The headless runner and the web app drive the same `Simulation`: `step()` advances one control
+step and returns an immutable `Snapshot`; other threads only read snapshots and `post()` commands,
+which are applied together at the start of the next step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import queue
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ._car import CarParams, THETA, V, X, Y, features_p, step as car_step
+from ._controller import Backend, Controller, ControllerConfig, Objective, Plan, SCPParams
+from ._models import Dataset, DynamicsModels
+from ._pilot import lookahead_distance, pure_pursuit_steer, speed_loop
+from ._quality import model_quality
+from ._scenarios import Phase, Scenario, make_scenario
+from ._track import Track
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Everything that defines a run; the same seed gives the same run."""
+
+    scenario: str = "online-al"
+    """online-al | online-noal | oed | random | race."""
+    seed: int = 0
+    """Seed of the initial data, the random inputs and the observation noise."""
+    track: str | None = None
+    """Track name in tracks/ or a track file: the learning track (online) or the race track."""
+    gamma: float | None = None
+    """Information weight while learning (default: the scenario's, 10 or 0)."""
+    steps: int | None = None
+    """Learning steps (default: the scenario's, 50 or 100)."""
+    objective: Objective = "logdet"
+    """Information term: logdet (the paper's exact entropy), marginal, variance or none."""
+    v_ref: float = 1.0
+    """Reference speed (m/s)."""
+    horizon: int = 5
+    """Control horizon H."""
+    backend: Backend = "native"
+    """QP backend: native (Clarabel's API) or cvxpy."""
+    dataset: Path | None = None
+    """Models for the race scenario: an .npz written by a run (dataset.npz)."""
+    noise_std: float = 1e-3
+    """Std of the observation noise on the increments."""
+    refit_every: int = 10
+    """Refit the GP hyperparameters after this many new points (re-condition in between)."""
+    lap_time_factor: float = 3.0
+    """A lap that takes longer than this times length / v_ref is given up."""
+    free_area: float = 8.0
+    """Side of the square free area for the offline experiments (m)."""
+    endless: bool = False
+    """After the last phase keep racing laps on the last track (the web app)."""
+    quality_every: int = 0
+    """Grade the models on the Table I grid every this many steps (0 = only at the end)."""
+    scp: SCPParams = SCPParams()
+    """SCP parameters."""
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+        if self.gamma is not None and self.gamma < 0:
+            raise ValueError(f"gamma must be >= 0, got {self.gamma}")
+        if self.steps is not None and self.steps < 0:
+            raise ValueError(f"steps must be >= 0, got {self.steps}")
+        if not 0 < self.v_ref <= CarParams().v_max:
+            raise ValueError(f"v_ref must be in (0, {CarParams().v_max}], got {self.v_ref}")
+        if self.noise_std < 0 or self.refit_every < 1:
+            raise ValueError("noise_std must be >= 0 and refit_every >= 1")
+        if self.scenario == "race" and self.dataset is None:
+            raise ValueError("the race scenario needs --dataset FILE (a dataset.npz written by `run`)")
+
+
+@dataclasses.dataclass(frozen=True)
+class StepRecord:
+    """One row of the trajectory and of the live plots."""
+
+    step: int
+    time: float
+    x: float
+    y: float
+    theta: float
+    v: float
+    a: float
+    alpha: float
+    s: float
+    lateral: float
+    phase: str
+    track: str
+    crashed: bool
+    scp_ms: float
+    iterations: int
+    status: str
+    entropy: float
+    n_data: int
+    model_rmse: float
+
+
+@dataclasses.dataclass(frozen=True)
+class Snapshot:
+    """What the simulation looks like after a step; immutable, safe to read from any thread."""
+
+    step: int
+    time: float
+    phase: str
+    track: str | None
+    state: np.ndarray
+    control: np.ndarray
+    s: float
+    lateral: float
+    lap: int
+    plan: Plan | None
+    n_data: int
+    learning: bool
+    gamma: float
+    objective: str
+    v_ref: float
+    horizon: int
+    done: bool
+    crashes: tuple[tuple[float, float], ...]
+    faults: dict
+    data_xy: np.ndarray
+    data_xa: np.ndarray
+    data_collected: np.ndarray
+    message: str = ""
+
+
+class Simulation:
+    """Owns all mutable state of one run."""
+
+    def __init__(self, config: SimConfig = SimConfig(), car: CarParams = CarParams()) -> None:
+        self.car = car
+        self._commands: queue.SimpleQueue = queue.SimpleQueue()
+        self._tracks: dict[str, Track] = {}
+        self.reset(config)
+
+    # ------------------------------------------------------------ commands (any thread)
+
+    def post(self, name: str, value=None) -> None:
+        """Queue a change; it applies at the start of the next step. Thread-safe."""
+        self._commands.put((name, value))
+
+    def _apply_commands(self) -> None:
+        changes = []
+        while True:
+            try:
+                changes.append(self._commands.get_nowait())
+            except queue.Empty:
+                break
+        for name, value in changes:
+            if name == "gamma":
+                self.gamma_override = float(max(0.0, value))
+            elif name == "learning":
+                self.learning_override = bool(value)
+            elif name == "objective":
+                self.objective = value
+            elif name == "v_ref":
+                self.v_ref = float(np.clip(value, 0.1, self.car.v_max))
+            elif name == "horizon":
+                self.horizon = int(np.clip(value, 1, 30))
+                self.plan = None
+            elif name == "reset":
+                self.reset(value if value is not None else self.config)
+            else:
+                raise ValueError(f"unknown command {name!r}")
+
+    # ------------------------------------------------------------ set-up
+
+    def reset(self, config: SimConfig) -> None:
+        self.config = config
+        self.scenario: Scenario = make_scenario(config.scenario, track=config.track, gamma=config.gamma, steps=config.steps)
+        for phase in self.scenario.phases:
+            if phase.track is not None:
+                self.track_named(phase.track)
+        self.rng = np.random.default_rng(config.seed)
+        self.controller = Controller(config.backend, self.car)
+        self.objective = config.objective
+        self.v_ref = config.v_ref
+        self.horizon = config.horizon
+        self.gamma_override: float | None = None
+        self.learning_override: bool | None = None
+        self.data = Dataset.empty()
+        self.data_xy: list[tuple[float, float]] = []
+        """Where each row was collected (not a GP feature; NaN for loaded rows)."""
+        self.models: DynamicsModels | None = None
+        self._since_refit = 0
+        if config.dataset is not None:
+            self.data = Dataset.load(config.dataset)
+            self.data_xy = [(math.nan, math.nan)] * len(self.data)
+            if len(self.data) < 3:
+                raise ValueError(f"{config.dataset}: only {len(self.data)} rows; a model needs at least 3")
+            self.models = DynamicsModels.fit(self.data, seed=config.seed)
+        self.step_index = 0
+        self.time = 0.0
+        self.state = np.zeros(4)
+        self.control = np.zeros(2)
+        self.plan: Plan | None = None
+        self.records: list[StepRecord] = []
+        self.crashes: list[tuple[float, float]] = []
+        self.faults = {"fallbacks": 0, "fit_failures": 0, "condition_failures": 0, "callback_errors": 0}
+        self.races: dict[str, dict] = {}
+        self.learning_crashes = 0
+        self.message = ""
+        self.quality = None
+        self._phase_stats: dict[str, dict[str, list]] = {}
+        self.phase_index = -1
+        self.done = False
+        self._next_phase()
+        self._snapshot = self._make_snapshot()
+
+    def track_named(self, name: str) -> Track:
+        if name not in self._tracks:
+            self._tracks[name] = Track.from_name(name)
+        return self._tracks[name]
+
+    @property
+    def phase(self) -> Phase:
+        return self.scenario.phases[self.phase_index]
+
+    @property
+    def track(self) -> Track | None:
+        return None if self.phase.track is None else self.track_named(self.phase.track)
+
+    @property
+    def learning(self) -> bool:
+        return self.phase.learning if self.learning_override is None else self.learning_override
+
+    @property
+    def gamma(self) -> float:
+        return self.phase.gamma if self.gamma_override is None else self.gamma_override
+
+    def _next_phase(self) -> None:
+        """Close the current phase and start the next one (or finish)."""
+        if self.phase_index >= 0:
+            self._close_phase()
+        if self.phase_index + 1 >= len(self.scenario.phases):
+            if self.config.endless:
+                self._start_phase(self.phase, fresh=True)
+                return
+            self.done = True
+            return
+        self.phase_index += 1
+        phase = self.phase
+        if phase.name != "initial" and self.models is None:
+            self._refit()
+        self._start_phase(phase, fresh=phase.fresh_start or self.phase_index == 0)
+
+    def _start_phase(self, phase: Phase, fresh: bool) -> None:
+        track = self.track
+        if fresh:
+            if track is None:
+                self.state = np.zeros(4)
+            else:
+                f = track.frame(0.0)
+                self.state = np.array([f.point[0], f.point[1], math.atan2(f.tangent[1], f.tangent[0]), 0.0])
+            self.plan = None
+            self.s = 0.0
+            self.lap_progress = 0.0
+            self.lap = 0
+        elif track is not None:
+            self.s = track.project(self.state[[X, Y]], getattr(self, "s", None)).s
+        if track is None:
+            self.s = 0.0
+            c = self.state[[X, Y]]
+            half = self.config.free_area / 2
+            self.area = (c[0] - half, c[0] + half, c[1] - half, c[1] + half)
+        self.phase_steps = 0
+        self.lap_steps = 0
+        self.lap_lateral: list[float] = []
+        self.lap_crash: tuple[int, float] | None = None
+
+    def _close_phase(self) -> None:
+        phase, track = self.phase, self.track
+        if phase.steps is None and track is not None:
+            lat = np.asarray(self.lap_lateral)
+            self.races[phase.track] = {
+                "completed": self.lap_crash is None and self.lap_progress >= track.length,
+                "crashed": self.lap_crash is not None,
+                "crash_step": None if self.lap_crash is None else self.lap_crash[0],
+                "crash_s": None if self.lap_crash is None else self.lap_crash[1],
+                "steps": self.lap_steps,
+                "tracking_rmse": float(np.sqrt(np.mean(lat**2))) if lat.size else float("nan"),
+                "max_lateral": float(np.max(np.abs(lat))) if lat.size else float("nan"),
+            }
+
+    # ------------------------------------------------------------ the step
+
+    def step(self) -> Snapshot:
+        """Advance one control step (dt of simulated time) and return the new snapshot."""
+        self._apply_commands()
+        if self.done:
+            return self._snapshot
+        phase, track, dt = self.phase, self.track, ControllerConfig.dt
+        x0 = self.state.copy()
+        plan = None
+        if phase.driver == "pilot":
+            u = self._pilot_input(track)
+        elif phase.driver == "random":
+            u = self._random_input()
+        else:
+            plan = self._controller_plan(track)
+            u = plan.control
+        u = np.clip(u, self.car.u_min, self.car.u_max)
+        x1 = car_step(x0, u, dt, self.car)
+        self.control = u
+        if self.learning:
+            self._collect(x0, u, x1)
+        self.state = x1
+        self.step_index += 1
+        self.phase_steps += 1
+        self.lap_steps += 1
+        self.time += dt
+        crashed = False
+        lateral = 0.0
+        if track is not None:
+            prev_s = self.s
+            proj = track.project(x1[[X, Y]], self.s)
+            self.s, lateral = proj.s, proj.lateral
+            self.lap_progress += track.wrap_delta(self.s, prev_s)
+            self.lap_lateral.append(lateral)
+            if track.is_outside(x1[[X, Y]], self.s):
+                crashed = True
+                self._on_crash(track)
+        self._record(plan, crashed, lateral)
+        self._maybe_end_phase(track)
+        self._snapshot = self._make_snapshot()
+        return self._snapshot
+
+    def _pilot_input(self, track) -> np.ndarray:
+        """Weakly exciting initial-data driver (DESIGN §5)."""
+        a = speed_loop(self.state[V], 1.0, self.car)
+        alpha = self.rng.uniform(-0.1, 0.1)
+        if track is not None:
+            target = track.point(self.s + lookahead_distance(self.state[V]))
+            alpha += pure_pursuit_steer(self.state, target, self.car)
+        return np.array([a, alpha])
+
+    def _random_input(self) -> np.ndarray:
+        """Uniform random admissible inputs, a clipped so that v stays within its bounds."""
+        car, dt, v = self.car, ControllerConfig.dt, self.state[V]
+        a = self.rng.uniform(car.a_min, car.a_max)
+        a = np.clip(a, (car.v_min - v) / dt, (car.v_max - v) / dt)
+        return np.array([a, self.rng.uniform(car.steer_min, car.steer_max)])
+
+    def controller_config(self) -> ControllerConfig:
+        phase = self.phase
+        mode = phase.mode
+        gamma = self.gamma
+        if mode != "oed":
+            mode = "rhalc" if gamma > 0 else "tracking"
+        return ControllerConfig(
+            mode=mode,
+            gamma=gamma if gamma > 0 else 0.0,
+            objective=self.objective,
+            horizon=self.horizon,
+            v_ref=self.v_ref,
+            margin=self.car.width / 2,
+            area=getattr(self, "area", ControllerConfig.area) if phase.track is None else ControllerConfig.area,
+            scp=self.config.scp,
+        )
+
+    def _controller_plan(self, track) -> Plan:
+        cfg = self.controller_config()
+        plan = self.controller.plan(
+            self.state, self.models, cfg, track=track, s_hint=self.s if track is not None else None, previous=self.plan
+        )
+        if plan.status == "fallback":
+            self.faults["fallbacks"] += 1
+            self.message = f"step {self.step_index}: controller fallback ({plan.reason})"
+        self.plan = plan
+        stats = self._phase_stats.setdefault(self.phase.name, {"ms": [], "it": [], "fallbacks": []})
+        stats["ms"].append(plan.time_total * 1e3)
+        stats["it"].append(plan.iterations)
+        stats["fallbacks"].append(plan.status == "fallback")
+        return plan
+
+    def _collect(self, x0, u, x1) -> None:
+        """Add the observed increments at the features of this step; update the models."""
+        xp = features_p(x0[THETA], x0[V], u[1])
+        noise = self.rng.normal(0.0, self.config.noise_std, 3) if self.config.noise_std > 0 else np.zeros(3)
+        dx, dy, dth = (x1[X] - x0[X], x1[Y] - x0[Y], x1[THETA] - x0[THETA]) + noise
+        self.data = self.data.append(xp, dx, dy, dth, collected=self.phase.name != "initial")
+        self.data_xy.append((float(x0[X]), float(x0[Y])))
+        if self.models is None:
+            return
+        self._since_refit += 1
+        if self._since_refit >= self.config.refit_every:
+            self._refit()
+            return
+        try:
+            self.models = self.models.condition_on(xp, dx, dy, dth)
+        except Exception as exc:  # keep the old models; the data stays in the dataset
+            self.faults["condition_failures"] += 1
+            self.message = f"step {self.step_index}: could not condition the GPs ({exc}); refitting"
+            self._refit()
+
+    def _refit(self) -> None:
+        self._since_refit = 0
+        if len(self.data) < 3:
+            raise ValueError("not enough data to fit the models (need at least 3 rows)")
+        try:
+            self.models = DynamicsModels.fit(
+                self.data, init=self.models, seed=self.config.seed * 7919 + len(self.data)
+            )
+        except Exception as exc:
+            self.faults["fit_failures"] += 1
+            self.message = f"step {self.step_index}: hyperparameter fit failed ({exc}); kept the previous models"
+            if self.models is not None:
+                try:
+                    params = {n: getattr(self.models, n).params for n in ("gp_x", "gp_y", "gp_theta")}
+                    self.models = DynamicsModels.with_params(self.data, params)
+                except Exception:
+                    pass
+
+    def _on_crash(self, track: Track) -> None:
+        self.crashes.append((float(self.state[X]), float(self.state[Y])))
+        if self.phase.name in ("racing", "test") and self.lap_crash is None:
+            self.lap_crash = (self.lap_steps, float(self.s))
+        if self.phase.name in ("initial", "learning"):
+            self.learning_crashes += 1
+        # Put the car back on the centre line, heading along the track, and go on.
+        f = track.frame(self.s)
+        self.state = np.array([f.point[0], f.point[1], math.atan2(f.tangent[1], f.tangent[0]), min(self.state[V], 0.5)])
+        self.plan = None
+        self.message = f"step {self.step_index}: crash at s = {self.s:.1f} m"
+
+    def _maybe_end_phase(self, track) -> None:
+        phase = self.phase
+        if phase.steps is not None:
+            if self.phase_steps >= phase.steps:
+                self._next_phase()
+            return
+        racing_done = self.lap_progress >= track.length
+        crashed_out = self.lap_crash is not None and not self.config.endless
+        too_long = self.lap_steps > self.config.lap_time_factor * track.length / (self.v_ref * ControllerConfig.dt)
+        if racing_done or crashed_out or too_long:
+            if self.config.endless and self.phase_index + 1 >= len(self.scenario.phases):
+                self._close_phase()
+                self.lap += 1
+                self.lap_progress -= track.length if racing_done else self.lap_progress
+                self.lap_steps = 0
+                self.lap_lateral = []
+                self.lap_crash = None
+                return
+            self._next_phase()
+
+    def _record(self, plan: Plan | None, crashed: bool, lateral: float) -> None:
+        q = self.config.quality_every
+        rmse = float("nan")
+        if q and self.models is not None and self.step_index % q == 0:
+            self.quality = model_quality(self.models, self.car)
+            rmse = float(np.mean([m["rmse"] for m in self.quality.values()]))
+        s = self.state
+        self.records.append(
+            StepRecord(
+                step=self.step_index,
+                time=self.time,
+                x=float(s[X]),
+                y=float(s[Y]),
+                theta=float(s[THETA]),
+                v=float(s[V]),
+                a=float(self.control[0]),
+                alpha=float(self.control[1]),
+                s=float(self.s),
+                lateral=float(lateral),
+                phase=self.phase.name,
+                track=self.phase.track or "free-area",
+                crashed=crashed,
+                scp_ms=plan.time_total * 1e3 if plan is not None else float("nan"),
+                iterations=plan.iterations if plan is not None else 0,
+                status=plan.status if plan is not None else "",
+                entropy=float(np.sum(plan.entropy)) if plan is not None else float("nan"),
+                n_data=len(self.data),
+                model_rmse=rmse,
+            )
+        )
+
+    # ------------------------------------------------------------ reading
+
+    def snapshot(self) -> Snapshot:
+        return self._snapshot
+
+    def _make_snapshot(self) -> Snapshot:
+        data = self.data
+        return Snapshot(
+            step=self.step_index,
+            time=self.time,
+            phase=self.phase.name,
+            track=self.phase.track,
+            state=self.state.copy(),
+            control=self.control.copy(),
+            s=float(self.s),
+            lateral=float(self.records[-1].lateral) if self.records else 0.0,
+            lap=self.lap,
+            plan=self.plan,
+            n_data=len(data),
+            learning=self.learning,
+            gamma=self.gamma,
+            objective=self.objective,
+            v_ref=self.v_ref,
+            horizon=self.horizon,
+            done=self.done,
+            crashes=tuple(self.crashes),
+            faults=dict(self.faults),
+            data_xy=np.array(self.data_xy).reshape(-1, 2),
+            data_xa=data.xa.copy(),
+            data_collected=data.collected.copy(),
+            message=self.message,
+        )
+
+    def run(self, max_steps: int | None = None, progress=None) -> None:
+        """Step until the scenario is done (or max_steps); `progress(sim)` is called after each step."""
+        n = 0
+        while not self.done and (max_steps is None or n < max_steps):
+            self.step()
+            n += 1
+            if progress is not None:
+                progress(self)
+
+    def scp_stats(self) -> dict:
+        out = {}
+        for name, st in self._phase_stats.items():
+            ms = np.asarray(st["ms"])
+            out[name] = {
+                "step_ms_median": float(np.median(ms)) if ms.size else float("nan"),
+                "step_ms_p90": float(np.percentile(ms, 90)) if ms.size else float("nan"),
+                "iterations_median": float(np.median(st["it"])) if st["it"] else float("nan"),
+                "fallbacks": int(np.sum(st["fallbacks"])),
+            }
+        return out
+
+    def metrics(self) -> dict:
+        quality = model_quality(self.models, self.car) if self.models is not None else {}
+        return {
+            "scenario": self.config.scenario,
+            "seed": self.config.seed,
+            "objective": self.objective,
+            "n_data": len(self.data),
+            "model_quality": quality,
+            "races": self.races,
+            "scp": self.scp_stats(),
+            "learning_crashes": self.learning_crashes,
+            "faults": dict(self.faults),
+        }

@@ -1,0 +1,107 @@
+import csv
+import json
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from rhalc_viz._models import Dataset
+from rhalc_viz._runner import TRAJECTORY_COLUMNS, run_scenario
+from rhalc_viz._sim import SimConfig, Simulation
+
+# Short versions of the scenarios: few learning steps, races on the short ucb track only.
+SHORT = dict(track="ucb", steps=3)
+
+
+def test_same_seed_same_trajectory():
+    runs = []
+    for _ in range(2):
+        sim = Simulation(SimConfig(scenario="online-al", seed=3, **SHORT))
+        sim.run(max_steps=60)
+        runs.append(np.array([(r.x, r.y, r.theta, r.v, r.a, r.alpha) for r in sim.records]))
+    np.testing.assert_array_equal(runs[0], runs[1])
+    other = Simulation(SimConfig(scenario="online-al", seed=4, **SHORT))
+    other.run(max_steps=60)
+    assert not np.array_equal(runs[0], [(r.x, r.y, r.theta, r.v, r.a, r.alpha) for r in other.records])
+
+
+@pytest.mark.parametrize("scenario", ["oed", "random", "online-al", "online-noal"])
+def test_short_run_writes_the_documented_files(tmp_path, scenario):
+    metrics = run_scenario(SimConfig(scenario=scenario, seed=0, **SHORT), tmp_path)
+    on_disk = json.loads((tmp_path / "metrics.json").read_text())
+    assert on_disk["scenario"] == scenario and on_disk["seed"] == 0 and on_disk["objective"] == "logdet"
+    initial = 25 if scenario in ("oed", "random") else 50
+    assert on_disk["n_data"] == initial + 3 == metrics["n_data"]
+    for gp in ("gp_x", "gp_y", "gp_theta"):
+        q = on_disk["model_quality"][gp]
+        assert set(q) == {"rmse", "mae"} and 0 < q["rmse"] <= q["mae"]
+    assert "ucb" in on_disk["races"]
+    race = on_disk["races"]["ucb"]
+    assert set(race) == {"completed", "crashed", "crash_step", "crash_s", "steps", "tracking_rmse", "max_lateral"}
+    assert race["steps"] > 0
+    for phase, stats in on_disk["scp"].items():
+        assert set(stats) == {"step_ms_median", "step_ms_p90", "iterations_median", "fallbacks"}
+        assert stats["step_ms_median"] <= stats["step_ms_p90"]
+
+    with np.load(tmp_path / "dataset.npz") as z:
+        assert z["xp"].shape == (initial + 3, 4) and z["xa"].shape == (initial + 3, 2)
+        np.testing.assert_array_equal(z["xa"], z["xp"][:, 2:])
+        for name in ("dx", "dy", "dtheta", "collected"):
+            assert z[name].shape == (initial + 3,)
+        assert z["collected"].sum() == 3 and not z["collected"][:initial].any()
+
+    with open(tmp_path / "trajectory.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert tuple(rows[0]) == TRAJECTORY_COLUMNS
+    assert {r["phase"] for r in rows} >= {"initial", "learning", "racing"}
+    assert [int(r["step"]) for r in rows] == list(range(1, len(rows) + 1))
+    png = (tmp_path / "trajectory.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+
+
+def test_race_from_saved_dataset_and_bad_dataset_files(tmp_path):
+    run_scenario(SimConfig(scenario="online-noal", seed=1, **SHORT), tmp_path / "learn")
+    sim = Simulation(SimConfig(scenario="race", track="ucb", dataset=tmp_path / "learn" / "dataset.npz"))
+    assert sim.models is not None and sim.models.n_data == 53
+
+    np.savez(tmp_path / "wrong_shape.npz", xp=np.zeros((5, 3)), dx=np.zeros(5), dy=np.zeros(5), dtheta=np.zeros(5))
+    np.savez(tmp_path / "missing.npz", xp=np.zeros((5, 4)), dx=np.zeros(5))
+    (tmp_path / "garbage.npz").write_bytes(b"not a zip file")
+    for name, needle in [
+        ("wrong_shape.npz", "shape (N, 4)"),
+        ("missing.npz", "missing array(s) dy, dtheta"),
+        ("garbage.npz", "not a readable .npz"),
+        ("absent.npz", "no such dataset file"),
+    ]:
+        with pytest.raises(ValueError, match=re.escape(needle)) as info:
+            Dataset.load(tmp_path / name)
+        assert name in str(info.value)
+
+
+def test_crash_is_detected_when_driven_off_the_track():
+    sim = Simulation(SimConfig(scenario="online-noal", track="ucb"))
+    for _ in range(5):
+        sim.step()
+    assert not sim.crashes
+    # Steer hard left at speed from the start straight: the car must leave the 0.4 m half width.
+    sim._pilot_input = lambda track: np.array([2.0, sim.car.steer_max])
+    for _ in range(15):
+        sim.step()
+        if sim.crashes:
+            break
+    assert sim.crashes and sim.records[-1].crashed
+    track = sim.track
+    # After a crash the car is put back on the centre line.
+    assert abs(track.project(sim.state[:2], sim.s).lateral) < 1e-6
+
+
+def test_core_does_not_import_the_viewer():
+    code = (
+        "import sys, rhalc_viz, rhalc_viz._sim, rhalc_viz._runner, rhalc_viz._controller, rhalc_viz._cli;"
+        "bad = [m for m in sys.modules if m.split('.')[0] == 'viser' or m.startswith('rhalc_viz.viewer')];"
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout + result.stderr
