@@ -147,3 +147,39 @@ class DynamicsModels:
             self.gp_y.condition_on(xp, np.atleast_1d(dy)),
             self.gp_theta.condition_on(xp[:, 2:], np.atleast_1d(dtheta)),
         )
+
+
+def greedy_logdet_subset(data: Dataset, models: DynamicsModels, k: int) -> np.ndarray:
+    """Indices of k rows chosen greedily to maximise sum_g log det(K_g[S, S] + sn2_g I).
+
+    Each pick adds the row with the largest total gain sum_g log d_g, where d_g is the row's
+    variance under GP g (noise included) conditioned on the rows already picked: a pivoted
+    Cholesky of K_g + sn2_g I per GP (Seeger et al. 2003, "fast forward selection"). The log det is
+    submodular, so greedy selection is within (1 - 1/e) of the best subset.
+    """
+    n = len(data)
+    if k >= n:
+        return np.arange(n)
+    factors = []
+    for name in ("gp_x", "gp_y", "gp_theta"):
+        gp = getattr(models, name)
+        p = gp.params
+        Z = data.inputs(name) / p.length_scales
+        sq = np.sum(Z**2, axis=1)
+        K = p.signal_var * np.exp(-0.5 * np.maximum(sq[:, None] + sq[None, :] - 2 * Z @ Z.T, 0.0))
+        K[np.diag_indices(n)] += p.noise_var
+        factors.append((K, K.diagonal().copy(), np.zeros((k, n))))
+    chosen = np.zeros(k, dtype=int)
+    free = np.ones(n, dtype=bool)
+    for j in range(k):
+        gain = sum(np.log(np.maximum(d, 1e-300)) for _, d, _ in factors)
+        gain[~free] = -np.inf
+        i = int(np.argmax(gain))
+        chosen[j] = i
+        free[i] = False
+        for K, d, L in factors:
+            # New row of the partial Cholesky factor: (K[i] - L[:j, i] . L[:j]) / sqrt(d_i).
+            row = (K[i] - L[:j, i] @ L[:j]) / np.sqrt(d[i])
+            L[j] = row
+            d -= row**2
+    return np.sort(chosen)

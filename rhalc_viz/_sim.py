@@ -17,7 +17,7 @@ import numpy as np
 
 from ._car import CarParams, THETA, V, X, Y, features_p, step as car_step
 from ._controller import Backend, Controller, ControllerConfig, Objective, Plan, SCPParams
-from ._models import Dataset, DynamicsModels
+from ._models import Dataset, DynamicsModels, greedy_logdet_subset
 from ._pilot import lookahead_distance, pure_pursuit_steer, speed_loop
 from ._quality import model_quality
 from ._scenarios import Phase, Scenario, make_scenario
@@ -60,6 +60,9 @@ class SimConfig:
     """After the last phase keep racing laps on the last track (the web app)."""
     quality_every: int = 0
     """Grade the models on the Table I grid every this many steps (0 = only at the end)."""
+    max_data: int = 300
+    """Bound on the training set: past 110 % of it, keep the max_data rows of largest joint
+    entropy (greedy log det), so the per-step time stays bounded in long runs."""
     scp: SCPParams = SCPParams()
     """SCP parameters."""
 
@@ -74,6 +77,8 @@ class SimConfig:
             raise ValueError(f"v_ref must be in (0, {CarParams().v_max}], got {self.v_ref}")
         if self.noise_std < 0 or self.refit_every < 1:
             raise ValueError("noise_std must be >= 0 and refit_every >= 1")
+        if self.max_data < 10:
+            raise ValueError(f"max_data must be >= 10, got {self.max_data}")
         if self.scenario == "race" and self.dataset is None:
             raise ValueError("the race scenario needs --dataset FILE (a dataset.npz written by `run`)")
 
@@ -207,6 +212,7 @@ class Simulation:
         self.faults = {"fallbacks": 0, "fit_failures": 0, "condition_failures": 0, "callback_errors": 0}
         self.races: dict[str, dict] = {}
         self.learning_crashes = 0
+        self.pruned_rows = 0
         self.message = ""
         self.quality = None
         self._phase_stats: dict[str, dict[str, list]] = {}
@@ -390,6 +396,9 @@ class Simulation:
         self.data_xy.append((float(x0[X]), float(x0[Y])))
         if self.models is None:
             return
+        if len(self.data) > 1.1 * self.config.max_data:
+            self._prune()
+            return
         self._since_refit += 1
         if self._since_refit >= self.config.refit_every:
             self._refit()
@@ -400,6 +409,14 @@ class Simulation:
             self.faults["condition_failures"] += 1
             self.message = f"step {self.step_index}: could not condition the GPs ({exc}); refitting"
             self._refit()
+
+    def _prune(self) -> None:
+        """Keep the max_data most informative rows (greedy log det), then refit."""
+        keep = greedy_logdet_subset(self.data, self.models, self.config.max_data)
+        self.pruned_rows += len(self.data) - len(keep)
+        self.data = self.data.subset(keep)
+        self.data_xy = [self.data_xy[i] for i in keep]
+        self._refit()
 
     def _refit(self) -> None:
         self._since_refit = 0
@@ -547,5 +564,6 @@ class Simulation:
             "races": self.races,
             "scp": self.scp_stats(),
             "learning_crashes": self.learning_crashes,
+            "pruned_rows": self.pruned_rows,
             "faults": dict(self.faults),
         }

@@ -7,6 +7,7 @@ import sys
 import numpy as np
 import pytest
 
+from rhalc_viz._gp import GP
 from rhalc_viz._models import Dataset
 from rhalc_viz._runner import TRAJECTORY_COLUMNS, run_scenario
 from rhalc_viz._sim import SimConfig, Simulation
@@ -105,3 +106,39 @@ def test_core_does_not_import_the_viewer():
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_greedy_subset_beats_random_and_newest_subsets(rng):
+    from tests.test_controller import dense_models
+
+    from rhalc_viz._car import CarParams, features_p, true_increments
+    from rhalc_viz._models import greedy_logdet_subset
+
+    models = dense_models(60)
+    n, k = 120, 60
+    xp = features_p(rng.uniform(-np.pi, np.pi, n), rng.uniform(0, 2, n), rng.uniform(-0.8, 0.8, n))
+    data = Dataset(xp, *true_increments(xp, 0.2, CarParams()), np.zeros(n, bool))
+
+    def total_logdet(index):
+        total = 0.0
+        for name in ("gp_x", "gp_y", "gp_theta"):
+            gp = getattr(models, name)
+            sub = GP(data.inputs(name)[index], data.targets(name)[index], gp.params)
+            K = gp.params.signal_var * np.exp(
+                -0.5 * np.sum(((sub.X[:, None] - sub.X[None]) / gp.params.length_scales) ** 2, axis=-1)
+            )
+            total += np.linalg.slogdet(K + gp.params.noise_var * np.eye(len(index)))[1]
+        return total
+
+    chosen = greedy_logdet_subset(data, models, k)
+    assert len(set(chosen)) == k and np.all(np.diff(chosen) > 0)
+    best = total_logdet(chosen)
+    assert best > total_logdet(np.arange(n - k, n))
+    assert all(best > total_logdet(np.sort(rng.choice(n, k, replace=False))) for _ in range(10))
+
+
+def test_dataset_stays_bounded_in_long_runs():
+    sim = Simulation(SimConfig(scenario="online-al", track="ucb", steps=200, max_data=60))
+    sim.run(max_steps=120)
+    assert len(sim.data) <= 66 and sim.pruned_rows > 0
+    assert sim.models.n_data == len(sim.data) == len(sim.snapshot().data_xy)
