@@ -32,6 +32,8 @@ class Serve:
     """Seed of the initial data and the noise."""
     speed: float = 1.0
     """Simulated seconds per wall-clock second (0 = as fast as possible)."""
+    max_data: int = 300
+    """Bound on the training set; beyond it the rows of largest joint entropy are kept."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +64,8 @@ class Run:
     """Reference speed (m/s)."""
     backend: Literal["native", "cvxpy"] = "native"
     """QP backend of the SCP."""
+    max_data: int = 300
+    """Bound on the training set; beyond it the rows of largest joint entropy are kept."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,6 +88,8 @@ class Bench:
     """Folder for bench.json."""
     quick: bool = False
     """Fewer problems per configuration (a minute instead of several)."""
+    soak: bool = False
+    """Instead: 5000 steps of online learning, per-step time at the start and end, memory."""
 
 
 Command = Union[
@@ -131,7 +137,9 @@ def _dispatch(cmd) -> None:
             raise ValueError(f"--speed must be >= 0 (0 = as fast as possible), got {cmd.speed}")
         from .viewer import serve
 
-        config = SimConfig(scenario=cmd.scenario, track=cmd.track, seed=cmd.seed, endless=True, quality_every=10)
+        config = SimConfig(
+            scenario=cmd.scenario, track=cmd.track, seed=cmd.seed, endless=True, quality_every=10, max_data=cmd.max_data
+        )
         serve(config, host=cmd.host, port=cmd.port, speed=cmd.speed)
     elif isinstance(cmd, Run):
         _check_track(cmd.track)
@@ -158,6 +166,7 @@ def _dispatch(cmd) -> None:
             horizon=cmd.horizon,
             v_ref=cmd.v_ref,
             backend=cmd.backend,
+            max_data=cmd.max_data,
         )
         metrics = run_scenario(config, cmd.out, progress=True)
         _print_summary(metrics, cmd.out)
@@ -168,6 +177,11 @@ def _dispatch(cmd) -> None:
 
         reproduce(cmd.seeds, cmd.jobs, cmd.out)
     elif isinstance(cmd, Bench):
+        if cmd.soak:
+            from ._soak import soak
+
+            soak(cmd.out)
+            return
         from ._bench import bench
 
         bench(cmd.out, quick=cmd.quick)
