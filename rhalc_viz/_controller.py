@@ -92,10 +92,11 @@ class ControllerConfig:
     """OED free area (x_min, x_max, y_min, y_max) in m."""
     scp: SCPParams = SCPParams()
     """Algorithm 1's parameters."""
-    second_start: Literal["best", "both", "never"] = "best"
+    second_start: Literal["auto", "best", "both", "never"] = "auto"
     """On a track, a pure-pursuit guess is a second start besides the shifted previous plan:
-    best = run the SCP from whichever start has the lower merit; both = run it from both and
-    keep the lower final merit (twice the time); never = only the previous plan."""
+    both = run the SCP from both and keep the lower final merit (twice the time; removes stalls,
+    DESIGN §10); best = only from the start of lower initial merit; auto = both while the car is
+    slower than half of v_ref (where the SCP can stall), else best; never = only the previous plan."""
 
     def __post_init__(self) -> None:
         if self.horizon < 1:
@@ -104,8 +105,8 @@ class ControllerConfig:
             raise ValueError(f"gamma must be >= 0, got {self.gamma}")
         if self.dt <= 0:
             raise ValueError(f"dt must be positive, got {self.dt}")
-        if self.second_start not in ("best", "both", "never"):
-            raise ValueError(f"second_start must be best, both or never, got {self.second_start!r}")
+        if self.second_start not in ("auto", "best", "both", "never"):
+            raise ValueError(f"second_start must be auto, best, both or never, got {self.second_start!r}")
         if self.mode not in ("rhalc", "tracking", "oed"):
             raise ValueError(f"mode must be rhalc, tracking or oed, got {self.mode!r}")
         if self.objective not in ("logdet", "marginal", "variance", "none"):
@@ -238,7 +239,10 @@ class Controller:
                 s_t = track.project(state[:2], s_hint).s
                 reference = track.reference(s_t, config.v_ref, config.dt, config.horizon)
             prepared = [self._prepare(U0, state, models, config, track, s_hint, reference, timer) for U0 in starts]
-            if config.second_start == "best":
+            policy = config.second_start
+            if policy == "auto":
+                policy = "both" if state[3] < 0.5 * config.v_ref else "best"
+            if policy == "best":
                 prepared = [min(prepared, key=lambda p: p[0].merit)]
             best = None
             for ev0, constraints, planes in prepared:

@@ -15,6 +15,7 @@ from ._sim import SimConfig, Simulation, StepRecord
 
 TRAJECTORY_COLUMNS = (
     "step", "time", "x", "y", "theta", "v", "a", "alpha", "s", "lateral", "phase", "track", "crashed",
+    "scp_ms", "iterations", "status",
 )
 PHASE_COLOURS = {"initial": "#7f7f7f", "learning": "#d62728", "racing": "#1f77b4", "test": "#2ca02c"}
 

@@ -54,6 +54,8 @@ class SimConfig:
     """Refit the GP hyperparameters after this many new points (re-condition in between)."""
     lap_time_factor: float = 3.0
     """A lap that takes longer than this times length / v_ref is given up."""
+    stall_steps: int = 25
+    """A race lap is given up after this many consecutive steps below 0.05 m/s."""
     free_area: float = 8.0
     """Side of the square free area for the offline experiments (m)."""
     endless: bool = False
@@ -281,6 +283,8 @@ class Simulation:
         self.lap_steps = 0
         self.lap_lateral: list[float] = []
         self.lap_crash: tuple[int, float] | None = None
+        self.lap_stalled = False
+        self.standstill = 0
 
     def _close_phase(self) -> None:
         phase, track = self.phase, self.track
@@ -289,6 +293,7 @@ class Simulation:
             self.races[phase.track] = {
                 "completed": self.lap_crash is None and self.lap_progress >= track.length,
                 "crashed": self.lap_crash is not None,
+                "stalled": self.lap_stalled,
                 "crash_step": None if self.lap_crash is None else self.lap_crash[0],
                 "crash_s": None if self.lap_crash is None else self.lap_crash[1],
                 "steps": self.lap_steps,
@@ -314,6 +319,8 @@ class Simulation:
             plan = self._controller_plan(track)
             u = plan.control
         u = np.clip(u, self.car.u_min, self.car.u_max)
+        # The true car brakes to a stop and does not reverse (nor exceed its top speed).
+        u[0] = np.clip(u[0], (self.car.v_min - x0[V]) / dt, (self.car.v_max - x0[V]) / dt)
         x1 = car_step(x0, u, dt, self.car)
         self.control = u
         if self.learning:
@@ -331,10 +338,11 @@ class Simulation:
             self.s, lateral = proj.s, proj.lateral
             self.lap_progress += track.wrap_delta(self.s, prev_s)
             self.lap_lateral.append(lateral)
-            if track.is_outside(x1[[X, Y]], self.s):
-                crashed = True
-                self._on_crash(track)
+            crashed = bool(track.is_outside(x1[[X, Y]], self.s))
         self._record(plan, crashed, lateral)
+        if crashed:
+            self._on_crash(track)
+        self._watch_stall()
         self._maybe_end_phase(track)
         self._snapshot = self._make_snapshot()
         return self._snapshot
@@ -448,6 +456,10 @@ class Simulation:
         self.plan = None
         self.message = f"step {self.step_index}: crash at s = {self.s:.1f} m"
 
+    def _watch_stall(self) -> None:
+        """Count consecutive steps at a standstill (a stalled race lap is given up)."""
+        self.standstill = self.standstill + 1 if self.state[V] < 0.05 else 0
+
     def _maybe_end_phase(self, track) -> None:
         phase = self.phase
         if phase.steps is not None:
@@ -457,7 +469,8 @@ class Simulation:
         racing_done = self.lap_progress >= track.length
         crashed_out = self.lap_crash is not None and not self.config.endless
         too_long = self.lap_steps > self.config.lap_time_factor * track.length / (self.v_ref * ControllerConfig.dt)
-        if racing_done or crashed_out or too_long:
+        self.lap_stalled = self.standstill >= self.config.stall_steps
+        if racing_done or crashed_out or too_long or self.lap_stalled:
             if self.config.endless and self.phase_index + 1 >= len(self.scenario.phases):
                 self._close_phase()
                 self.lap += 1
@@ -465,6 +478,8 @@ class Simulation:
                 self.lap_steps = 0
                 self.lap_lateral = []
                 self.lap_crash = None
+                self.lap_stalled = False
+                self.standstill = 0
                 return
             self._next_phase()
 

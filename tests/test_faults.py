@@ -48,18 +48,20 @@ def test_solver_faults_give_fallbacks_and_the_run_goes_on(monkeypatch, fault):
     monkeypatch.setattr(_qp.NativeQP, "solve", flaky)
     controls = []
     for _ in range(4):
-        before = sim.plan
+        before, v0 = sim.plan, sim.state[3]
         snap = sim.step()
-        controls.append((snap.control.copy(), before))
+        controls.append((snap.control.copy(), before, v0))
     monkeypatch.undo()
     if fault == "raise":
         assert sim.faults["fallbacks"] == 4
-        for (u, before) in controls:
+        for u, before, v0 in controls:
             expected = before.shifted()[0] if before is not None else np.array([sim.car.a_min, 0.0])
-            np.testing.assert_allclose(u, np.clip(expected, sim.car.u_min, sim.car.u_max))
+            expected = np.clip(expected, sim.car.u_min, sim.car.u_max)
+            expected[0] = np.clip(expected[0], -v0 / 0.2, (sim.car.v_max - v0) / 0.2)  # no reversing
+            np.testing.assert_allclose(u, expected)
         assert "injected solver failure" in sim.snapshot().message
     else:  # NaN steps are rejected like failed solves: the start is kept, the loop goes on
-        assert all(np.all(np.isfinite(u)) for u, _ in controls)
+        assert all(np.all(np.isfinite(u)) for u, _, _ in controls)
     for _ in range(3):
         sim.step()
     assert sim.plan.status != "fallback"

@@ -40,7 +40,7 @@ def test_short_run_writes_the_documented_files(tmp_path, scenario):
         assert set(q) == {"rmse", "mae"} and 0 < q["rmse"] <= q["mae"]
     assert "ucb" in on_disk["races"]
     race = on_disk["races"]["ucb"]
-    assert set(race) == {"completed", "crashed", "crash_step", "crash_s", "steps", "tracking_rmse", "max_lateral"}
+    assert set(race) == {"completed", "crashed", "stalled", "crash_step", "crash_s", "steps", "tracking_rmse", "max_lateral"}
     assert race["steps"] > 0
     for phase, stats in on_disk["scp"].items():
         assert set(stats) == {"step_ms_median", "step_ms_p90", "iterations_median", "fallbacks"}
@@ -94,6 +94,10 @@ def test_crash_is_detected_when_driven_off_the_track():
             break
     assert sim.crashes and sim.records[-1].crashed
     track = sim.track
+    # The record and the crash marker hold where the car left the track ...
+    crash = sim.records[-1]
+    assert track.is_outside(np.array([crash.x, crash.y]), crash.s)
+    assert sim.crashes[-1] == (crash.x, crash.y)
     # After a crash the car is put back on the centre line.
     assert abs(track.project(sim.state[:2], sim.s).lateral) < 1e-6
 
