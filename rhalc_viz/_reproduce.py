@@ -1,0 +1,717 @@
+"""`reproduce`: every scenario over many seeds in parallel, then the paper's Table I, race counts,
+SCP timings, the objective ablation, the claims, and figures laid out like the paper's Figs. 2-3.
+
+Layout of the output folder:
+
+    DIR/runs/<scenario>[-<objective>]/seed<s>/   one `run_scenario` each (metrics.json last) + wall.json
+    DIR/table.md, DIR/table.json                  the tables (written atomically)
+    DIR/fig_offline.png, DIR/fig_online.png       seed 0, paper Figs. 2 and 3
+
+A run whose metrics.json exists and parses is not redone; any other run folder is wiped and redone.
+The worker `_worker` is a pure top-level function (config in, files out), so it pickles for a
+process pool (or a cluster engine later).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import shutil
+import sys
+import time
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Callable
+
+from ._io import atomic_write, write_json
+from ._sim import SimConfig
+
+# ----------------------------------------------------------------------------------------------
+# What is run
+# ----------------------------------------------------------------------------------------------
+
+GPS = ("gp_x", "gp_y", "gp_theta")
+METRICS = ("rmse", "mae")
+MODEL_TYPES = {"OE": "oed", "RE": "random", "AL": "online-al", "non-AL": "online-noal"}
+"""Paper Table I label -> scenario (objective logdet)."""
+ABLATION = ("logdet", "marginal", "variance", "none")
+"""Information objectives compared on the online scenario (logdet = online-al itself)."""
+TRACKS = {"oed": ("upenn", "ucb"), "random": ("upenn", "ucb"), "online-al": ("upenn", "ucb"), "online-noal": ("upenn", "ucb")}
+
+PAPER_TABLE_I = {
+    "OE": (0.050, 0.151, 0.058, 0.189, 0.006, 0.017),
+    "RE": (0.139, 0.443, 0.084, 0.397, 0.020, 0.046),
+    "AL": (0.036, 0.192, 0.041, 0.161, 0.015, 0.070),
+    "non-AL": (0.063, 0.296, 0.114, 0.498, 0.038, 0.238),
+}
+"""Paper Table I, in the order x RMSE, x MAE, y RMSE, y MAE, theta RMSE, theta MAE."""
+
+T_INTERVAL = "95 % t-interval of the mean over seeds: mean +- t(0.975, n-1) * sd / sqrt(n)"
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    scenario: str
+    objective: str = "logdet"
+
+    @property
+    def name(self) -> str:
+        return self.scenario if self.objective == "logdet" else f"{self.scenario}-{self.objective}"
+
+
+VARIANTS = (
+    # most expensive first, so that the pool does not end on one long run
+    Variant("online-al"),
+    Variant("online-al", "marginal"),
+    Variant("online-al", "variance"),
+    Variant("oed"),
+    Variant("online-noal"),
+    Variant("random"),
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    variant: Variant
+    seed: int
+
+    def config(self) -> SimConfig:
+        return SimConfig(scenario=self.variant.scenario, seed=self.seed, objective=self.variant.objective)
+
+    def path(self, out: Path) -> Path:
+        return Path(out) / "runs" / self.variant.name / f"seed{self.seed}"
+
+    def describe(self) -> str:
+        obj = "" if self.variant.objective == "logdet" else f" (objective {self.variant.objective})"
+        return f"{self.variant.scenario}{obj} seed {self.seed}"
+
+
+# ----------------------------------------------------------------------------------------------
+# The worker (top level: it pickles)
+# ----------------------------------------------------------------------------------------------
+
+
+def _run_scenario(config: SimConfig, out: Path) -> None:
+    from ._runner import run_scenario
+
+    run_scenario(config, out, progress=False)
+
+
+def _worker(run_fn: Callable[[SimConfig, Path], object], config: SimConfig, out: str) -> dict:
+    """Run one scenario from scratch into `out`; never raises for a failing run (returns ok False)."""
+    path = Path(out)
+    if path.exists():
+        shutil.rmtree(path)
+    path.mkdir(parents=True)
+    t0, c0 = time.perf_counter(), time.process_time()
+    try:
+        run_fn(config, path)
+        if load_metrics(path, config) is None:
+            raise RuntimeError("the run finished without a readable metrics.json")
+    except Exception as exc:  # report it; the other runs go on
+        wall = time.perf_counter() - t0
+        with atomic_write(path / "error.txt") as f:
+            f.write(traceback.format_exc())
+        return {"ok": False, "error": f"{type(exc).__name__}: {exc}", "wall_s": wall}
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    write_json(path / "wall.json", {"wall_s": wall, "cpu_s": cpu})
+    return {"ok": True, "wall_s": wall, "cpu_s": cpu}
+
+
+def _ignore_sigint() -> None:
+    """Pool initializer: Ctrl-C is handled by the parent, which then stops the workers."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def load_metrics(path: Path, config: SimConfig | None = None) -> dict | None:
+    """The run's metrics.json if it exists, parses and belongs to `config`; else None."""
+    try:
+        with open(Path(path) / "metrics.json") as f:
+            m = json.load(f)
+    except (OSError, ValueError):
+        return None
+    if not isinstance(m, dict) or "model_quality" not in m:
+        return None
+    if config is not None and (
+        m.get("scenario") != config.scenario or m.get("seed") != config.seed or m.get("objective", "logdet") != config.objective
+    ):
+        return None
+    return m
+
+
+# ----------------------------------------------------------------------------------------------
+# The driver
+# ----------------------------------------------------------------------------------------------
+
+
+def reproduce(
+    seeds: int,
+    jobs: int,
+    out: Path,
+    *,
+    run_fn: Callable[[SimConfig, Path], object] | None = None,
+    mp_context: str = "spawn",
+    figures: bool = True,
+) -> dict:
+    """Run every scenario x `seeds` seeds with `jobs` processes into `out`, then write the tables
+    and figures; returns the content of table.json.
+
+    `run_fn(config, run_dir)` replaces `run_scenario` (tests); it must be a picklable top-level
+    function. Finished runs (a readable metrics.json) are not redone.
+    """
+    import multiprocessing
+
+    from tqdm import tqdm
+
+    if seeds < 1 or jobs < 1:
+        raise ValueError("seeds and jobs must be >= 1")
+    out = Path(out)
+    run_fn = run_fn or _run_scenario
+    specs = [RunSpec(v, s) for v in VARIANTS for s in range(seeds)]
+    todo = [sp for sp in specs if load_metrics(sp.path(out), sp.config()) is None]
+    failures: dict[RunSpec, str] = {}
+    # one BLAS thread per worker (set before the spawned workers import numpy)
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc="reproduce", unit="run", file=sys.stderr)
+    t_start = time.perf_counter()
+    try:
+        if todo:
+            ctx = multiprocessing.get_context(mp_context)
+            pool = ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=ctx, initializer=_ignore_sigint)
+            with pool:
+                futures = {pool.submit(_worker, run_fn, sp.config(), str(sp.path(out))): sp for sp in todo}
+                try:
+                    for fut in as_completed(futures):
+                        sp = futures[fut]
+                        try:
+                            res = fut.result()
+                        except Exception as exc:  # e.g. the worker process died
+                            res = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+                        if not res["ok"]:
+                            failures[sp] = res["error"]
+                            tqdm.write(f"reproduce: run failed: {sp.describe()}: {res['error']}", file=sys.stderr)
+                        bar.update(1)
+                        bar.set_postfix(failed=len(failures), refresh=False)
+                except BaseException:
+                    # Ctrl-C (or any error here): drop the queued runs and stop the running ones;
+                    # they have no metrics.json, so the next call redoes them from scratch.
+                    procs = list((getattr(pool, "_processes", None) or {}).values())
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    for proc in procs:
+                        proc.terminate()
+                    for proc in procs:
+                        proc.join(timeout=5)
+                    raise
+    finally:
+        bar.close()
+    elapsed = time.perf_counter() - t_start
+
+    runs = {v: [load_metrics(RunSpec(v, s).path(out), RunSpec(v, s).config()) for s in range(seeds)] for v in VARIANTS}
+    walls = {v: [_wall(RunSpec(v, s).path(out)) for s in range(seeds)] for v in VARIANTS}
+    missing = []
+    for v in VARIANTS:
+        for s in range(seeds):
+            if runs[v][s] is None:
+                sp = RunSpec(v, s)
+                missing.append(
+                    {"scenario": v.scenario, "objective": v.objective, "seed": s,
+                     "reason": failures.get(sp, "no metrics.json (not run or interrupted)")}
+                )
+    table = build_table(runs, walls, seeds, jobs, missing)
+    table["this_call"] = {"runs_done": len(todo), "runs_failed": len(failures), "wall_s": elapsed, "jobs": jobs}
+    write_json(out / "table.json", table)
+    with atomic_write(out / "table.md") as f:
+        f.write(render_markdown(table))
+    if figures:
+        make_figures(out)
+    if failures:
+        print(f"reproduce: {len(failures)} of {len(todo)} runs failed; see {out / 'table.md'} (missing runs)", file=sys.stderr)
+    print(f"reproduce: tables in {out / 'table.md'} and {out / 'table.json'}", file=sys.stderr)
+    return table
+
+
+def _wall(path: Path) -> dict:
+    """{"wall_s", "cpu_s"} of a run (None where unknown)."""
+    try:
+        with open(path / "wall.json") as f:
+            w = json.load(f)
+    except (OSError, ValueError):
+        w = {}
+    get = lambda k: float(w[k]) if isinstance(w, dict) and isinstance(w.get(k), (int, float)) else None  # noqa: E731
+    return {"wall_s": get("wall_s"), "cpu_s": get("cpu_s")}
+
+
+# ----------------------------------------------------------------------------------------------
+# Statistics
+# ----------------------------------------------------------------------------------------------
+
+
+def t_interval(values) -> dict:
+    """{"mean", "lo", "hi"}: the 95 % t-interval of the mean of the non-missing values
+    (lo = hi = None with fewer than two values; all None with none)."""
+    from scipy import stats
+
+    xs = [float(x) for x in values if x is not None and math.isfinite(float(x))]
+    n = len(xs)
+    if n == 0:
+        return {"mean": None, "lo": None, "hi": None}
+    mean = sum(xs) / n
+    if n < 2:
+        return {"mean": mean, "lo": None, "hi": None}
+    sd = math.sqrt(sum((x - mean) ** 2 for x in xs) / (n - 1))
+    half = float(stats.t.ppf(0.975, n - 1)) * sd / math.sqrt(n)
+    return {"mean": mean, "lo": mean - half, "hi": mean + half}
+
+
+def _quality_value(m: dict | None, gp: str, metric: str) -> float | None:
+    if m is None:
+        return None
+    v = m.get("model_quality", {}).get(gp, {}).get(metric)
+    return None if v is None or not math.isfinite(float(v)) else float(v)
+
+
+def quality_block(metrics: list[dict | None]) -> dict:
+    """{gp: {rmse|mae: {mean, lo, hi, per_seed}}}; per_seed is aligned with the seeds (None = missing)."""
+    out = {}
+    for gp in GPS:
+        out[gp] = {}
+        for metric in METRICS:
+            per_seed = [_quality_value(m, gp, metric) for m in metrics]
+            out[gp][metric] = {**t_interval(per_seed), "per_seed": per_seed}
+    return out
+
+
+def _percentile(xs: list[float], q: float) -> float | None:
+    import numpy as np
+
+    return float(np.percentile(xs, q)) if xs else None
+
+
+def _paired(a: list, b: list) -> tuple[int, int]:
+    """(seeds where a < b, seeds where both exist)."""
+    pairs = [(x, y) for x, y in zip(a, b) if x is not None and y is not None]
+    return sum(x < y for x, y in pairs), len(pairs)
+
+
+# ----------------------------------------------------------------------------------------------
+# The tables
+# ----------------------------------------------------------------------------------------------
+
+SCP_PHASES = (
+    # label, [(scenario variant name, metrics phase)], paper seconds (mean per step) or None
+    ("OED learning", [("oed", "learning")], "0.069"),
+    ("race, offline models (UCB + UPenn pooled)", [("oed", "racing"), ("random", "racing")], "0.041 (UCB) / 0.040 (UPenn)"),
+    ("online learning, AL", [("online-al", "learning")], "0.104"),
+    ("control, online (racing rest of UPenn lap + UCB test lap)",
+     [("online-al", "racing"), ("online-al", "test"), ("online-noal", "racing"), ("online-noal", "test")], "0.058"),
+    ("online learning, non-AL (gamma 0)", [("online-noal", "learning")], None),
+    ("online learning, AL objective marginal", [("online-al-marginal", "learning")], None),
+    ("online learning, AL objective variance", [("online-al-variance", "learning")], None),
+)
+
+
+def build_table(runs: dict, walls: dict, seeds: int, jobs: int, missing: list) -> dict:
+    by_name = {v.name: ms for v, ms in runs.items()}
+
+    model_quality = {label: quality_block(by_name[sc]) for label, sc in MODEL_TYPES.items()}
+
+    def race_counts(ms: list, tracks) -> dict:
+        out = {}
+        for track in tracks:
+            rs = [m["races"][track] for m in ms if m is not None and track in m.get("races", {})]
+            out[track] = {
+                "completed": sum(bool(r.get("completed")) for r in rs),
+                "crashed": sum(bool(r.get("crashed")) for r in rs),
+                "runs": len(rs),
+            }
+        return out
+
+    def learning_crashes(ms: list) -> dict:
+        per_seed = [None if m is None else int(m.get("learning_crashes", 0)) for m in ms]
+        got = [c for c in per_seed if c is not None]
+        return {"total": sum(got), "runs_with_crash": sum(c > 0 for c in got), "runs": len(got), "per_seed": per_seed}
+
+    races = {label: race_counts(by_name[sc], TRACKS[sc]) for label, sc in MODEL_TYPES.items()}
+    crashes_learning = {label: learning_crashes(by_name[sc]) for label, sc in MODEL_TYPES.items()}
+
+    # With no information term gamma weighs nothing: online-al with objective none *is* online-noal
+    # (the same configuration, bit for bit), so that run is not repeated.
+    abl_names = {
+        obj: {"logdet": "online-al", "none": "online-noal"}.get(obj, f"online-al-{obj}") for obj in ABLATION
+    }
+    ablation = {obj: quality_block(by_name[n]) for obj, n in abl_names.items()}
+    ablation_races = {obj: race_counts(by_name[n], ("upenn", "ucb")) for obj, n in abl_names.items()}
+    ablation_learning_crashes = {obj: learning_crashes(by_name[n]) for obj, n in abl_names.items()}
+
+    scp_ms, scp_detail = {}, {}
+    for label, sources, _paper in SCP_PHASES:
+        medians, p90s = [], []
+        for name, phase in sources:
+            for m in by_name.get(name, []):
+                st = (m or {}).get("scp", {}).get(phase)
+                if st and st.get("step_ms_median") is not None:
+                    medians.append(float(st["step_ms_median"]))
+                    if st.get("step_ms_p90") is not None:
+                        p90s.append(float(st["step_ms_p90"]))
+        scp_ms[label] = {"median": _percentile(medians, 50), "p90": _percentile(medians, 90)}
+        scp_detail[label] = {"samples": len(medians), "median_of_run_p90": _percentile(p90s, 50)}
+
+    wall = {}
+    for v, ws in walls.items():
+        w = [x["wall_s"] for x in ws if x["wall_s"] is not None]
+        c = [x["cpu_s"] for x in ws if x["cpu_s"] is not None]
+        wall[v.name] = {"median": _percentile(w, 50), "max": max(w) if w else None, "runs": len(w),
+                        "cpu_median": _percentile(c, 50), "cpu_max": max(c) if c else None}
+    per_seed_cost = sum(w["median"] for w in wall.values() if w["median"] is not None)
+    per_seed_cpu = sum(w["cpu_median"] for w in wall.values() if w["cpu_median"] is not None)
+
+    table = {
+        "seeds": seeds,
+        "interval": T_INTERVAL,
+        "model_quality": model_quality,
+        "races": races,
+        "learning_crashes": crashes_learning,
+        "scp_ms": scp_ms,
+        "scp_ms_detail": scp_detail,
+        "ablation": ablation,
+        "ablation_races": ablation_races,
+        "ablation_learning_crashes": ablation_learning_crashes,
+        "wall_s": wall,
+        "projection": {
+            "per_seed_all_variants_s": per_seed_cost,
+            "per_seed_all_variants_cpu_s": per_seed_cpu,
+            "note": "sum over variants of the median wall (cpu) time per run; total for K seeds and J jobs "
+                    "~ K * this / J. Wall time includes waiting for a core when the machine is shared; "
+                    "cpu time is what the runs would take with J free cores.",
+            "seeds10_jobs2_s": 10 * per_seed_cost / 2,
+            "seeds10_jobs2_cpu_s": 10 * per_seed_cpu / 2,
+        },
+        "missing": missing,
+        "paper": {
+            "table_I": {k: dict(zip(["gp_x.rmse", "gp_x.mae", "gp_y.rmse", "gp_y.mae", "gp_theta.rmse", "gp_theta.mae"], v))
+                        for k, v in PAPER_TABLE_I.items()},
+            "scp_s": {label: p for label, _s, p in SCP_PHASES if p is not None},
+        },
+    }
+    table["claims"] = claims(table)
+    return table
+
+
+def _mean(block: dict, gp: str, metric: str = "rmse"):
+    return block[gp][metric]["mean"]
+
+
+def _compare(a: dict, b: dict, name_a: str, name_b: str) -> tuple[bool, list[str], dict]:
+    """a more accurate than b: lower mean RMSE on every GP and lower in most paired seeds."""
+    ok, parts, data = True, [], {}
+    for gp in GPS:
+        ma, mb = _mean(a, gp), _mean(b, gp)
+        wins, n = _paired(a[gp]["rmse"]["per_seed"], b[gp]["rmse"]["per_seed"])
+        good = ma is not None and mb is not None and ma < mb and n > 0 and wins > n / 2
+        ok &= good
+        parts.append(f"{gp}: mean RMSE {_f(ma)} vs {_f(mb)}, {name_a} lower in {wins}/{n} seeds")
+        data[gp] = {"mean_a": ma, "mean_b": mb, "wins": wins, "pairs": n, "holds": good}
+    return ok, parts, data
+
+
+def claims(table: dict) -> dict:
+    q, races, lc = table["model_quality"], table["races"], table["learning_crashes"]
+    out = {}
+
+    for key, (a, b) in {"a_OE_vs_RE": ("OE", "RE"), "a_AL_vs_nonAL": ("AL", "non-AL")}.items():
+        ok, parts, data = _compare(q[a], q[b], a, b)
+        out[key] = {
+            "claim": f"{a} models are more accurate than {b} (RMSE, each GP, in the mean and in most paired seeds)",
+            "holds": ok, "evidence": "; ".join(parts), "data": data,
+        }
+
+    def laps(label):
+        r = races[label]
+        return (sum(t["completed"] for t in r.values()), sum(t["crashed"] for t in r.values()), sum(t["runs"] for t in r.values()))
+
+    def unfinished(c):
+        return c[2] - c[0] - c[1]
+
+    for label in ("OE", "AL"):
+        c = laps(label)
+        out[f"b_{label}_finish"] = {
+            "claim": f"{label} models finish every race lap without crashing",
+            "holds": c[2] > 0 and c[0] == c[2],
+            "evidence": f"{c[0]}/{c[2]} laps completed, {c[1]} crashed, {unfinished(c)} not finished (time-out)",
+        }
+    for worse, better in (("RE", "OE"), ("non-AL", "AL")):
+        w, b = laps(worse), laps(better)
+        out[f"b_{worse.replace('-', '')}_crash_more"] = {
+            "claim": f"{worse} models crash more often in the race laps than {better}",
+            "holds": w[1] > b[1],
+            "evidence": (f"crashed laps {worse} {w[1]}/{w[2]} vs {better} {b[1]}/{b[2]}; laps not finished without a "
+                         f"crash (time-out): {worse} {unfinished(w)}, {better} {unfinished(b)}"),
+        }
+    out["b_AL_learning_safe"] = {
+        "claim": "AL keeps the car on the track while it learns (paper: 'the safety condition is guaranteed')",
+        "holds": lc["AL"]["runs"] > 0 and lc["AL"]["total"] == 0,
+        "evidence": (f"crashes during learning: AL {lc['AL']['total']} in {lc['AL']['runs_with_crash']}/{lc['AL']['runs']} runs; "
+                     f"non-AL {lc['non-AL']['total']} in {lc['non-AL']['runs_with_crash']}/{lc['non-AL']['runs']} runs"),
+    }
+
+    abl = table["ablation"]
+    ok_m, parts_m, data_m = _compare(abl["logdet"], abl["marginal"], "logdet", "marginal")
+    ok_v, parts_v, data_v = _compare(abl["logdet"], abl["variance"], "logdet", "variance")
+    _ok_n, parts_n, data_n = _compare(abl["logdet"], abl["none"], "logdet", "none")
+    out["c_logdet_best"] = {
+        "claim": "the exact joint entropy (logdet) gives better data than marginal and variance (online-al, RMSE each GP)",
+        "holds": ok_m and ok_v,
+        "evidence": "vs marginal: " + "; ".join(parts_m) + ". vs variance: " + "; ".join(parts_v)
+        + ". (for reference, vs none: " + "; ".join(parts_n) + ")",
+        "data": {"marginal": data_m, "variance": data_v, "none": data_n},
+    }
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# table.md
+# ----------------------------------------------------------------------------------------------
+
+
+def _f(x, digits: int = 3) -> str:
+    return "—" if x is None else f"{x:.{digits}f}"
+
+
+def _cell(s: dict, digits: int = 3) -> str:
+    if s["mean"] is None:
+        return "—"
+    if s["lo"] is None:
+        return _f(s["mean"], digits)
+    return f"{_f(s['mean'], digits)} [{_f(s['lo'], digits)}, {_f(s['hi'], digits)}]"
+
+
+def _n(block: dict) -> int:
+    return sum(v is not None for v in block["gp_x"]["rmse"]["per_seed"])
+
+
+def _quality_rows(blocks: dict, paper: dict | None) -> list[str]:
+    head = "| model | source | GP_x RMSE | GP_x MAE | GP_y RMSE | GP_y MAE | GP_θ RMSE | GP_θ MAE |"
+    rows = [head, "|" + "---|" * 8]
+    for label, block in blocks.items():
+        cells = [_cell(block[gp][m]) for gp in GPS for m in METRICS]
+        rows.append(f"| {label} | ours (n = {_n(block)}) | " + " | ".join(cells) + " |")
+        if paper is not None and label in paper:
+            rows.append(f"| {label} | paper | " + " | ".join(f"{v:.3f}" for v in paper[label]) + " |")
+    return rows
+
+
+def render_markdown(t: dict) -> str:
+    L = []
+    add = L.append
+    add(f"# RHALC reproduction: {t['seeds']} seeds per scenario\n")
+    add("Each cell: mean over seeds [95 % interval]. Interval: " + t["interval"] + ". "
+        "MAE is the maximum absolute error on the grid (as in the paper). Errors of the GP means against the "
+        "true increments on the Table I grid (20 points per input).\n")
+
+    add("## Table I: model quality\n")
+    L.extend(_quality_rows(t["model_quality"], PAPER_TABLE_I))
+    add("")
+    add("OE = oed, RE = random (25 initial points + 50 learning steps in a free 8 m box); "
+        "AL = online-al, non-AL = online-noal (50 initial points + 100 learning steps on upenn).\n")
+
+    add("## Race laps\n")
+    add("| model | track | completed | crashed | not finished (time-out) | runs |")
+    add("|---|---|---|---|---|---|")
+    for label, tracks in t["races"].items():
+        for track, r in tracks.items():
+            add(f"| {label} | {track} | {r['completed']} | {r['crashed']} | {r['runs'] - r['completed'] - r['crashed']} | {r['runs']} |")
+    add("")
+    add("Offline models (OE, RE) race one lap from rest on each track. For AL / non-AL, `upenn` is the learning "
+        "lap (a crash counts only in its racing part, after learning stops) and `ucb` is the test lap.\n")
+    add("Crashes while collecting data (initial + learning phases; the car is put back on the centre line and goes on):\n")
+    add("| model | crashes | runs with a crash | runs |")
+    add("|---|---|---|---|")
+    for label, c in t["learning_crashes"].items():
+        add(f"| {label} | {c['total']} | {c['runs_with_crash']} | {c['runs']} |")
+    add("")
+
+    add("## SCP time per control step\n")
+    add("Ours: median and 90th percentile, across runs, of each run's median step time in that phase (ms). "
+        "The paper reports a mean per step (s) on a 3.0 GHz i5 in Julia.\n")
+    add("| phase | paper (s) | ours median (ms) | ours p90 across runs (ms) | median of per-run p90 (ms) | samples |")
+    add("|---|---|---|---|---|---|")
+    for label, _src, paper in SCP_PHASES:
+        s, d = t["scp_ms"][label], t["scp_ms_detail"][label]
+        add(f"| {label} | {paper or '—'} | {_f(s['median'], 1)} | {_f(s['p90'], 1)} | {_f(d['median_of_run_p90'], 1)} | {d['samples']} |")
+    add("")
+    add("The runner records SCP times per phase, not per track, so the offline race time pools UCB and UPenn "
+        "(and OE and RE models).\n")
+
+    add("## Objective ablation (online-al: learn on upenn with gamma 10, test on ucb)\n")
+    L.extend(_quality_rows(t["ablation"], None))
+    add("")
+    add("logdet is the online-al run itself (the AL row of Table I). `none` keeps gamma 10 but drops the information "
+        "term, so it optimises the same tracking objective as non-AL: equal numbers are expected.\n")
+    add("| objective | upenn completed / crashed / runs | ucb completed / crashed / runs | crashes while learning (runs with one) |")
+    add("|---|---|---|---|")
+    for obj, tracks in t["ablation_races"].items():
+        u, c, lc = tracks["upenn"], tracks["ucb"], t["ablation_learning_crashes"][obj]
+        add(f"| {obj} | {u['completed']} / {u['crashed']} / {u['runs']} | {c['completed']} / {c['crashed']} / {c['runs']} "
+            f"| {lc['total']} ({lc['runs_with_crash']}/{lc['runs']}) |")
+    add("")
+
+    add("## The paper's claims\n")
+    for key, c in t["claims"].items():
+        verdict = "**holds**" if c["holds"] else "**does not hold**"
+        add(f"- ({key.split('_')[0]}) {c['claim']}: {verdict}. {c['evidence']}.")
+    add("")
+
+    add("## Wall time per run\n")
+    add("| run | wall median (s) | wall max (s) | cpu median (s) | cpu max (s) | runs timed |")
+    add("|---|---|---|---|---|---|")
+    for name, w in t["wall_s"].items():
+        add(f"| {name} | {_f(w['median'], 1)} | {_f(w['max'], 1)} | {_f(w['cpu_median'], 1)} | {_f(w['cpu_max'], 1)} | {w['runs']} |")
+    p = t["projection"]
+    add("")
+    add(f"One seed of every run: {_f(p['per_seed_all_variants_s'], 0)} s wall, {_f(p['per_seed_all_variants_cpu_s'], 0)} s cpu "
+        f"(sums of medians). Projected `--seeds 10 --jobs 2`: about {_f(p['seeds10_jobs2_s'] / 60, 1)} min at this call's "
+        f"load, {_f(p['seeds10_jobs2_cpu_s'] / 60, 1)} min with two free cores (ideal split over the jobs). "
+        + (f"This call: {t['this_call']['runs_done']} runs in {_f(t['this_call']['wall_s'] / 60, 1)} min." if "this_call" in t else "")
+        + "\n")
+
+    add("## Missing runs\n")
+    if not t["missing"]:
+        add("None: every run finished.")
+    else:
+        add("| scenario | objective | seed | reason |")
+        add("|---|---|---|---|")
+        for m in t["missing"]:
+            reason = str(m["reason"]).replace("|", "\\|").replace("\n", " ")
+            add(f"| {m['scenario']} | {m['objective']} | {m['seed']} | {reason} |")
+        add("")
+        add("Means and intervals above are over the runs that finished; rerun the same command to redo the missing ones.")
+    add("")
+    return "\n".join(L)
+
+
+# ----------------------------------------------------------------------------------------------
+# Figures (seed 0), laid out like the paper's Figs. 2 and 3
+# ----------------------------------------------------------------------------------------------
+
+
+def read_trajectory(path: Path) -> list[dict] | None:
+    try:
+        with open(path, newline="") as f:
+            return list(csv.DictReader(f))
+    except OSError:
+        return None
+
+
+def _panel(ax, rows: list[dict] | None, track_name: str, title: str, colour_by_phase: bool, phases=None,
+           stalled: bool = False) -> None:
+    import numpy as np
+
+    from ._runner import PHASE_COLOURS, draw_track
+    from ._track import Track
+
+    track = Track.from_name(track_name)
+    draw_track(ax, track)
+    ax.set_title(title, fontsize=10)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    if rows is None:
+        ax.text(0.5, 0.5, "run missing", transform=ax.transAxes, ha="center", va="center", color="red")
+        return
+    rows = [r for r in rows if r["track"] == track_name and (phases is None or r["phase"] in phases)]
+    if not rows:
+        ax.text(0.5, 0.5, "no laps on this track", transform=ax.transAxes, ha="center", va="center", color="red")
+        return
+    # The row of a crash holds the state after the car was put back on the centre line; the crash
+    # point itself is c(s) + lateral * n(s) from the row's s and lateral. Break the path there.
+    xs, ys, ph, crash_pts = [], [], [], []
+    for r in rows:
+        if r["crashed"] == "True":
+            p = track.lift(float(r["s"]), float(r["lateral"]))
+            crash_pts.append(p)
+            xs += [p[0], np.nan]
+            ys += [p[1], np.nan]
+            ph += [r["phase"], r["phase"]]
+        xs.append(float(r["x"]))
+        ys.append(float(r["y"]))
+        ph.append(r["phase"])
+    xs, ys = np.array(xs), np.array(ys)
+    if colour_by_phase:
+        names = list(dict.fromkeys(ph))
+        for name in names:
+            # each phase's points plus the first point of the next phase, so the path stays joined
+            mask = np.array([p == name for p in ph])
+            ext = mask.copy()
+            ext[1:] |= mask[:-1]
+            px, py = np.where(ext, xs, np.nan), np.where(ext, ys, np.nan)
+            ax.plot(px, py, color=PHASE_COLOURS.get(name, "C0"), lw=1.3, label=name)
+    else:
+        ax.plot(xs, ys, color="#1f77b4", lw=1.3, label="car")
+    if crash_pts:
+        c = np.array(crash_pts)
+        ax.plot(c[:, 0], c[:, 1], "x", color="black", ms=9, mew=2, label=f"crash ({len(c)})")
+    if stalled:
+        ax.plot(xs[-1], ys[-1], "s", color="#ff7f0e", ms=8, mfc="none", mew=2, label="end (lap not finished)")
+    ax.plot([], [], color="#bbbbbb", ls="--", lw=0.8, label="reference (centre line)")
+    ax.legend(loc="best", fontsize=7)
+
+
+def _unfinished(metrics: dict | None, track: str) -> bool:
+    r = (metrics or {}).get("races", {}).get(track)
+    return bool(r) and not r["completed"] and not r["crashed"]
+
+
+def _race_verdict(metrics: dict | None, track: str) -> str:
+    if metrics is None or track not in metrics.get("races", {}):
+        return ""
+    r = metrics["races"][track]
+    return "lap completed" if r["completed"] else ("crashed" if r["crashed"] else "lap not finished")
+
+
+def make_figures(out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    runs = out / "runs"
+
+    def load(name):
+        d = runs / name / "seed0"
+        m = load_metrics(d)
+        return (read_trajectory(d / "trajectory.csv") if m is not None else None), m
+
+    oe, oe_m = load("oed")
+    re_, re_m = load("random")
+    fig, axes = plt.subplots(2, 2, figsize=(11, 10.5))
+    for i, track in enumerate(("upenn", "ucb")):
+        for j, (label, rows, m) in enumerate((("optimal experiment (OE)", oe, oe_m), ("randomised experiment (RE)", re_, re_m))):
+            _panel(axes[i, j], rows, track, f"Offline learning, {label}: race on {track}\n{_race_verdict(m, track)}",
+                   colour_by_phase=False, phases={"racing"}, stalled=_unfinished(m, track))
+    fig.suptitle("Offline learning (seed 0): race laps with the learned models (cf. paper Fig. 2)")
+    fig.tight_layout()
+    with atomic_write(out / "fig_offline.png", "wb") as f:
+        fig.savefig(f, format="png", dpi=110)
+    plt.close(fig)
+
+    al, al_m = load("online-al")
+    nal, nal_m = load("online-noal")
+    fig, axes = plt.subplots(2, 2, figsize=(11, 10.5))
+    for j, (label, rows, m) in enumerate((("with active learning (AL)", al, al_m), ("without active learning (non-AL)", nal, nal_m))):
+        lc = "" if m is None else f", {m.get('learning_crashes', 0)} crash(es) while learning"
+        _panel(axes[0, j], rows, "upenn", f"Online learning on upenn, {label}\n{_race_verdict(m, 'upenn')}{lc}",
+               colour_by_phase=True, stalled=_unfinished(m, "upenn"))
+        _panel(axes[1, j], rows, "ucb", f"Testing on ucb, {label}\n{_race_verdict(m, 'ucb')}", colour_by_phase=True,
+               stalled=_unfinished(m, "ucb"))
+    fig.suptitle("Simultaneous learning and control (seed 0) (cf. paper Fig. 3)")
+    fig.tight_layout()
+    with atomic_write(out / "fig_online.png", "wb") as f:
+        fig.savefig(f, format="png", dpi=110)
+    plt.close(fig)
