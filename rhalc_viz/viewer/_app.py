@@ -1,0 +1,251 @@
+"""The web app: a viser server, the simulation thread and a render thread.
+
+Three threads, none waiting on another:
+
+- the loop thread (`SimLoop`) steps the simulation at real time x speed or flat out;
+- the render thread reads `sim.snapshot()` ~15 times a second and updates the scene handles
+  in one `server.atomic()` block, the status panel 4 times a second, the plots twice a second
+  and the GP picture every 2 s;
+- viser's own threads run the GUI callbacks, which only `post()` commands to the simulation.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import sys
+import threading
+import time
+import traceback
+
+import numpy as np
+import viser
+
+from .._sim import Simulation, SimConfig
+from ._gui import ControlPanel
+from ._loop import SimLoop
+from . import _geometry as geo
+from ._scene import SceneLayers
+
+RENDER_HZ = 15.0
+STATUS_PERIOD = 0.25
+PLOT_PERIOD = 0.5
+HEATMAP_PERIOD = 2.0
+PANEL_PX = 400
+"""Width of viser's control panel (control_width="large"), kept clear when aiming the camera."""
+
+
+def is_loopback(host: str) -> bool:
+    """True for 127.0.0.0/8, ::1 and localhost: reachable from this machine only."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class ViewerApp:
+    """The simulation of `sim_config` served at http://host:port, stepped at `speed` x real time.
+
+    `speed` is simulated seconds per wall-clock second; 0 or inf runs as fast as the controller
+    allows. Binds 127.0.0.1 unless `host` says otherwise (port 0 picks a free port).
+    """
+
+    def __init__(self, sim_config: SimConfig, host: str = "127.0.0.1", port: int = 8080,
+                 speed: float = 1.0) -> None:
+        if not isinstance(sim_config, SimConfig):
+            raise TypeError(f"sim_config must be a SimConfig, got {type(sim_config).__name__}")
+        if not 0 <= int(port) < 65536:
+            raise ValueError(f"port must be in 0..65535 (0 = any free port), got {port}")
+        self.host = host
+        self._port = int(port)
+        self.sim = Simulation(sim_config)
+        self.loop = SimLoop(self.sim, speed, on_error=self._on_loop_error)
+        self.server: viser.ViserServer | None = None
+        self.scene: SceneLayers | None = None
+        self.panel: ControlPanel | None = None
+        self._stop = threading.Event()
+        self._render_thread: threading.Thread | None = None
+        self._rate: float | None = None
+        self.render_errors = 0
+        self.frames = 0
+        """Scene updates pushed so far."""
+
+    # ------------------------------------------------------------------ lifecycle
+
+    @property
+    def port(self) -> int:
+        return self.server.get_port() if self.server is not None else self._port
+
+    @property
+    def url(self) -> str:
+        host = self.host
+        if host in ("0.0.0.0", "::", ""):
+            host = "127.0.0.1"
+        elif ":" in host:
+            host = f"[{host}]"
+        return f"http://{host}:{self.port}"
+
+    def start(self) -> "ViewerApp":
+        """Start the server, build the scene and the panel, then the loop and render threads."""
+        if self.server is not None:
+            raise RuntimeError("ViewerApp.start() called twice")
+        if not is_loopback(self.host):
+            print(f"warning: serving on {self.host}: anyone who can reach this machine can drive the "
+                  "app (there is no login); use --host 127.0.0.1 to keep it local", file=sys.stderr)
+        self.server = viser.ViserServer(host=self.host, port=self._port, label="RHALC", verbose=False)
+        try:
+            self.server.scene.set_up_direction("+z")
+            self.scene = SceneLayers(self.server, self.sim)
+            self.scene.on_track_change = self._aim_cameras
+            self.panel = ControlPanel(self)
+            self.server.on_client_connect(self._on_connect)
+            with self.server.atomic():
+                self.scene.update(self.sim.snapshot())
+            self._render_thread = threading.Thread(target=self._render_loop, name="rhalc-render", daemon=True)
+            self._render_thread.start()
+            self.loop.start()
+        except BaseException:
+            self._shutdown_server()
+            raise
+        return self
+
+    def stop(self) -> None:
+        """Stop the loop and render threads (joined), then the server; the port is free afterwards."""
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        errors = []
+        try:
+            self.loop.stop()
+        except RuntimeError as exc:
+            errors.append(exc)
+        if self._render_thread is not None:
+            self._render_thread.join(10.0)
+            if self._render_thread.is_alive():
+                errors.append(RuntimeError("the render thread did not stop within 10 s"))
+        self._shutdown_server()
+        if errors:
+            raise errors[0]
+
+    def _shutdown_server(self) -> None:
+        if self.panel is not None:
+            self.panel.close()
+        if self.server is not None:
+            self.server.stop()
+
+    def __enter__(self) -> "ViewerApp":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------------ clients and errors
+
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        """Aim a new tab's camera at the track once its canvas size is known."""
+        aimed = threading.Event()
+
+        def first_camera_message(camera) -> None:
+            if aimed.is_set():
+                return
+            aimed.set()
+            try:
+                self._aim(client)
+            except Exception as exc:
+                self.report_error(f"aiming the camera: {exc}", client=client, count="callback_errors")
+
+        client.camera.on_update(first_camera_message)
+
+    def _aim(self, client: viser.ClientHandle) -> None:
+        camera = client.camera
+        try:
+            width, height = camera.image_width, camera.image_height
+        except AssertionError:  # no camera message from this client yet
+            width, height = 1400, 900
+        position, look_at = geo.bounds_camera(
+            self.scene.track_points, aspect=width / max(height, 1),
+            panel_fraction=min(0.5, PANEL_PX / max(width, 1)),
+        )
+        camera.position = position  # moves look_at along with it, so set look_at second
+        camera.look_at = look_at
+
+    def _aim_cameras(self, position: np.ndarray, look_at: np.ndarray) -> None:
+        """Point the initial camera, and every connected client's, at a newly drawn track."""
+        cam = self.server.initial_camera
+        cam.look_at = look_at
+        cam.position = position
+        for client in self.server.get_clients().values():
+            self._aim(client)
+
+    def report_error(self, message: str, client: viser.ClientHandle | None = None,
+                     count: str | None = "callback_errors") -> None:
+        """Count an error in sim.faults[count] (unless None), print it and show it to `client`
+        (or every client)."""
+        if count is not None:
+            faults = self.sim.faults
+            faults[count] = faults.get(count, 0) + 1
+        print(f"rhalc viewer: {message}", file=sys.stderr)
+        traceback.print_exc()
+        if self.server is None:
+            return
+        clients = [client] if client is not None else list(self.server.get_clients().values())
+        for c in clients:
+            try:
+                c.add_notification("Error", message, color="red", auto_close_seconds=8.0)
+            except Exception:
+                pass
+
+    def _on_loop_error(self, message: str) -> None:
+        self.report_error(f"the simulation paused: {message}", count=None)  # SimLoop counted it
+
+    # ------------------------------------------------------------------ render thread
+
+    def _render_loop(self) -> None:
+        period = 1.0 / RENDER_HZ
+        last_snap = None
+        next_status = next_plots = next_heat = 0.0
+        rate_t, rate_steps = time.perf_counter(), self.loop.steps_done
+        while not self._stop.wait(period):
+            try:
+                now = time.perf_counter()
+                snap = self.sim.snapshot()
+                if snap is not last_snap:
+                    with self.server.atomic():
+                        self.scene.update(snap)
+                    last_snap = snap
+                    self.frames += 1
+                if now >= next_status:
+                    next_status = now + STATUS_PERIOD
+                    if self.loop.paused:  # keep showing the rate it ran at
+                        rate_t, rate_steps = now, self.loop.steps_done
+                    elif now - rate_t >= 2.0:
+                        steps = self.loop.steps_done
+                        self._rate = (steps - rate_steps) / (now - rate_t)
+                        rate_t, rate_steps = now, steps
+                    self.panel.sync_from_sim(snap)
+                    self.panel.update_status(snap, self._rate)
+                if now >= next_plots:
+                    next_plots = now + PLOT_PERIOD
+                    self.panel.update_plots()
+                if now >= next_heat:
+                    next_heat = now + HEATMAP_PERIOD
+                    self.panel.update_heatmap(snap)
+            except Exception as exc:  # a drawing bug must not take the app down
+                self.render_errors += 1
+                if self.render_errors <= 5 or self.render_errors % 100 == 0:
+                    self.report_error(f"render: {type(exc).__name__}: {exc}", count="render_errors")
+                time.sleep(0.5)
+
+
+def serve(sim_config: SimConfig, host: str = "127.0.0.1", port: int = 8080, speed: float = 1.0) -> None:
+    """Run the app until Ctrl-C, then stop it cleanly."""
+    app = ViewerApp(sim_config, host=host, port=port, speed=speed).start()
+    print(f"RHALC viewer running at {app.url}  (Ctrl-C to stop)", flush=True)
+    try:
+        while True:
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        print("stopping ...", file=sys.stderr)
+    finally:
+        app.stop()

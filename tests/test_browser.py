@@ -1,0 +1,153 @@
+"""The web app in a real headless Chromium (Debian's /usr/bin/chromium, driven by Playwright).
+
+Skipped when the browser is missing, except under CI=true, where a missing browser fails.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import pytest
+
+from rhalc_viz._sim import SimConfig
+from rhalc_viz.viewer import ViewerApp
+from rhalc_viz.viewer._browser import CHROMIUM, close_notifications, open_page
+
+pytestmark = pytest.mark.browser
+
+ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
+CHEAP = SimConfig(scenario="online-al", track="ucb", steps=5, endless=True)
+"""50 pilot steps (well under a millisecond each) come first: the tests never wait for the controller."""
+
+
+def _need_browser() -> None:
+    problem = None
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        problem = "the playwright package is not installed (pip install playwright; no browser download needed)"
+    if problem is None and not CHROMIUM.exists():
+        problem = f"{CHROMIUM} is missing (apt-get install chromium)"
+    if problem is None:
+        return
+    if os.environ.get("CI") == "true":
+        pytest.fail(f"CI=true but the browser tests cannot run: {problem}")
+    pytest.skip(problem)
+
+
+def wait_for(predicate, timeout: float = 20.0, what: str = "condition") -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.02)
+
+
+@pytest.fixture(scope="module")
+def app():
+    _need_browser()
+    a = ViewerApp(CHEAP, port=0, speed=1.0).start()
+    a.loop.pause()  # stay in the pilot's initial phase (learning on) until a test plays
+    yield a
+    a.stop()
+
+
+@pytest.fixture(scope="module")
+def page(app):
+    with open_page(app.url, width=1000, height=700) as p:
+        yield p
+
+
+def click_run(page, label: str) -> None:
+    page.get_by_role("button", name=label, exact=True).click()
+
+
+def test_page_loads_with_the_controls(app, page):
+    assert page.first_frame_s < 30
+    assert page.get_by_label("gamma", exact=True).is_visible()
+    assert page.get_by_label("learning", exact=True).is_visible()
+    assert page.locator("canvas").count() >= 1
+    assert not [m for m in page.console if m.startswith("pageerror")], page.console
+
+
+def test_pause_and_step_buttons(app, page):
+    click_run(page, "Play")
+    wait_for(lambda: not app.loop.paused, what="the Play click")
+    click_run(page, "Pause")
+    wait_for(lambda: app.loop.paused, what="the Pause click")
+    time.sleep(0.2)
+    step = app.sim.snapshot().step
+    click_run(page, "Step")
+    wait_for(lambda: app.sim.snapshot().step == step + 1, what="the Step click")
+    time.sleep(0.3)
+    assert app.sim.snapshot().step == step + 1
+
+
+def test_gamma_typed_in_the_browser_reaches_the_controller(app, page):
+    assert app.loop.paused
+    box = page.get_by_label("gamma", exact=True)
+    box.fill("2.5")
+    box.press("Tab")
+    wait_for(lambda: app.panel.gamma.value == 2.5, what="the server to get gamma")
+    time.sleep(0.3)  # viser runs the callback (which posts) on its thread pool
+    assert app.sim.controller_config().gamma != 2.5  # not before the next step
+    step = app.sim.snapshot().step
+    click_run(page, "Step")
+    wait_for(lambda: app.sim.snapshot().step == step + 1, what="one step")
+    assert app.sim.snapshot().gamma == 2.5
+    assert app.sim.controller_config().gamma == 2.5
+
+
+def test_a_second_tab_sees_the_same_gamma(app, page):
+    second = page.context.new_page()
+    try:
+        second.goto(app.url)
+        box = second.get_by_label("gamma", exact=True)
+        box.wait_for(timeout=20000)
+        wait_for(lambda: box.input_value() == "2.5", what="the second tab's gamma")
+        box.fill("4")
+        box.press("Tab")
+        first = page.get_by_label("gamma", exact=True)
+        wait_for(lambda: first.input_value() == "4", what="the first tab to follow")
+    finally:
+        second.close()
+
+
+def test_unchecking_learning_stops_the_data(app, page):
+    records = app.sim.records
+    app.sim.post("reset", CHEAP)  # back to the start of the pilot's initial phase
+    app.loop.request_step()
+    wait_for(lambda: app.sim.records is not records, what="the reset")
+    click_run(page, "Play")
+    wait_for(lambda: not app.loop.paused, what="the Play click")
+    assert app.sim.snapshot().phase == "initial" and app.sim.snapshot().learning
+    page.get_by_label("learning", exact=True).uncheck()
+    wait_for(lambda: not app.sim.snapshot().learning, what="learning off in the simulation")
+    n, step = app.sim.snapshot().n_data, app.sim.snapshot().step
+    wait_for(lambda: app.sim.snapshot().step >= step + 10, what="ten more steps")
+    assert app.sim.snapshot().n_data == n
+    assert not page.get_by_label("learning", exact=True).is_checked()
+
+
+def test_scene_has_the_track_and_the_car(app, page):
+    names = app.scene.node_names()
+    assert {"/track/left", "/track/right", "/track/centre", "/car/body", "/trail"} <= set(names)
+    assert app.frames > 0
+    ARTIFACTS.mkdir(exist_ok=True)
+    close_notifications(page)
+    page.mouse.move(5, 5)  # no tooltip in the picture
+    time.sleep(0.5)
+    path = ARTIFACTS / "browser.png"
+    page.screenshot(path=str(path))
+    assert path.stat().st_size > 10_000
+
+
+def test_reload_reconnects(app, page):
+    app.panel.gamma.value = 0.75  # as if set from another tab
+    page.reload()
+    box = page.get_by_label("gamma", exact=True)
+    box.wait_for(timeout=20000)
+    wait_for(lambda: box.input_value() == "0.75", what="gamma after the reload")
+    wait_for(lambda: len(app.server.get_clients()) == 1, what="the old connection to close")

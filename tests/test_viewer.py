@@ -1,0 +1,252 @@
+"""The web app without a browser: lifecycle, GUI -> simulation commands, and the drawing helpers."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import socket
+import subprocess
+import sys
+import time
+import types
+
+import numpy as np
+import pytest
+
+from rhalc_viz._sim import SimConfig
+from rhalc_viz.viewer import ViewerApp
+from rhalc_viz.viewer import _geometry as geo
+from rhalc_viz.viewer._gui import gamma_from_scale, round_sig, scale_from_gamma
+
+# The pilot drives the first 50 steps (each well under a millisecond), so tests that stay in the
+# initial phase never wait for the controller.
+CHEAP = SimConfig(scenario="online-al", track="ucb", steps=5, endless=True)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(predicate, timeout: float = 30.0, what: str = "condition") -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.01)
+
+
+def step_once(app: ViewerApp) -> None:
+    """Take exactly one step with the loop paused and wait for its snapshot."""
+    assert app.loop.paused
+    before = app.sim.snapshot()
+    app.loop.request_step()
+    wait_for(lambda: app.sim.snapshot() is not before, what="one step")  # a new snapshot per step
+
+
+@pytest.fixture(scope="module")
+def app():
+    """One paused app for the GUI tests (each test steps it explicitly)."""
+    a = ViewerApp(CHEAP, port=0, speed=0).start()
+    a.loop.pause()
+    time.sleep(0.1)  # let a step under way finish
+    yield a
+    a.stop()
+
+
+def test_core_does_not_import_viser():
+    code = (
+        "import sys\n"
+        "import rhalc_viz._sim, rhalc_viz._controller, rhalc_viz._track, rhalc_viz._gp, rhalc_viz._cli\n"
+        "assert 'viser' not in sys.modules, 'the numerical core imported viser'\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_lifecycle_frees_the_port():
+    port = free_port()
+    app = ViewerApp(CHEAP, port=port, speed=0).start()
+    try:
+        assert app.url == f"http://127.0.0.1:{port}"
+        wait_for(lambda: app.sim.snapshot().step >= 20, what="20 steps")
+        wait_for(lambda: app.frames >= 2, what="two rendered frames")
+    finally:
+        app.stop()
+    assert not app.loop.alive
+    assert not app._render_thread.is_alive()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", port))  # raises if the server still holds the port
+
+
+def test_real_time_pacing():
+    """At speed 5 a step (0.2 s simulated) takes 0.04 s of wall time: ~25 steps in 1 s."""
+    app = ViewerApp(CHEAP, port=0, speed=5.0).start()
+    try:
+        time.sleep(0.3)
+        s0, t0 = app.sim.snapshot().step, time.perf_counter()
+        time.sleep(1.0)
+        rate = (app.sim.snapshot().step - s0) / (time.perf_counter() - t0)
+    finally:
+        app.stop()
+    assert 15 <= rate <= 27, rate
+
+
+def test_scene_holds_track_and_car(app):
+    names = app.scene.node_names()
+    for name in ("/track/left", "/track/right", "/track/centre", "/car/body", "/horizon/line",
+                 "/uncertainty/ellipses", "/data/points", "/crashes/points", "/constraints/lines"):
+        assert name in names
+    left = app.scene.border_left.points
+    track = app.sim.track_named("ucb")
+    assert np.allclose(left[0, 0, :2], track.borders(len(left))[0][0], atol=1e-5)
+
+
+def test_gamma_from_gui_applies_at_next_step(app):
+    before = app.sim.snapshot().gamma
+    app.panel.gamma.value = 2.5
+    assert app.sim.snapshot().gamma == before  # nothing changes between steps
+    step_once(app)
+    assert app.sim.snapshot().gamma == 2.5
+    assert app.sim.controller_config().gamma == 2.5
+    assert math.isclose(app.panel.gamma_scale.value, scale_from_gamma(2.5))
+
+
+def test_gamma_log_slider_sets_gamma(app):
+    app.panel.gamma_scale.value = scale_from_gamma(0.05)
+    assert app.panel.gamma.value == pytest.approx(0.05)
+    step_once(app)
+    assert app.sim.snapshot().gamma == pytest.approx(0.05)
+
+
+def test_gui_values_are_clamped(app):
+    app.panel.gamma.value = -3.0
+    app.panel.v_ref.value = 7.0
+    app.panel.horizon.value = 99
+    step_once(app)
+    snap = app.sim.snapshot()
+    assert (snap.gamma, snap.v_ref, snap.horizon) == (0.0, 2.0, 20)
+    assert app.panel.gamma.value == 0.0 and app.panel.v_ref.value == 2.0 and app.panel.horizon.value == 20
+    app.panel.v_ref.value = 1.0
+    app.panel.horizon.value = 5
+    step_once(app)
+
+
+def test_learning_off_stops_the_data(app):
+    assert app.sim.snapshot().phase == "initial"
+    step_once(app)
+    grew = app.sim.snapshot().n_data
+    step_once(app)
+    assert app.sim.snapshot().n_data == grew + 1  # learning: one row per step
+    app.panel.learning.value = False
+    step_once(app)
+    n = app.sim.snapshot().n_data
+    for _ in range(5):
+        step_once(app)
+    assert app.sim.snapshot().n_data == n
+    assert not app.sim.snapshot().learning
+    app.panel.learning.value = True
+    step_once(app)
+
+
+def test_callback_error_is_counted_and_the_loop_goes_on(app):
+    """race needs a model; choosing it with < 3 data rows fails in the callback, not in the loop."""
+    app.sim.post("reset", CHEAP)
+    step_once(app)
+    errors = app.sim.faults["callback_errors"]
+    app.panel.scenario.value = "race"
+    assert app.sim.faults["callback_errors"] == errors + 1
+    assert app.panel.scenario.value == "online-al"  # reverted
+    step_once(app)
+    assert app.loop.alive
+
+
+def test_track_change_rebuilds_the_track(app):
+    app.panel.track.value = "upenn"
+    step_once(app)
+    assert app.sim.snapshot().track == "upenn"
+    wait_for(lambda: app.scene.track_key == "upenn", what="the upenn track drawn")
+    left = app.scene.border_left.points
+    assert np.allclose(left[0, 0, :2], app.sim.track_named("upenn").borders(len(left))[0][0], atol=1e-4)
+    app.panel.track.value = "ucb"
+    step_once(app)
+    wait_for(lambda: app.scene.track_key == "ucb", what="the ucb track drawn")
+
+
+def test_trail_restarts_after_a_reset(app):
+    for _ in range(3):
+        step_once(app)
+    app.sim.post("reset", CHEAP)
+    for _ in range(6):
+        step_once(app)
+    records = app.sim.records
+    assert len(records) == 6
+    wait_for(lambda: app.scene._trail_seen == 6, what="the trail to catch up")
+    trail = app.scene._trail
+    assert len(trail) == 1 and trail[0].points.shape == (5, 2, 3)  # 6 positions, 5 segments
+    assert np.allclose(trail[0].points[-1, 1, :2], [records[-1].x, records[-1].y], atol=1e-6)
+
+
+def test_downloads(app):
+    step_once(app)
+    sent = {}
+    client = types.SimpleNamespace(send_file_download=lambda name, content, **kw: sent.update({name: content}))
+    event = types.SimpleNamespace(client=client, target=None)
+    app.panel._on_download_data(event)
+    app.panel._on_download_metrics(event)
+    data = np.load(io.BytesIO(sent["dataset.npz"]))
+    assert data["xp"].shape == (app.sim.snapshot().n_data, 4)
+    metrics = json.loads(sent["metrics.json"])
+    assert metrics["scenario"] == "online-al"
+
+
+# ---------------------------------------------------------------------------- drawing helpers
+
+
+def test_gamma_scale_round_trip():
+    for u in np.linspace(0, 4, 41):
+        assert scale_from_gamma(gamma_from_scale(u)) == pytest.approx(u, abs=1e-12)
+    assert gamma_from_scale(0) == 0 and gamma_from_scale(4) == pytest.approx(100)
+    assert gamma_from_scale(0.01) < 1e-3  # fine steps near 0
+    assert round_sig(0.012345) == 0.0123 and round_sig(0.0) == 0.0
+
+
+def test_ellipses_have_the_semi_axes():
+    seg = geo.ellipse_segments(np.array([[1.0, 2.0]]), np.array([[0.3, 0.1]]), z=0.5, n=64)
+    p = seg[:, 0, :]
+    assert np.allclose(((p[:, 0] - 1) / 0.3) ** 2 + ((p[:, 1] - 2) / 0.1) ** 2, 1.0)
+    assert np.allclose(seg[:, :, 2], 0.5)
+    assert np.allclose(seg[:-1, 1], seg[1:, 0])  # a closed chain
+
+
+def test_half_plane_segments_lie_on_their_lines(rng):
+    p = rng.normal(size=(4, 2))
+    n = rng.normal(size=(4, 2))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    lower, upper = np.einsum("kc,kc->k", n, p) - 0.3, np.einsum("kc,kc->k", n, p) + 0.2
+    seg = geo.half_plane_segments(p, n, lower, upper, half_length=0.25)
+    bounds = np.concatenate([lower, upper])
+    normals = np.concatenate([n, n])
+    for end in (0, 1):
+        assert np.allclose(np.einsum("kc,kc->k", normals, seg[:, end, :2]), bounds)
+    assert np.allclose(np.linalg.norm(seg[:, 1, :2] - seg[:, 0, :2], axis=1), 0.5)
+
+
+def test_position_std_adds_variances():
+    sd = geo.position_std(np.array([[3.0, 1.0, 9.0], [4.0, 1.0, 9.0]]))
+    assert np.allclose(sd, [[3.0, 1.0], [5.0, math.sqrt(2)]])
+
+
+def test_yaw_quaternion_turns_x_onto_the_heading():
+    w, x, y, z = geo.yaw_wxyz(0.7)
+    # R e_x for a unit quaternion (w, 0, 0, z): (w^2 - z^2, 2 w z).
+    assert np.allclose([w * w - z * z, 2 * w * z], [math.cos(0.7), math.sin(0.7)])
+    assert x == y == 0
+
+
+def test_camera_looks_down_at_the_track():
+    pts = np.array([[-4.0, -1.0], [12.0, 9.0]])
+    position, look_at = geo.bounds_camera(pts, panel_fraction=0.0)
+    assert np.allclose(look_at, [4.0, 4.0, 0.0])
+    assert position[2] > 0 and position[1] < look_at[1]
