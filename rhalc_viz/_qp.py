@@ -9,21 +9,55 @@ Both backends solve the same problem in the perturbation du (2H) and the penalty
 
 `CvxpyQP` states it once with cvxpy Parameters (DPP: every parameter product is precomputed by
 the caller into one parameter) and solves it with Clarabel. `NativeQP` assembles the same matrices
-straight into Clarabel's API with a fixed sparsity pattern and only overwrites values.
+straight into Clarabel's API and only overwrites values between calls.
+
+Accuracy. The penalty weight tau (1e6) makes the objective badly scaled and the captured problems are
+degenerate (many weakly active rows), so an interior-point solution alone is only accurate to about
+sqrt(gap): even at Clarabel tolerances of 1e-10, du was off the true optimum by up to 2e-3 on the
+captured closed-loop problems. Both backends therefore finish with an active-set *polish* (`_polish`):
+the rows the IPM found active define an equality-constrained QP in du alone (violated penalty rows
+enter the objective with weight tau), which is solved directly, and the result is accepted only
+if it passes a full KKT check (primal feasibility, stationarity, multiplier signs / tau bounds,
+complementarity). A polished point is the optimum to ~1e-9 and gets status "Solved"; an IPM point
+that could not be certified is returned as "AlmostSolved" (usable, accurate to the IPM's tolerance);
+anything else is not ok and du/s are NaN.
+
+Invalid data (NaN/inf anywhere, rho < 0 or tau < 0) gives a not-ok result with status "InvalidData" instead of
+raising, so the SCP treats it like any failed subproblem; wrong array shapes raise ValueError.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
+import warnings
 
 import clarabel
 import numpy as np
 from scipy import sparse
+from scipy.linalg import get_lapack_funcs
 
-# Tight tolerances so both backends land on the same optimum to ~1e-8.
-_TOL = 1e-10
 _OK = {"Solved", "AlmostSolved"}
+_INFEASIBLE = {"PrimalInfeasible", "DualInfeasible", "AlmostPrimalInfeasible", "AlmostDualInfeasible"}
+_INVALID = "InvalidData"
+
+# Tolerances of the polished KKT check: primal rows to 1e-9 (relative to 1 + |rhs|), stationarity and
+# multiplier signs to 1e-12 of the objective scale max(1, tau, |q|). A multiplier of -eps on a row c
+# moves du by at most eps |c| / lambda_min(P), so this keeps du within ~1e-8 of the optimum.
+_POLISH_TOL_P = 1e-9
+_POLISH_TOL_D = 1e-12
+_POLISH_ROUNDS = 2
+_WARM_ROUNDS = 0
+
+# Clarabel settings. Fast (every solve): default tolerances (1e-8), as the polish provides the accuracy;
+# no iterative refinement (~40% of the time per iteration, no gain with the polish); static
+# regularisation 1e-10 instead of 1e-8, which with tau = 1e6 perturbs the KKT system enough that LPs
+# (OED mode) stall (InsufficientProgress) or need twice the iterations. Robust (second attempt, only
+# when the fast solution cannot be polished): the previous tight settings, whose more accurate
+# multipliers identify the active set of the hardest degenerate problems.
+_FAST = dict(iterative_refinement_enable=False, static_regularization_constant=1e-10)
+_ROBUST = dict(tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10, tol_ktratio=1e-8)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,8 +93,9 @@ class QPResult:
     du: np.ndarray
     s: np.ndarray
     status: str
-    """Solver status; anything but Solved/AlmostSolved means the point must not be used."""
+    """Solver status; anything but Solved/AlmostSolved means the point must not be used (du, s are NaN)."""
     seconds: float
+    """Wall time of the whole `solve` call (assembly, solver, polish)."""
 
     @property
     def ok(self) -> bool:
@@ -73,73 +108,375 @@ def model_objective(data: QPData, du: np.ndarray, s: np.ndarray) -> float:
     return float(r @ r + data.c @ du + data.tau * s.sum())
 
 
+_FIELDS = ("W", "w0", "c", "lb", "ub", "T", "G", "h")
+
+
+def _expected_shapes(shape: tuple[int, int, int, int]) -> tuple:
+    n_du, n_quad, n_trust, n_pen = shape
+    return ((n_quad, n_du), (n_quad,), (n_du,), (n_du,), (n_du,), (n_trust, n_du), (n_pen, n_du), (n_pen,))
+
+
+def _check_shapes(data: QPData, expected: tuple) -> None:
+    shapes = tuple(np.shape(getattr(data, f)) for f in _FIELDS)
+    if shapes != expected:
+        bad = [f"{f} {got} (expected {want})" for f, got, want in zip(_FIELDS, shapes, expected) if got != want]
+        raise ValueError("QPData has wrong shapes: " + ", ".join(bad))
+
+
+def _usable(data: QPData, *assembled: np.ndarray) -> bool:
+    """Finite data, rho >= 0 and tau >= 0. The assembled arrays contain every field, and a NaN/inf anywhere makes
+    their sum non-finite (as does an overflow, which the solver could not handle either)."""
+    rho, tau = float(data.rho), float(data.tau)
+    if not (math.isfinite(rho) and math.isfinite(tau) and rho >= 0.0 and tau >= 0.0):
+        return False
+    with np.errstate(all="ignore"):
+        return math.isfinite(sum(float(a.sum()) for a in assembled))
+
+
+def _failed(shape, status: str, t0: float) -> QPResult:
+    return QPResult(np.full(shape[0], np.nan), np.full(shape[3], np.nan), status, time.perf_counter() - t0)
+
+
+_dgesv = get_lapack_funcs("gesv", dtype=np.float64)
+_dpotrf = get_lapack_funcs("potrf", dtype=np.float64)
+_dgelsy, _dgelsy_lwork = get_lapack_funcs(("gelsy", "gelsy_lwork"), dtype=np.float64)
+_LWORK: dict[tuple[int, int], int] = {}
+
+
+def _lstsq(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Minimum-norm least-squares solution (LAPACK gelsy: ~3x less overhead than np.linalg.lstsq)."""
+    m, n = A.shape
+    lwork = _LWORK.get((m, n))
+    if lwork is None:
+        lwork = _LWORK[(m, n)] = int(_dgelsy_lwork(m, n, 1, 1e-12)[0]) + 1
+    bb = np.zeros((max(m, n), 1))
+    bb[:m, 0] = b
+    _, x, _, _, info = _dgelsy(A, bb, np.zeros(n, dtype=np.int32), 1e-12, lwork)
+    if info != 0:
+        return np.full(n, np.nan)
+    return x[:n, 0]
+
+
+def _kkt_step(P, qdu, C, bC, n_hard, tau, act, viol, z, tol_p, cheap=False):
+    """Solve the equality-constrained QP of one active set and check its KKT conditions.
+
+    act: rows of C held as equalities (hard rows at their bound, penalty rows at g = h);
+    viol: rows of C (penalty rows only) with s > 0: their multiplier is tau, they enter the objective.
+    Returns (du, None) if every KKT condition holds, (None, (add, drop, over)) for a repair, or
+    (None, None) if the active set gives an inconsistent system. cheap: skip the least-squares
+    fallbacks for degenerate active sets (for the warm start, where a miss only costs an IPM run).
+    """
+    n = P.shape[0]
+    qe = qdu + tau * C[viol].sum(axis=0) if viol.any() else qdu
+    tol_d = _POLISH_TOL_D * max(1.0, tau, np.abs(qe).max())
+    ia = np.flatnonzero(act)
+    k = ia.size
+    Ca = C[ia]
+    K = np.zeros((n + k, n + k))
+    K[:n, :n] = P
+    K[:n, n:] = Ca.T
+    K[n:, :n] = Ca
+    rhs = np.concatenate((-qe, bC[ia]))
+    tol_r = np.concatenate((np.full(n, tol_d), tol_p[ia]))
+    _, _, sol, info = _dgesv(K, rhs)
+    if info != 0 or not (np.abs(K @ sol - rhs) <= tol_r).all():
+        # Singular or ill-conditioned: dependent active rows (degenerate vertex) or an LP face.
+        if cheap:
+            return None, None
+        sol = _lstsq(K, rhs)
+        if not (np.abs(K @ sol - rhs) <= tol_r).all():
+            return None, None
+    du = sol[:n]
+    lam = sol[n:]
+    v = C @ du - bC
+    # Rows not in `viol` must hold (active ones do, to tol_r); rows in `viol` must really be violated.
+    primal_ok = (np.where(viol, -v, v) <= tol_p).all()
+    is_pen = ia >= n_hard
+    hi = tau + tol_d
+
+    def lam_ok(lam):
+        return k == 0 or (lam.min() >= -tol_d and (not is_pen.any() or lam[is_pen].max() <= hi))
+
+    good = lam_ok(lam)
+    if not good and not cheap:
+        # With dependent active rows the multipliers are not unique: take the ones nearest the IPM's.
+        za = z[ia]
+        r = -(P @ du + qe)
+        lam2 = za + _lstsq(Ca.T, r - Ca.T @ za)
+        if np.abs(Ca.T @ lam2 - r).max() <= tol_d:
+            lam = lam2
+            good = lam_ok(lam)
+    if good and primal_ok:
+        return du, None
+    add = ((v > tol_p) & ~viol) | (viol & (v < -tol_p))
+    return None, (add, ia[lam < -tol_d], ia[is_pen & (lam > hi)])
+
+
+def _polish(P, qdu, C, bC, n_hard, tau, du, s, z):
+    """Active-set polish of an IPM solution, or None if no certified KKT point was found.
+
+    Rows of C (du-block) are [hard rows (n_hard); penalty rows G], all of the form C du <= bC except that
+    the penalty rows may be violated at cost tau * (G du - h). z are the IPM's multipliers of these rows
+    (>= 0); the multipliers of s >= 0 follow from stationarity in s as tau - z_G.
+    Returns (du, s, act, viol) with s = max(0, G du - h) and the certified active set, or None.
+    """
+    slack = bC - C @ du
+    slack[n_hard:] += s
+    z_s = tau - z[n_hard:]
+    tol_p = _POLISH_TOL_P * (1.0 + np.abs(bC))
+    big = max(1.0, tau)
+    tried = set()
+    # Which rows count as active depends on how multipliers (objective units, up to tau) compare with
+    # slacks (constraint units); try the scale of tau first, then milder ones.
+    for zscale in (big, math.sqrt(big), 1.0):
+        act = z > zscale * slack
+        viol = np.zeros_like(act)
+        viol[n_hard:] = act[n_hard:] & (z_s <= zscale * s)
+        act ^= viol
+        for _ in range(_POLISH_ROUNDS + 1):
+            key = act.tobytes() + viol.tobytes()
+            if key in tried:
+                break
+            tried.add(key)
+            du_p, repair = _kkt_step(P, qdu, C, bC, n_hard, tau, act, viol, z, tol_p)
+            if du_p is not None:
+                return du_p, np.maximum(C[n_hard:] @ du_p - bC[n_hard:], 0.0), act, viol
+            if repair is None:
+                break
+            _repair(act, viol, repair)
+    return None
+
+
+def _repair(act, viol, repair) -> None:
+    add, drop, over = repair
+    act |= add  # violated rows become equalities (a "violated" penalty row moves to g = h)
+    viol &= ~add
+    act[drop] = False
+    act[over] = False
+    viol[over] = True
+
+
+def _warm_polish(P, qdu, C, bC, n_hard, tau, act, viol):
+    """Try the active set of the previous solution (SCP iterates change little) without any IPM.
+
+    Only used when P is positive definite: then du is unique and a point passing the KKT check is the
+    same optimum the IPM + polish would find.
+    """
+    tol_p = _POLISH_TOL_P * (1.0 + np.abs(bC))
+    z = np.zeros(act.size)
+    act, viol = act.copy(), viol.copy()
+    for _ in range(_WARM_ROUNDS + 1):
+        du_p, repair = _kkt_step(P, qdu, C, bC, n_hard, tau, act, viol, z, tol_p, cheap=True)
+        if du_p is not None:
+            return du_p, np.maximum(C[n_hard:] @ du_p - bC[n_hard:], 0.0), act, viol
+        if repair is None:
+            return None
+        _repair(act, viol, repair)
+    return None
+
+
+def _finish(status: str, polished, fallback, shape, t0) -> QPResult:
+    """Status mapping shared by both backends: polished -> Solved, uncertified IPM point -> AlmostSolved."""
+    if polished is not None:
+        return QPResult(polished[0], polished[1], "Solved", time.perf_counter() - t0)
+    if fallback is not None:
+        return QPResult(fallback[0], fallback[1], "AlmostSolved", time.perf_counter() - t0)
+    return _failed(shape, "NumericalError" if status in _OK else status, t0)  # e.g. "Solved" but NaN x
+
+
 class NativeQP:
-    """The subproblem assembled directly in Clarabel, sparsity fixed at construction."""
+    """The subproblem assembled directly in Clarabel, reusing one solver between calls.
+
+    The sparsity pattern is the union of the nonzeros seen so far; the solver is (re)built when a new
+    nonzero appears (in practice once per shape), which also computes Clarabel's equilibration from
+    real data (Clarabel keeps the setup-time scaling across `update`, so equilibrating a placeholder
+    matrix costs ~40% more iterations). Structurally zero rows of T (the step-0 GP inputs do not
+    depend on du) are left out.
+
+    Warm start: consecutive SCP subproblems often share their active set (mostly after a rejected
+    step, where only rho changes), so when P is positive definite the previous solution's active set
+    is tried first; if it passes the KKT check the result is the unique optimum and no IPM is run
+    (about 40% of the captured closed-loop problems; a miss costs one small linear solve).
+    """
 
     def __init__(self, n_du: int, n_quad: int, n_trust: int, n_pen: int) -> None:
         self.shape = (n_du, n_quad, n_trust, n_pen)
-        n_var = n_du + n_pen
-        self._n_du, self._n_pen = n_du, n_pen
-        # Rows: [du <= ub; -du <= -lb; T du <= rho; -T du <= rho; G du - s <= h; -s <= 0].
-        rows_du = 2 * n_du + 2 * n_trust + n_pen
-        self._rows = rows_du + n_pen
-        self._A = np.zeros((self._rows, n_var))
+        self._expected = _expected_shapes(self.shape)
+        self._n_du, self._n_trust, self._n_pen = n_du, n_trust, n_pen
+        self._n_var = n_du + n_pen
+        self._n_hard = 2 * n_du + 2 * n_trust
+        n_rows = self._n_hard + 2 * n_pen
+        # Dense copy of the canonical rows [du <= ub; -du <= -lb; T du <= rho; -T du <= rho; G du - s <= h; -s <= 0].
+        self._A = np.zeros((n_rows, self._n_var))
         self._A[:n_du, :n_du] = np.eye(n_du)
         self._A[n_du : 2 * n_du, :n_du] = -np.eye(n_du)
-        r = 2 * n_du + 2 * n_trust
+        r = self._n_hard
         self._A[r : r + n_pen, n_du:] = -np.eye(n_pen)
         self._A[r + n_pen :, n_du:] = -np.eye(n_pen)
-        # Fixed pattern: the whole du block of every row that can involve du, plus the slack diagonals.
-        mask = np.zeros_like(self._A, dtype=bool)
-        mask[:rows_du, :n_du] = True
-        mask[r:, n_du:] = self._A[r:, n_du:] != 0
-        self._mask_t = mask.T
-        rows, cols = np.nonzero(self._mask_t)  # column-major order = CSC data order
-        self._A_csc = sparse.csc_matrix(
-            (np.ones(rows.size), (cols, rows)), shape=self._A.shape
+        self._b = np.zeros(n_rows)
+        self._q = np.zeros(self._n_var)
+        self._pat_T = np.zeros((n_trust, n_du), dtype=bool)
+        self._pat_G = np.zeros((n_pen, n_du), dtype=bool)
+        self._pat_P = np.zeros((n_du, n_du), dtype=bool)
+        self._update_free()
+        self._solver = None
+        self.iterations = 0
+        """IPM iterations of the last solve (both attempts, if a second one was needed)."""
+        self.polished = False
+        """Whether the last solution passed the KKT-checked polish."""
+        self.rebuilds = 0
+        """How often the Clarabel solver was (re)built."""
+        self.warm = False
+        """Whether the last solution came from the previous active set (no IPM run)."""
+        self.warm_start = True
+        """Try the previous solution's active set first (only when P is positive definite)."""
+        self._warm_set = None
+
+    def _update_free(self) -> None:
+        """Flat indices (into _A and P) of the T/G/P entries outside the current pattern."""
+        n, nt = self._n_du, self._n_trust
+        free = np.zeros(self._A.shape, dtype=bool)
+        free[2 * n : 2 * n + nt, :n] = ~self._pat_T
+        free[self._n_hard : self._n_hard + self._n_pen, :n] = ~self._pat_G
+        self._A_free = np.flatnonzero(free)
+        self._P_free = np.flatnonzero(~self._pat_P)
+
+    def _settings(self, robust: bool) -> clarabel.DefaultSettings:
+        st = clarabel.DefaultSettings()
+        st.verbose = False
+        st.presolve_enable = False
+        st.input_sparse_dropzeros = False
+        st.max_threads = 1
+        for key, value in (_ROBUST if robust else _FAST).items():
+            setattr(st, key, value)
+        return st
+
+    def _build(self, P: np.ndarray) -> None:
+        n, nt = self._n_du, self._n_trust
+        n_rows = self._A.shape[0]
+        keep = np.ones(n_rows, dtype=bool)
+        zero_T = ~self._pat_T.any(axis=1)
+        keep[2 * n : 2 * n + nt] = ~zero_T
+        keep[2 * n + nt : 2 * n + 2 * nt] = ~zero_T
+        self._rows = np.flatnonzero(keep)
+        mask = self._A != 0
+        mask[2 * n : 2 * n + nt, :n] = self._pat_T
+        mask[2 * n + nt : 2 * n + 2 * nt, :n] = self._pat_T
+        mask[self._n_hard : self._n_hard + self._n_pen, :n] = self._pat_G
+        mask = mask[self._rows]
+        cols, rows = np.nonzero(mask.T)  # column-major = CSC data order
+        self._A_flat = self._rows[rows] * self._n_var + cols
+        A = sparse.csc_matrix(
+            (self._A.ravel()[self._A_flat], rows, np.searchsorted(cols, np.arange(self._n_var + 1))),
+            shape=mask.shape,
         )
-        iu = np.triu_indices(n_du)
-        self._P_pattern = iu
-        P = sparse.csc_matrix((np.ones(iu[0].size), iu), shape=(n_var, n_var))
-        self._P_order = np.lexsort((iu[0], iu[1]))  # CSC order: by column, then row
-        self._b = np.zeros(self._rows)
-        self._q = np.zeros(n_var)
-        settings = clarabel.DefaultSettings()
-        settings.verbose = False
-        settings.presolve_enable = False
-        settings.input_sparse_dropzeros = False
-        settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = _TOL
-        settings.tol_ktratio = 1e-8
-        self._solver = clarabel.DefaultSolver(
-            P, self._q, self._A_csc, self._b, [clarabel.NonnegativeConeT(self._rows)], settings
+        pcols, prows = np.nonzero(np.triu(self._pat_P).T)
+        self._P_flat = prows * n + pcols
+        N = self._n_var
+        P_csc = sparse.csc_matrix(
+            (P.ravel()[self._P_flat], prows, np.searchsorted(pcols, np.arange(N + 1))), shape=(N, N)
         )
+        cones = [clarabel.NonnegativeConeT(self._rows.size)]
+        self._solver = clarabel.DefaultSolver(P_csc, self._q, A, self._b[self._rows], cones, self._settings(False))
+        self.rebuilds += 1
+
+    def _run(self, robust: bool):
+        """One Clarabel solve; returns (status, x, z over all canonical rows)."""
+        if robust:
+            self._solver.update(settings=self._settings(True))
+        try:
+            sol = self._solver.solve()
+        finally:
+            if robust:
+                self._solver.update(settings=self._settings(False))
+        self.iterations += sol.iterations
+        z = np.zeros(self._A.shape[0])
+        z[self._rows] = sol.z
+        return str(sol.status), np.asarray(sol.x), z
 
     def solve(self, data: QPData) -> QPResult:
-        n_du, n_pen = self._n_du, self._n_pen
-        n_trust = data.T.shape[0]
-        A = self._A
-        r = 2 * n_du
-        A[r : r + n_trust, :n_du] = data.T
-        A[r + n_trust : r + 2 * n_trust, :n_du] = -data.T
-        r += 2 * n_trust
-        A[r : r + n_pen, :n_du] = data.G
-        b = self._b
-        b[:n_du] = data.ub
-        b[n_du : 2 * n_du] = -data.lb
-        b[2 * n_du : 2 * n_du + 2 * n_trust] = data.rho
-        b[r : r + n_pen] = data.h
-        P = 2.0 * (data.W.T @ data.W)
-        q = self._q
-        q[:n_du] = 2.0 * (data.W.T @ data.w0) + data.c
-        q[n_du:] = data.tau
         t0 = time.perf_counter()
-        self._solver.update(
-            P=P[self._P_pattern][self._P_order], q=q, A=A.T[self._mask_t], b=b
-        )
-        sol = self._solver.solve()
-        seconds = time.perf_counter() - t0
-        x = np.asarray(sol.x)
-        return QPResult(du=x[:n_du].copy(), s=x[n_du:].copy(), status=str(sol.status), seconds=seconds)
+        _check_shapes(data, self._expected)
+        n, nt, m = self._n_du, self._n_trust, self._n_pen
+        A, b, q = self._A, self._b, self._q
+        r = 2 * n
+        A[r : r + nt, :n] = data.T
+        A[r + nt : r + 2 * nt, :n] = -data.T
+        r = self._n_hard
+        A[r : r + m, :n] = data.G
+        b[:n] = data.ub
+        b[n : 2 * n] = -data.lb
+        b[2 * n : r] = data.rho
+        b[r : r + m] = data.h
+        W = data.W
+        with np.errstate(all="ignore"):  # non-finite data are caught just below
+            P = 2.0 * (W.T @ W)
+            qdu = 2.0 * (W.T @ data.w0) + data.c
+        q[:n] = qdu
+        q[n:] = data.tau
+        if not _usable(data, A, b, q, P):
+            return _failed(self.shape, _INVALID, t0)
+
+        # Track the sparsity pattern; a new nonzero means the Clarabel solver has to be rebuilt.
+        if A.ravel()[self._A_free].any() or P.ravel()[self._P_free].any():
+            self._pat_T |= data.T != 0
+            self._pat_G |= data.G != 0
+            self._pat_P |= P != 0
+            self._update_free()
+            self._solver = None
+
+        self.iterations = 0
+        self.warm = False
+        C = A[: r + m, :n]
+        bC = b[: r + m]
+        tau = float(data.tau)
+        polished = fallback = None
+        status = "Solved"
+        if self._warm_set is not None and self.warm_start and _dpotrf(P)[1] == 0:
+            polished = _warm_polish(P, qdu, C, bC, r, tau, *self._warm_set)
+            self.warm = polished is not None
+        if polished is None:
+            polished, fallback, status = self._solve_ipm(P, q, qdu, C, bC, tau)
+        self._warm_set = None if polished is None else polished[2:]
+        self.polished = polished is not None
+        return _finish(status, polished, fallback, self.shape, t0)
+
+    def _solve_ipm(self, P, q, qdu, C, bC, tau):
+        """Clarabel (fast settings, then robust ones if needed) + polish: (polished, fallback, status)."""
+        n, r = self._n_du, self._n_hard
+        if self._solver is None:
+            self._build(P)
+        else:
+            # Lists: Clarabel's Python binding converts them ~4x faster than numpy arrays.
+            self._solver.update(
+                P=P.ravel()[self._P_flat].tolist(),
+                q=q.tolist(),
+                A=self._A.ravel()[self._A_flat].tolist(),
+                b=self._b[self._rows].tolist(),
+            )
+        polished = fallback = None
+        for robust in (False, True):
+            status, x, z = self._run(robust)
+            if status in _OK and np.isfinite(x).all():
+                polished = _polish(P, qdu, C, bC, r, tau, x[:n], x[n:], z[: C.shape[0]])
+                if polished is not None:
+                    break
+                if fallback is None:
+                    fallback = (x[:n].copy(), x[n:].copy())
+            elif status in _INFEASIBLE:
+                break
+        return polished, fallback, status
+
+
+# cvxpy's failure statuses under Clarabel's names (ok ones are mapped by `_finish`).
+_CVXPY_STATUS = {
+    "infeasible": "PrimalInfeasible",
+    "infeasible_inaccurate": "AlmostPrimalInfeasible",
+    "unbounded": "DualInfeasible",
+    "unbounded_inaccurate": "AlmostDualInfeasible",
+    "solver_error": "NumericalError",
+    "user_limit": "MaxIterations",
+}
 
 
 class CvxpyQP:
@@ -165,36 +502,74 @@ class CvxpyQP:
         }
         du, s = self._du, self._s
         objective = cp.sum_squares(p["W"] @ du + p["w0"]) + p["c"] @ du + p["tau"] * cp.sum(s)
-        constraints = [
+        self._constraints = [
             du <= p["ub"],
             -du <= -p["lb"],
             p["T"] @ du <= p["rho"],
             -(p["T"] @ du) <= p["rho"],
             p["G"] @ du - s <= p["h"],
         ]
-        self.problem = cp.Problem(cp.Minimize(objective), constraints)
+        self.problem = cp.Problem(cp.Minimize(objective), self._constraints)
         assert self.problem.is_dpp()
-        self._solver_opts = dict(tol_gap_abs=_TOL, tol_gap_rel=_TOL, tol_feas=_TOL, tol_ktratio=1e-8)
+        # Same settings and polish as NativeQP.
+        self._solver_opts = dict(_FAST)
+        self._robust_opts = dict(_ROBUST)
+        self._last: dict[str, np.ndarray] = {}
+        self.polished = False
 
     def solve(self, data: QPData) -> QPResult:
         import cvxpy as cp
 
-        for name, param in self._params.items():
-            param.value = getattr(data, name)
         t0 = time.perf_counter()
-        try:
-            self.problem.solve(solver=cp.CLARABEL, warm_start=False, **self._solver_opts)
-        except cp.error.SolverError as exc:
-            return QPResult(np.zeros(self.shape[0]), np.zeros(self.shape[3]), f"SolverError: {exc}", time.perf_counter() - t0)
-        seconds = time.perf_counter() - t0
-        status = self.problem.status
-        ok = status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and self._du.value is not None
-        return QPResult(
-            du=np.array(self._du.value) if ok else np.zeros(self.shape[0]),
-            s=np.array(self._s.value) if ok else np.zeros(self.shape[3]),
-            status="Solved" if status == cp.OPTIMAL else ("AlmostSolved" if ok else str(status)),
-            seconds=seconds,
-        )
+        _check_shapes(data, _expected_shapes(self.shape))
+        n = self.shape[0]
+        W = data.W
+        with np.errstate(all="ignore"):  # non-finite data are caught just below
+            P = 2.0 * (W.T @ W)
+            qdu = 2.0 * (W.T @ data.w0) + data.c
+        C = np.vstack([np.eye(n), -np.eye(n), data.T, -data.T, data.G])
+        bC = np.concatenate([data.ub, -data.lb, np.full(2 * data.T.shape[0], float(data.rho)), data.h])
+        if not _usable(data, P, qdu, C, bC):
+            return _failed(self.shape, _INVALID, t0)
+        # Assigning a Parameter runs cvxpy's validation (~30 us each); after a rejected SCP step only
+        # lb, ub and rho change, so skip the unchanged ones.
+        last = self._last
+        for name, param in self._params.items():
+            value = getattr(data, name)
+            old = last.get(name)
+            if old is None or not np.array_equal(old, value):
+                param.value = value
+                last[name] = np.copy(value)
+        n_hard = C.shape[0] - data.G.shape[0]
+        polished = fallback = None
+        status = "NumericalError"
+        for opts in (self._solver_opts, self._robust_opts):
+            try:
+                with warnings.catch_warnings():  # "Solution may be inaccurate": reported as the status
+                    warnings.simplefilter("ignore", UserWarning)
+                    self.problem.solve(solver=cp.CLARABEL, warm_start=False, **opts)
+            except cp.error.SolverError as exc:
+                status = f"SolverError: {exc}"
+                continue
+            status = _CVXPY_STATUS.get(self.problem.status, str(self.problem.status))
+            if status in _INFEASIBLE:
+                break
+            if self.problem.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or self._du.value is None:
+                continue
+            du_ipm = np.array(self._du.value, dtype=float)
+            s_ipm = np.array(self._s.value, dtype=float)
+            if not (np.isfinite(du_ipm).all() and np.isfinite(s_ipm).all()):
+                continue
+            duals = [con.dual_value for con in self._constraints]
+            if all(dv is not None for dv in duals):
+                z = np.maximum(np.concatenate([np.atleast_1d(dv) for dv in duals]).astype(float), 0.0)
+                polished = _polish(P, qdu, C, bC, n_hard, float(data.tau), du_ipm, s_ipm, z)
+                if polished is not None:
+                    break
+            if fallback is None:
+                fallback = (du_ipm, s_ipm)
+        self.polished = polished is not None
+        return _finish(status, polished, fallback, self.shape, t0)
 
 
 BACKENDS = {"native": NativeQP, "cvxpy": CvxpyQP}

@@ -1,0 +1,218 @@
+import math
+
+import numpy as np
+import pytest
+
+from rhalc_viz._car import CarParams, features_p, step, true_increments
+from rhalc_viz._controller import Controller, ControllerConfig, SCPParams, trust_update
+from rhalc_viz._models import Dataset, DynamicsModels
+from rhalc_viz._qp import QPResult
+from rhalc_viz._track import Track
+
+CAR = CarParams()
+
+
+def dense_models(n: int, seed: int = 0) -> DynamicsModels:
+    """GPs trained on n random samples of the true car over the whole input box."""
+    rng = np.random.default_rng(seed)
+    xp = features_p(rng.uniform(-np.pi, np.pi, n), rng.uniform(0, 2, n), rng.uniform(-0.8, 0.8, n))
+    dx, dy, dth = true_increments(xp, 0.2, CAR)
+    noise = 1e-3 * rng.normal(size=(3, n))
+    data = Dataset(xp, dx + noise[0], dy + noise[1], dth + noise[2], np.zeros(n, bool))
+    return DynamicsModels.fit(data, seed=seed)
+
+
+@pytest.fixture(scope="module")
+def models() -> DynamicsModels:
+    return dense_models(150)
+
+
+@pytest.fixture(scope="module")
+def ucb() -> Track:
+    return Track.from_name("ucb")
+
+
+def start_state(track: Track, s: float = 0.0, v: float = 0.5) -> np.ndarray:
+    f = track.frame(s)
+    return np.array([f.point[0], f.point[1], math.atan2(f.tangent[1], f.tangent[0]), v])
+
+
+def test_linearised_rollout_matches_finite_differences(models, rng, ucb):
+    ctrl = Controller()
+    cfg = ControllerConfig(mode="rhalc")
+    state = np.array([0.3, -0.2, 0.4, 0.8])
+    U = np.column_stack([rng.uniform(-1, 1, 5), rng.uniform(-0.5, 0.5, 5)])
+    ref = ucb.reference(0.0, 1.0, 0.2, 5)
+    timer = {"gp": 0.0, "qp": 0.0}
+    ev = ctrl._evaluate(U, state, models, cfg, ref, None, timer)
+    constraints, _ = ctrl._constraints(cfg, ucb, 0.0, ev.pos[1:])
+    ev.set_constraints(constraints, cfg)
+    base, (Dv, Dth, Dp) = ctrl._linear_model(ev, cfg, ref, constraints)
+    h = 1e-3  # the fitted GPs are ill-conditioned (noise_var ~1e-6): smaller steps drown in roundoff
+    for i in range(10):
+        dU = np.zeros(10)
+        dU[i] = h
+        plus = ctrl._evaluate(U + dU.reshape(5, 2), state, models, cfg, ref, None, timer)
+        minus = ctrl._evaluate(U - dU.reshape(5, 2), state, models, cfg, ref, None, timer)
+        fd_pos = (plus.pos[1:] - minus.pos[1:]) / (2 * h)
+        fd_th = (plus.theta - minus.theta) / (2 * h)
+        fd_v = (plus.v - minus.v) / (2 * h)
+        np.testing.assert_allclose(Dp[:, :, i], fd_pos, rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(Dth[:, i], fd_th, rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(Dv[:, i], fd_v, rtol=1e-4, atol=1e-6)
+        # The linear term of the QP is the gradient of -gamma * info.
+        fd_info = (plus.info - minus.info) / (2 * h)
+        assert base["c"][i] == pytest.approx(-cfg.gamma * fd_info, rel=1e-3, abs=1e-5)
+
+
+def test_trust_radius_follows_algorithm_1():
+    p = SCPParams()
+    rho = p.rho0
+    script = [(0.005, 0.5), (0.05, 0.5), (0.2, 1.0), (0.9, 2.0), (-3.0, 0.5), (0.3, 2.0), (0.1, 1.0)]
+    for ratio, factor in script:
+        new = trust_update(rho, ratio, p)
+        assert new == pytest.approx(rho * factor), (ratio, rho, new)
+        rho = new
+
+
+def test_merit_never_increases_over_accepted_iterations(models, ucb):
+    ctrl = Controller()
+    cfg = ControllerConfig(mode="rhalc", scp=SCPParams(eps_rel=0.0, j_max=40))
+    state = start_state(ucb, 1.0)
+    plan = None
+    for _ in range(6):
+        plan = ctrl.plan(state, models, cfg, track=ucb, s_hint=1.0, previous=plan)
+        assert plan.status != "fallback", plan.reason
+        trace = np.array(plan.merit_trace)
+        assert len(trace) == plan.accepted + 1
+        assert np.all(np.diff(trace) <= 1e-9 * np.maximum(1, np.abs(trace[:-1])))
+        state = step(state, plan.control, 0.2, CAR)
+
+
+def test_tracking_keeps_the_true_car_on_ucb_for_a_lap(models, ucb):
+    # With models of the whole input box the GP-mean dynamics are nearly exact, so tracking mode
+    # must keep the car centre well inside the 0.4 m half width: we assert |lateral| < 0.1 m
+    # (the car's half width, i.e. the body never touches a border) and RMS error < 0.05 m.
+    ctrl = Controller()
+    cfg = ControllerConfig(mode="tracking")
+    state, s, progress, plan = start_state(ucb, 0.0, 0.0), 0.0, 0.0, None
+    lateral = []
+    for _ in range(int(1.5 * ucb.length / 0.2)):
+        plan = ctrl.plan(state, models, cfg, track=ucb, s_hint=s, previous=plan)
+        assert plan.status != "fallback", plan.reason
+        state = step(state, plan.control, 0.2, CAR)
+        proj = ucb.project(state[:2], s)
+        progress += ucb.wrap_delta(proj.s, s)
+        s = proj.s
+        lateral.append(proj.lateral)
+        if progress >= ucb.length:
+            break
+    assert progress >= ucb.length
+    lateral = np.abs(lateral)
+    assert lateral.max() < 0.1
+    assert np.sqrt(np.mean(lateral**2)) < 0.05
+
+
+def test_gamma_raises_the_planned_entropy(models, ucb):
+    state = start_state(ucb, 2.0, 0.8)
+    totals = {}
+    for gamma in (0.0, 10.0):
+        cfg = ControllerConfig(mode="rhalc" if gamma else "tracking", gamma=gamma)
+        plan = Controller().plan(state, models, cfg, track=ucb, s_hint=2.0)
+        assert plan.status != "fallback", plan.reason
+        totals[gamma] = plan.entropy.sum()
+    assert totals[10.0] > totals[0.0] + 0.1
+
+
+def test_oed_stays_in_the_area_and_explores(models):
+    cfg = ControllerConfig(mode="oed", area=(-2.0, 2.0, -2.0, 2.0))
+    ctrl = Controller()
+    state, plan = np.array([0.0, 0.0, 0.0, 0.5]), None
+    for _ in range(12):
+        plan = ctrl.plan(state, models, cfg, previous=plan)
+        assert plan.status != "fallback", plan.reason
+        assert np.all(np.abs(plan.states[:, :2]) <= 2.0 + 1e-3)
+        state = step(state, plan.control, 0.2, CAR)
+
+
+@pytest.mark.parametrize("mode", ["rhalc", "tracking", "oed"])
+def test_backends_return_the_same_plan(models, ucb, mode):
+    # The SCP path is sensitive to 1e-10 differences between QP solutions after a few accepted
+    # steps (the entropy gradient of GPs with noise variance ~1e-6 is ill-conditioned), so plans are
+    # compared after a few iterations; the QPs of whole closed-loop runs are compared below.
+    native, cvx = Controller("native"), Controller("cvxpy")
+    cfg = ControllerConfig(mode=mode, second_start="never", scp=SCPParams(j_max=4 if mode != "tracking" else 100))
+    # In OED (no input cost) the last acceleration affects no GP input in the horizon: the LP is
+    # indifferent to it, so it is left out of the comparison.
+    compare = (slice(None), slice(None)) if mode != "oed" else (np.s_[:, 1], np.s_[:-1, 0])
+    state, s, prev = start_state(ucb, 3.0, 0.7), 3.0, None
+    for _ in range(3):
+        track = None if mode == "oed" else ucb
+        a = native.plan(state, models, cfg, track=track, s_hint=s, previous=prev)
+        b = cvx.plan(state, models, cfg, track=track, s_hint=s, previous=prev)
+        assert a.status == b.status != "fallback"
+        for idx in ([compare] if mode != "oed" else compare):
+            np.testing.assert_allclose(a.inputs[idx], b.inputs[idx], atol=1e-6)
+        state, prev = step(state, a.control, 0.2, CAR), a
+        s = ucb.project(state[:2], s).s
+
+
+def test_backends_solve_every_closed_loop_qp_alike(models, ucb, monkeypatch):
+    from rhalc_viz import _qp
+
+    captured = []
+    solve = _qp.NativeQP.solve
+
+    def spy(self, data):
+        captured.append(data)
+        return solve(self, data)
+
+    monkeypatch.setattr(_qp.NativeQP, "solve", spy)
+    ctrl = Controller("native")
+    cfg = ControllerConfig(mode="rhalc")
+    state, s, prev = start_state(ucb, 0.0, 0.3), 0.0, None
+    for _ in range(8):
+        prev = ctrl.plan(state, models, cfg, track=ucb, s_hint=s, previous=prev)
+        state = step(state, prev.control, 0.2, CAR)
+        s = ucb.project(state[:2], s).s
+    monkeypatch.undo()
+    shape = (captured[0].W.shape[1], captured[0].W.shape[0], captured[0].T.shape[0], captured[0].G.shape[0])
+    native, cvx = _qp.NativeQP(*shape), _qp.CvxpyQP(*shape)
+    for data in captured[:: max(1, len(captured) // 25)]:
+        a, b = native.solve(data), cvx.solve(data)
+        assert a.ok and b.ok
+        np.testing.assert_allclose(a.du, b.du, atol=1e-6)
+
+
+def test_solver_failure_and_nan_give_fallback(models, ucb, monkeypatch):
+    ctrl = Controller()
+    cfg = ControllerConfig(mode="rhalc")
+    state = start_state(ucb, 1.0)
+    good = ctrl.plan(state, models, cfg, track=ucb, s_hint=1.0)
+    assert good.status != "fallback"
+
+    qp = next(iter(ctrl._qps.values()))
+
+    def explode(data):
+        raise RuntimeError("injected solver crash")
+
+    monkeypatch.setattr(qp, "solve", explode)
+    plan = ctrl.plan(state, models, cfg, track=ucb, s_hint=1.0, previous=good)
+    assert plan.status == "fallback" and "injected solver crash" in plan.reason
+    np.testing.assert_array_equal(plan.inputs, good.shifted())
+
+    # A solver that only reports failure: every step is rejected, the start is kept, no exception.
+    monkeypatch.setattr(qp, "solve", lambda data: QPResult(np.zeros(10), np.zeros(data.G.shape[0]), "NumericalError", 0.0))
+    plan = ctrl.plan(state, models, cfg, track=ucb, s_hint=1.0, previous=good)
+    assert plan.status == "max-iterations" and plan.accepted == 0
+    assert np.all(np.isfinite(plan.inputs))
+    monkeypatch.undo()
+
+    # NaN out of the GP: fallback with braking when there is no previous plan.
+    monkeypatch.setattr(type(models.gp_x), "linearize", lambda self, X: (_ for _ in ()).throw(FloatingPointError("nan")))
+    plan = Controller().plan(state, models, cfg, track=ucb, s_hint=1.0)
+    assert plan.status == "fallback"
+    np.testing.assert_array_equal(plan.control, [CAR.a_min, 0.0])
+
+    plan = Controller().plan(np.array([np.nan, 0, 0, 0]), models, cfg, track=ucb)
+    assert plan.status == "fallback" and "not finite" in plan.reason
