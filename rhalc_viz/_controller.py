@@ -49,10 +49,11 @@ class SCPParams:
     """Iteration cap."""
     eps: float = 1e-4
     """Stop when the predicted decrease |delta~| <= eps."""
-    eps_rel: float = 1e-4
+    eps_rel: float = 1e-3
     """Not in the paper: also stop when |delta~| <= eps_rel * max(1, |phi|). The linear model of
     the log det makes steps ride the trust region, so the paper's absolute rule alone spends most
-    iterations shrinking rho after the merit has settled (DESIGN §7); 0 restores the paper's rule."""
+    iterations shrinking rho after the merit has settled (DESIGN §7): in online-al runs this halves
+    the iterations with models as good. 0 restores the paper's rule."""
     penalty: float = 1e6
     """Exact-penalty weight tau for the speed, track and area constraints."""
 
