@@ -146,3 +146,55 @@ def test_dataset_stays_bounded_in_long_runs():
     sim.run(max_steps=120)
     assert len(sim.data) <= 66 and sim.pruned_rows > 0
     assert sim.models.n_data == len(sim.data) == len(sim.snapshot().data_xy)
+
+
+def test_commands_posted_during_a_step_apply_together_at_the_next():
+    import threading
+
+    sim = Simulation(SimConfig(scenario="online-al", track="ucb", steps=30))
+    while sim.phase.name != "learning":
+        sim.step()
+    gate = threading.Event()
+    plan = sim.controller.plan
+
+    def slow_plan(*args, **kwargs):
+        gate.set()  # the step is inside the solve now
+        sim.post("gamma", 3.5)
+        sim.post("learning", False)
+        sim.post("v_ref", 99.0)  # clamped to v_max
+        return plan(*args, **kwargs)
+
+    sim.controller.plan = slow_plan
+    worker = threading.Thread(target=sim.step)
+    worker.start()
+    worker.join()
+    assert gate.is_set()
+    during = sim.snapshot()
+    assert during.gamma == 10.0 and during.learning  # not applied half-way through the step
+    sim.controller.plan = plan
+    n = len(sim.data)
+    after = sim.step()
+    assert after.gamma == 3.5 and not after.learning and after.v_ref == sim.car.v_max
+    assert sim.controller_config().gamma == 3.5
+    assert len(sim.data) == n
+
+
+def test_reset_posted_during_a_solve_is_safe():
+    import threading
+
+    sim = Simulation(SimConfig(scenario="online-noal", track="ucb", steps=5))
+    for _ in range(52):
+        sim.step()
+    plan = sim.controller.plan
+
+    def plan_and_reset(*args, **kwargs):
+        sim.post("reset", SimConfig(scenario="oed", seed=2))
+        return plan(*args, **kwargs)
+
+    sim.controller.plan = plan_and_reset
+    worker = threading.Thread(target=sim.step)
+    worker.start()
+    worker.join()
+    snap = sim.step()  # the reset applies here, then the new run takes its first step
+    assert sim.config.scenario == "oed" and snap.step == 1 and snap.phase == "initial"
+    assert len(sim.data) == 1 and snap.track is None
