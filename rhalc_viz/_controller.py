@@ -49,11 +49,12 @@ class SCPParams:
     """Iteration cap."""
     eps: float = 1e-4
     """Stop when the predicted decrease |delta~| <= eps."""
-    eps_rel: float = 1e-3
-    """Not in the paper: also stop when |delta~| <= eps_rel * max(1, |phi|). The linear model of
-    the log det makes steps ride the trust region, so the paper's absolute rule alone spends most
-    iterations shrinking rho after the merit has settled (DESIGN §7): in online-al runs this halves
-    the iterations with models as good. 0 restores the paper's rule."""
+    eps_rel: float = 1e-2
+    """Not in the paper: also stop when |delta~| <= eps_rel * (phi^(0) - phi^(j)), i.e. when the
+    predicted decrease is a small fraction of the decrease this step has already achieved. The
+    linear model of the log det makes steps ride the trust region, so the paper's absolute rule
+    alone spends most iterations shrinking rho after the merit has settled (DESIGN §7).
+    0 restores the paper's rule."""
     penalty: float = 1e6
     """Exact-penalty weight tau for the speed, track and area constraints."""
 
@@ -440,7 +441,7 @@ class Controller:
                 continue
             phi_model = model_objective(data, sol.du, sol.s) - config.info_weight * ev.info
             pred = ev.merit - phi_model
-            if abs(pred) <= max(p.eps, p.eps_rel * max(1.0, abs(ev.merit))):
+            if abs(pred) <= max(p.eps, p.eps_rel * (trace[0] - ev.merit)):
                 status = "converged"
                 break
             U_new = (u_star + sol.du).reshape(H, 2)
