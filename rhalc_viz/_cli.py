@@ -143,14 +143,6 @@ def _dispatch(cmd) -> None:
         serve(config, host=cmd.host, port=cmd.port, speed=cmd.speed)
     elif isinstance(cmd, Run):
         _check_track(cmd.track)
-        if cmd.horizon < 1:
-            raise ValueError(f"--horizon must be >= 1, got {cmd.horizon}")
-        if cmd.gamma is not None and cmd.gamma < 0:
-            raise ValueError(f"--gamma must be >= 0, got {cmd.gamma}")
-        if cmd.steps is not None and cmd.steps < 0:
-            raise ValueError(f"--steps must be >= 0, got {cmd.steps}")
-        if cmd.scenario == "race" and cmd.dataset is None:
-            raise ValueError("--scenario race needs --dataset FILE (a dataset.npz written by `run`)")
         if cmd.dataset is not None and cmd.scenario != "race":
             raise ValueError("--dataset only goes with --scenario race")
         from ._runner import run_scenario

@@ -70,17 +70,17 @@ class SimConfig:
 
     def __post_init__(self) -> None:
         if self.horizon < 1:
-            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+            raise ValueError(f"horizon (--horizon) must be >= 1, got {self.horizon}")
         if self.gamma is not None and self.gamma < 0:
-            raise ValueError(f"gamma must be >= 0, got {self.gamma}")
+            raise ValueError(f"gamma (--gamma) must be >= 0, got {self.gamma}")
         if self.steps is not None and self.steps < 0:
-            raise ValueError(f"steps must be >= 0, got {self.steps}")
+            raise ValueError(f"steps (--steps) must be >= 0, got {self.steps}")
         if not 0 < self.v_ref <= CarParams().v_max:
-            raise ValueError(f"v_ref must be in (0, {CarParams().v_max}], got {self.v_ref}")
+            raise ValueError(f"v_ref (--v-ref) must be in (0, {CarParams().v_max}], got {self.v_ref}")
         if self.noise_std < 0 or self.refit_every < 1:
             raise ValueError("noise_std must be >= 0 and refit_every >= 1")
         if self.max_data < 10:
-            raise ValueError(f"max_data must be >= 10, got {self.max_data}")
+            raise ValueError(f"max_data (--max-data) must be >= 10, got {self.max_data}")
         if self.scenario == "race" and self.dataset is None:
             raise ValueError("the race scenario needs --dataset FILE (a dataset.npz written by `run`)")
 
@@ -161,13 +161,16 @@ class Simulation:
                 changes.append(self._commands.get_nowait())
             except queue.Empty:
                 break
-        for name, value in changes:
+        for name, value in changes:  # values are clamped to the documented ranges
             if name == "gamma":
-                self.gamma_override = float(max(0.0, value))
+                self.gamma_override = float(np.clip(np.nan_to_num(value), 0.0, 100.0))
             elif name == "learning":
                 self.learning_override = bool(value)
             elif name == "objective":
-                self.objective = value
+                if value in ("logdet", "marginal", "variance", "none"):
+                    self.objective = value
+                else:
+                    self.message = f"ignored unknown objective {value!r}"
             elif name == "v_ref":
                 self.v_ref = float(np.clip(value, 0.1, self.car.v_max))
             elif name == "horizon":

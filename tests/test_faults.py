@@ -1,6 +1,7 @@
 """Faults inside the loop are survived, counted and never lose data; bad input stops cleanly."""
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -107,9 +108,9 @@ def cli(*args: str) -> subprocess.CompletedProcess:
 @pytest.mark.parametrize(
     "args, needle",
     [
-        (["run", "--horizon", "-1"], "--horizon must be >= 1"),
-        (["run", "--gamma", "-2"], "--gamma must be >= 0"),
-        (["run", "--steps", "-5"], "--steps must be >= 0"),
+        (["run", "--horizon", "-1"], "horizon (--horizon) must be >= 1"),
+        (["run", "--gamma", "-2"], "gamma (--gamma) must be >= 0"),
+        (["run", "--steps", "-5"], "steps (--steps) must be >= 0"),
         (["run", "--scenario", "race"], "needs --dataset"),
         (["run", "--track", "nowhere"], "nowhere"),
         (["serve", "--port", "70000"], "--port must be in 1..65535"),
@@ -142,7 +143,7 @@ def test_unknown_scenario_is_refused():
 
 
 def test_config_errors_name_the_field():
-    with pytest.raises(ValueError, match="horizon must be >= 1"):
+    with pytest.raises(ValueError, match=re.escape("horizon (--horizon) must be >= 1")):
         SimConfig(horizon=0)
     with pytest.raises(ValueError, match="unknown scenario 'x'"):
         Simulation(SimConfig(scenario="x"))
