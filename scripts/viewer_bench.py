@@ -1,0 +1,59 @@
+"""Benchmark the web app with one headless browser connected: `python scripts/viewer_bench.py`.
+
+Starts the app at full speed on online-al / upenn, opens it in headless Chromium, and reports the
+time to the first frame, the simulation's speed (steps per wall-clock second, as a multiple of real
+time at dt = 0.2 s) per phase, and the server's resident memory over the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from rhalc_viz._sim import SimConfig
+from rhalc_viz.viewer import ViewerApp
+from rhalc_viz.viewer._browser import open_page
+
+DT = 0.2
+
+
+def rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=120.0, help="how long to run with the page open")
+    parser.add_argument("--track", default="upenn")
+    args = parser.parse_args()
+    app = ViewerApp(SimConfig(scenario="online-al", track=args.track, endless=True, quality_every=10), port=0, speed=0)
+    app.start()
+    try:
+        with open_page(app.url) as page:
+            print(f"first frame (panel and canvas) after {page.first_frame_s:.2f} s")
+            samples = []  # (wall time, step, phase, rss)
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < args.seconds:
+                snap = app.sim.snapshot()
+                samples.append((time.monotonic(), snap.step, snap.phase, rss_mb()))
+                time.sleep(1.0)
+    finally:
+        app.stop()
+    by_phase: dict[str, list] = {}
+    for (t_a, s_a, phase, _), (t_b, s_b, _, _) in zip(samples, samples[1:]):
+        by_phase.setdefault(phase, []).append((t_b - t_a, s_b - s_a))
+    for phase, parts in by_phase.items():
+        wall = sum(p[0] for p in parts)
+        steps = sum(p[1] for p in parts)
+        print(f"{phase:9s} {steps:5d} steps in {wall:5.1f} s: {steps / wall:6.1f} steps/s = {steps * DT / wall:5.1f}x real time")
+    rss = [s[3] for s in samples]
+    third = max(1, len(rss) // 3)
+    print(f"server memory: {rss[0]:.0f} MB at the start, {rss[third]:.0f} MB after a third, {rss[-1]:.0f} MB at the end")
+
+
+if __name__ == "__main__":
+    main()
