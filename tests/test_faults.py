@@ -1,6 +1,7 @@
 """Faults inside the loop are survived, counted and never lose data; bad input stops cleanly."""
 
 import json
+import socket
 import re
 import subprocess
 import sys
@@ -159,3 +160,14 @@ def test_outputs_are_written_atomically(tmp_path, monkeypatch):
         _io.write_json(target, {"a": 2})
     assert json.loads(target.read_text()) == {"a": 1}
     assert [p.name for p in tmp_path.iterdir()] == ["metrics.json"]
+
+
+def test_a_port_in_use_is_refused_with_one_line():
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        result = cli("serve", "--port", str(port))
+    assert result.returncode == 2, result.stderr
+    assert f"port {port} on 127.0.0.1 is in use" in result.stderr and "--port" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1

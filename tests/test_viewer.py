@@ -250,3 +250,15 @@ def test_camera_looks_down_at_the_track():
     position, look_at = geo.bounds_camera(pts, panel_fraction=0.0)
     assert np.allclose(look_at, [4.0, 4.0, 0.0])
     assert position[2] > 0 and position[1] < look_at[1]
+
+
+def test_a_non_loopback_host_warns(capsys):
+    app = ViewerApp(SimConfig(scenario="online-noal", track="ucb"), host="0.0.0.0", port=0, speed=1.0)
+    app.start()
+    try:
+        assert "warning: serving on 0.0.0.0" in capsys.readouterr().err
+    finally:
+        app.stop()
+    quiet = ViewerApp(SimConfig(scenario="online-noal", track="ucb"), port=0).start()
+    quiet.stop()
+    assert "warning" not in capsys.readouterr().err

@@ -12,6 +12,7 @@ Three threads, none waiting on another:
 from __future__ import annotations
 
 import ipaddress
+import socket
 import sys
 import threading
 import time
@@ -93,8 +94,12 @@ class ViewerApp:
         if not is_loopback(self.host):
             print(f"warning: serving on {self.host}: anyone who can reach this machine can drive the "
                   "app (there is no login); use --host 127.0.0.1 to keep it local", file=sys.stderr)
+        if self._port != 0:
+            _check_port_free(self.host, self._port)
         self.server = viser.ViserServer(host=self.host, port=self._port, label="RHALC", verbose=False)
         try:
+            if self._port != 0 and self.server.get_port() != self._port:  # viser moved on to the next port
+                raise OSError(f"port {self._port} on {self.host} is in use; choose another with --port")
             self.server.scene.set_up_direction("+z")
             self.scene = SceneLayers(self.server, self.sim)
             self.scene.on_track_change = self._aim_cameras
@@ -236,6 +241,18 @@ class ViewerApp:
                 if self.render_errors <= 5 or self.render_errors % 100 == 0:
                     self.report_error(f"render: {type(exc).__name__}: {exc}", count="render_errors")
                 time.sleep(0.5)
+
+
+def _check_port_free(host: str, port: int) -> None:
+    """Fail with a clear message when (host, port) cannot be bound (viser would silently take the next)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind((host, port))
+        except OSError as exc:
+            raise OSError(f"port {port} on {host} is in use or not allowed ({exc.strerror}); "
+                          "choose another with --port") from None
 
 
 def serve(sim_config: SimConfig, host: str = "127.0.0.1", port: int = 8080, speed: float = 1.0) -> None:
