@@ -295,10 +295,8 @@ class Controller:
             starts.append(np.array(guess, dtype=float).reshape(H, 2))
         elif previous is not None and previous.inputs.shape == (H, 2) and np.all(np.isfinite(previous.inputs)):
             starts.append(previous.shifted())
-        pursuit = None
         if track is not None and config.mode != "oed" and (config.second_start != "never" or not starts):
-            pursuit = pursuit_inputs(state, track, s_hint, config.v_ref, config.dt, H, self.car)
-            starts.append(pursuit)
+            starts.append(pursuit_inputs(state, track, s_hint, config.v_ref, config.dt, H, self.car))
         if not starts:  # OED with no warm start: cruise straight at the current speed
             starts.append(np.zeros((H, 2)))
         return [np.clip(U, self.car.u_min, self.car.u_max) for U in starts]
