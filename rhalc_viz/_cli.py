@@ -113,7 +113,13 @@ def _check_track(name: str | None) -> None:
     Track.from_name(name)  # raises a TrackFileError / ValueError that names the problem
 
 
+SUBCOMMANDS = ("serve", "run", "reproduce", "bench")
+
+
 def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in (*SUBCOMMANDS, "-h", "--help"):
+        argv.insert(0, "serve")  # `app.py --port 9000` is `app.py serve --port 9000`
     cmd = tyro.cli(Command, default=Serve(), args=argv, prog="rhalc-viz")
     try:
         _dispatch(cmd)

@@ -116,6 +116,7 @@ def cli(*args: str) -> subprocess.CompletedProcess:
         (["run", "--track", "nowhere"], "nowhere"),
         (["serve", "--port", "70000"], "--port must be in 1..65535"),
         (["serve", "--speed", "-1"], "--speed must be >= 0"),
+        (["--port", "0"], "--port must be in 1..65535"),  # serve is the default command
     ],
 )
 def test_bad_cli_values_give_one_clear_line_and_status_2(args, needle):
