@@ -12,7 +12,7 @@ from ._io import write_json
 from ._sim import SimConfig, Simulation
 
 
-def _rss_mb() -> float:
+def rss_mb() -> float:
     with open("/proc/self/status") as f:
         for line in f:
             if line.startswith("VmRSS:"):
@@ -27,12 +27,12 @@ def soak(out: Path, steps: int = 5000, window: int = 250) -> dict:
     sim = Simulation(SimConfig(scenario="online-al", track="upenn", steps=steps, endless=True))
     sim.post("learning", True)
     times, rss = [], []
-    rss_start = _rss_mb()
+    rss_start = rss_mb()
     for _ in tqdm(range(steps), desc="soak", unit="step"):
         t0 = time.perf_counter()
         sim.step()
         times.append(time.perf_counter() - t0)
-        rss.append(_rss_mb())
+        rss.append(rss_mb())
     times_ms = np.asarray(times) * 1e3
     # The first window after the initial phase (the controller's first steps) and the last window.
     first = int(np.argmax([r.phase != "initial" for r in sim.records]))

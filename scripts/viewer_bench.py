@@ -11,18 +11,11 @@ import argparse
 import time
 
 from rhalc_viz._sim import SimConfig
+from rhalc_viz._soak import rss_mb
 from rhalc_viz.viewer import ViewerApp
 from rhalc_viz.viewer._browser import open_page
 
 DT = 0.2
-
-
-def rss_mb() -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 def main() -> None:
