@@ -407,6 +407,17 @@ def test_core_does_not_import_a_viewer():
 GOOD_ROWS = "0, 0, 1, 1\n4, 0, 1, 1\n4, 3, 1, 1\n0, 3, 1, 1\n"
 
 
+def assert_track_error(path, text, fragments):
+    """Loading `text` from `path` fails with a message that starts with the file and holds every fragment."""
+    path.write_text(text)
+    with pytest.raises(TrackFileError) as info:
+        Track.from_file(path)
+    message = str(info.value)
+    assert message.startswith(str(path))
+    for fragment in fragments:
+        assert fragment in message
+
+
 @pytest.mark.parametrize(
     "text, fragments",
     [
@@ -426,14 +437,7 @@ GOOD_ROWS = "0, 0, 1, 1\n4, 0, 1, 1\n4, 3, 1, 1\n0, 3, 1, 1\n"
     ],
 )
 def test_malformed_csv_says_where_and_what(tmp_path, text, fragments):
-    path = tmp_path / "broken_track.csv"
-    path.write_text(text)
-    with pytest.raises(TrackFileError) as info:
-        Track.from_file(path)
-    message = str(info.value)
-    assert message.startswith(str(path))
-    for fragment in fragments:
-        assert fragment in message
+    assert_track_error(tmp_path / "broken_track.csv", text, fragments)
 
 
 SEGMENTS_OK = "[[segment]]\nlength = 1.0\n[[segment]]\nlength = 3.14159\nradius = 1.0\n"
@@ -465,14 +469,7 @@ SEGMENTS_OK = "[[segment]]\nlength = 1.0\n[[segment]]\nlength = 3.14159\nradius 
     ],
 )
 def test_malformed_segment_file_says_where_and_what(tmp_path, text, fragments):
-    path = tmp_path / "broken_track.toml"
-    path.write_text(text)
-    with pytest.raises(TrackFileError) as info:
-        Track.from_file(path)
-    message = str(info.value)
-    assert message.startswith(str(path))
-    for fragment in fragments:
-        assert fragment in message
+    assert_track_error(tmp_path / "broken_track.toml", text, fragments)
 
 
 def test_unknown_suffix_lists_the_known_ones(tmp_path):
