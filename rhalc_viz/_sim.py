@@ -24,6 +24,10 @@ from ._scenarios import Phase, Scenario, make_scenario
 from ._track import Track
 
 
+RECORDS_KEPT_ENDLESS = 5000
+"""Step records (and SCP statistics) an endless run keeps: the app's plots and trail need far fewer."""
+
+
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
     """Everything that defines a run; the same seed gives the same run."""
@@ -108,6 +112,40 @@ class StepRecord:
     entropy: float
     n_data: int
     model_rmse: float
+
+
+class RecordLog:
+    """Append-only step records, indexed by absolute step count; keeps only the newest `keep`
+    (None = all), so that an endless run in the app does not grow without bound."""
+
+    def __init__(self, keep: int | None = None) -> None:
+        self.keep = keep
+        self._items: list[StepRecord] = []
+        self._dropped = 0
+
+    def append(self, record: StepRecord) -> None:
+        self._items.append(record)
+        if self.keep is not None and len(self._items) > 2 * self.keep:
+            drop = len(self._items) - self.keep
+            del self._items[:drop]
+            self._dropped += drop
+
+    def __len__(self) -> int:
+        return self._dropped + len(self._items)
+
+    def __iter__(self):
+        return iter(list(self._items))
+
+    def __getitem__(self, index):
+        if isinstance(index, slice):
+            start, stop, stride = index.indices(len(self))
+            lo = self._dropped
+            return self._items[max(start - lo, 0) : max(stop - lo, 0) : stride]
+        if index < 0:
+            return self._items[index]
+        if index < self._dropped:
+            raise IndexError(f"record {index} was dropped (only the newest {self.keep} are kept)")
+        return self._items[index - self._dropped]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -212,7 +250,7 @@ class Simulation:
         self.state = np.zeros(4)
         self.control = np.zeros(2)
         self.plan: Plan | None = None
-        self.records: list[StepRecord] = []
+        self.records = RecordLog(keep=RECORDS_KEPT_ENDLESS if config.endless else None)
         self.crashes: list[tuple[float, float]] = []
         self.faults = {"fallbacks": 0, "fit_failures": 0, "condition_failures": 0, "callback_errors": 0}
         self.races: dict[str, dict] = {}
@@ -393,9 +431,10 @@ class Simulation:
             self.message = f"step {self.step_index}: controller fallback ({plan.reason})"
         self.plan = plan
         stats = self._phase_stats.setdefault(self.phase.name, {"ms": [], "it": [], "fallbacks": []})
-        stats["ms"].append(plan.time_total * 1e3)
-        stats["it"].append(plan.iterations)
-        stats["fallbacks"].append(plan.status == "fallback")
+        for key, value in (("ms", plan.time_total * 1e3), ("it", plan.iterations), ("fallbacks", plan.status == "fallback")):
+            stats[key].append(value)
+            if self.config.endless and len(stats[key]) > 2 * RECORDS_KEPT_ENDLESS:
+                del stats[key][:-RECORDS_KEPT_ENDLESS]
         return plan
 
     def _collect(self, x0, u, x1) -> None:

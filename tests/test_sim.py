@@ -198,3 +198,20 @@ def test_reset_posted_during_a_solve_is_safe():
     snap = sim.step()  # the reset applies here, then the new run takes its first step
     assert sim.config.scenario == "oed" and snap.step == 1 and snap.phase == "initial"
     assert len(sim.data) == 1 and snap.track is None
+
+
+def test_record_log_keeps_the_newest_and_indexes_by_step():
+    from rhalc_viz._sim import RecordLog
+
+    log = RecordLog(keep=3)
+    for k in range(10):
+        log.append(k)
+    assert len(log) == 10 and log[-1] == 9 and log[9] == 9
+    assert log[7:10] == [7, 8, 9] and log[8:] == [8, 9] and log[0:2] == []
+    assert 3 <= len(list(log)) <= 6 and list(log)[-1] == 9
+    with pytest.raises(IndexError, match="dropped"):
+        log[0]
+    unbounded = RecordLog()
+    for k in range(10):
+        unbounded.append(k)
+    assert list(unbounded) == list(range(10)) and unbounded[2:4] == [2, 3]
