@@ -50,11 +50,11 @@ class SCPParams:
     eps: float = 1e-4
     """Stop when the predicted decrease |delta~| <= eps."""
     eps_rel: float = 1e-2
-    """Not in the paper: also stop when |delta~| <= eps_rel * (phi^(0) - phi^(j)), i.e. when the
-    predicted decrease is a small fraction of the decrease this step has already achieved, once
-    the trust radius is back at or below rho0. The linear model of the log det makes steps ride
-    the trust region, so the paper's absolute rule alone spends most iterations shrinking rho
-    after the merit has settled (DESIGN §7). 0 restores the paper's rule."""
+    """Not in the paper: also stop when |delta~| <= eps_rel * min(phi^(0) - phi^(j), |phi^(j)|),
+    i.e. when the predicted decrease is a small fraction of the decrease this step has already
+    achieved and of the merit, once the trust radius is back at or below rho0. The linear model of
+    the log det makes steps ride the trust region, so the paper's absolute rule alone spends most
+    iterations shrinking rho after the merit has settled (DESIGN §7). 0 = the paper's rule."""
     penalty: float = 1e6
     """Exact-penalty weight tau for the speed, track and area constraints."""
 
@@ -439,9 +439,11 @@ class Controller:
                 continue
             phi_model = model_objective(data, sol.du, sol.s) - config.info_weight * ev.info
             pred = ev.merit - phi_model
-            # The relative test only once the trust region is no larger than at the start: while
-            # steps keep succeeding (rho growing) the linear model is good and progress goes on.
-            rel_tol = p.eps_rel * (trace[0] - ev.merit) if rho <= p.rho0 else 0.0
+            # The relative test only once the trust region is no larger than at the start (while
+            # steps keep succeeding the linear model is good and progress goes on), and relative to
+            # the smaller of the progress so far and |phi| (a start deep in the penalties makes the
+            # progress huge while the merit left is small).
+            rel_tol = p.eps_rel * min(trace[0] - ev.merit, abs(ev.merit)) if rho <= p.rho0 else 0.0
             if abs(pred) <= max(p.eps, rel_tol):
                 status = "converged"
                 break
