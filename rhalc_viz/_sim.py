@@ -257,7 +257,6 @@ class Simulation:
         self.learning_crashes = 0
         self.pruned_rows = 0
         self.message = ""
-        self.quality = None
         self._phase_stats: dict[str, dict[str, list]] = {}
         self.phase_index = -1
         self.done = False
@@ -417,7 +416,7 @@ class Simulation:
             horizon=self.horizon,
             v_ref=self.v_ref,
             margin=self.car.width / 2,
-            area=getattr(self, "area", ControllerConfig.area) if phase.track is None else ControllerConfig.area,
+            area=self.area if phase.track is None else ControllerConfig.area,
             scp=self.config.scp,
         )
 
@@ -529,8 +528,7 @@ class Simulation:
         q = self.config.quality_every
         rmse = float("nan")
         if q and self.models is not None and self.step_index % q == 0:
-            self.quality = model_quality(self.models, self.car)
-            rmse = float(np.mean([m["rmse"] for m in self.quality.values()]))
+            rmse = float(np.mean([m["rmse"] for m in model_quality(self.models, self.car).values()]))
         s = self.state
         self.records.append(
             StepRecord(

@@ -29,7 +29,8 @@ def check_data_intact(sim: Simulation, n_before: int, steps: int) -> None:
     records = sim.records
     for k in range(1, 6):
         r0, r1 = records[-k - 1], records[-k]
-        assert data.dx[-k] == pytest.approx(r1.x - r0.x, abs=5e-3) or r1.crashed
+        # (a crash puts the car back on the centre line after its record: skip the steps around one)
+        assert data.dx[-k] == pytest.approx(r1.x - r0.x, abs=5e-3) or r1.crashed or r0.crashed
 
 
 @pytest.mark.parametrize("fault", ["raise", "nan"])
