@@ -163,7 +163,7 @@ class _Recorder:
                 s_hint=kwargs.get("s_hint"),
                 previous=kwargs.get("previous"),
                 n_data=models.n_data,
-                params={name: getattr(models, name).params for name in ("gp_x", "gp_y", "gp_theta")},
+                params=models.params(),
             )
         )
         return self._inner.plan(state, models, config, **kwargs)

@@ -135,6 +135,10 @@ class DynamicsModels:
             gps[name] = GP.fit(data.inputs(name), data.targets(name), init=start, restarts=restarts, seed=seed + i)
         return cls(**gps)
 
+    def params(self) -> dict[str, GPParams]:
+        """The hyperparameters of each GP, by name (the inverse of `with_params`)."""
+        return {name: getattr(self, name).params for name in GP_NAMES}
+
     @classmethod
     def with_params(cls, data: Dataset, params: dict[str, GPParams]) -> "DynamicsModels":
         return cls(**{name: GP(data.inputs(name), data.targets(name), params[name]) for name in GP_NAMES})
@@ -161,7 +165,7 @@ def greedy_logdet_subset(data: Dataset, models: DynamicsModels, k: int) -> np.nd
     if k >= n:
         return np.arange(n)
     factors = []
-    for name in ("gp_x", "gp_y", "gp_theta"):
+    for name in GP_NAMES:
         gp = getattr(models, name)
         p = gp.params
         Z = data.inputs(name) / p.length_scales

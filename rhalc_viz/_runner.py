@@ -58,7 +58,8 @@ def write_trajectory_csv(records: list[StepRecord], path: Path) -> None:
     w = csv.writer(buf)
     w.writerow(TRAJECTORY_COLUMNS)
     for r in records:
-        w.writerow([getattr(r, c) if not isinstance(getattr(r, c), float) else f"{getattr(r, c):.6g}" for c in TRAJECTORY_COLUMNS])
+        values = (getattr(r, c) for c in TRAJECTORY_COLUMNS)
+        w.writerow([f"{v:.6g}" if isinstance(v, float) else v for v in values])
     with atomic_write(path) as f:
         f.write(buf.getvalue())
 

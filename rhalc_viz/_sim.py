@@ -480,10 +480,9 @@ class Simulation:
             self.message = f"step {self.step_index}: hyperparameter fit failed ({exc}); kept the previous models"
             if self.models is not None:
                 try:
-                    params = {n: getattr(self.models, n).params for n in ("gp_x", "gp_y", "gp_theta")}
-                    self.models = DynamicsModels.with_params(self.data, params)
-                except Exception:
-                    pass
+                    self.models = DynamicsModels.with_params(self.data, self.models.params())
+                except Exception:  # the newest rows stay in the dataset for the next refit
+                    self.faults["condition_failures"] += 1
 
     def _on_crash(self, track: Track) -> None:
         self.crashes.append((float(self.state[X]), float(self.state[Y])))
