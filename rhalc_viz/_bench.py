@@ -27,7 +27,11 @@ How the problems are made (everything seeded):
 * Objectives are compared through the controller's merit phi (`Controller._evaluate` +
   `set_constraints`): the SCP's `plan.merit`, and phi at IPOPT's inputs with its start's rows.
 
-Each problem is solved by the two SCP backends and by IPOPT back to back (the order rotates from
+The capture runs use kappa = 0 (the paper's formulation, which the IPOPT peer models); on the track
+modes a `native-kappa` row solves the same problems with the default uncertainty margins (kappa =
+DEFAULT_KAPPA), to show what the margins cost per step.
+
+Each problem is solved by the SCP backends and by IPOPT back to back (the order rotates from
 problem to problem) so that load from other processes hits all of them alike.
 """
 
@@ -44,7 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._controller import Controller, ControllerConfig, Plan
+from ._controller import DEFAULT_KAPPA, Controller, ControllerConfig, Plan
 from ._models import Dataset, DynamicsModels
 
 MODES = ("oed", "rhalc", "tracking")
@@ -181,7 +185,7 @@ def capture_run(scenario: str, seed: int, *, steps: int | None = None, racing_st
     """
     from ._sim import Simulation, SimConfig
 
-    sim = Simulation(SimConfig(scenario=scenario, seed=seed, steps=steps, horizon=H_CAPTURE))
+    sim = Simulation(SimConfig(scenario=scenario, seed=seed, steps=steps, horizon=H_CAPTURE, kappa=0.0))
     calls: list[dict] = []
     sim.controller = _Recorder(sim.controller, sim, calls)
     while not sim.done:
@@ -276,9 +280,17 @@ def merit_at(ctrl: Controller, U, problem: Problem, models, config, reference, c
     return float(ev.merit)
 
 
-def time_scp(ctrl: Controller, problem: Problem, models: DynamicsModels, horizon: int) -> tuple[Plan, float, float]:
-    """One `Controller.plan` call on the problem: the plan, wall seconds and CPU seconds."""
+KAPPA_SOLVER = "native-kappa"
+"""The native backend with the default uncertainty margins (track modes only)."""
+
+
+def time_scp(ctrl: Controller, problem: Problem, models: DynamicsModels, horizon: int,
+             kappa: float | None = None) -> tuple[Plan, float, float]:
+    """One `Controller.plan` call on the problem (with `kappa` instead of the captured one): the
+    plan, wall seconds and CPU seconds."""
     config, kwargs = problem.plan_args(horizon)
+    if kappa is not None:
+        config = dataclasses.replace(config, kappa=kappa)
     c0, t0 = time.process_time(), time.perf_counter()
     plan = ctrl.plan(problem.state, models, config, **kwargs)
     return plan, time.perf_counter() - t0, time.process_time() - c0
@@ -564,7 +576,8 @@ def run_config(mode: str, H: int, N: int, problems: list[Problem], models_for, c
                ipopt_problems: int | None = None, progress=None) -> dict[str, list[dict]]:
     """Solve every problem with each backend (and IPOPT when `peer_for` is given), interleaved,
     and return per-backend lists of per-problem records."""
-    solvers = list(ctrls) + (["ipopt"] if peer_for is not None else [])
+    solvers = list(ctrls) + ([KAPPA_SOLVER] if mode != "oed" and DEFAULT_KAPPA > 0 else []) + (
+        ["ipopt"] if peer_for is not None else [])
     records: dict[str, list[dict]] = {s: [] for s in solvers}
     with_ipopt = set(_spread(len(problems), ipopt_problems))
     gc.collect()
@@ -587,7 +600,8 @@ def run_config(mode: str, H: int, N: int, problems: list[Problem], models_for, c
                     success=out is not None and out["success"],
                     phi=math.nan if out is None else out["merit"]))
             else:
-                plan, seconds, cpu = time_scp(ctrls[name], problem, models, H)
+                kappa = DEFAULT_KAPPA if name == KAPPA_SOLVER else None
+                plan, seconds, cpu = time_scp(ctrls["native" if kappa else name], problem, models, H, kappa)
                 records[name].append(dict(
                     ms=seconds * 1e3, cpu_ms=cpu * 1e3, problem=i, where=f"{problem.source}/step{problem.step}",
                     iterations=plan.iterations, status=plan.status, qp_ms=plan.time_qp * 1e3,
@@ -622,6 +636,11 @@ def _rows(mode: str, H: int, N: int, records: dict[str, list[dict]], build_s: fl
                  status=r["status"], merit=_num(r.get("phi")))
             for r in recs
         ]
+        if name == KAPPA_SOLVER:
+            row["kappa"] = DEFAULT_KAPPA
+            row["time_ratio_vs_native"] = row["step_ms_median"] / native_ms if row["step_ms_median"] and native_ms else None
+            row["cpu_ratio_vs_native"] = (row["step_cpu_ms_median"] / native_cpu
+                                          if row["step_cpu_ms_median"] and native_cpu else None)
         if name == "cvxpy":
             diffs = [abs(r["phi"] - native_phi[r["problem"]]) / max(1.0, abs(native_phi[r["problem"]]))
                      for r in recs if np.isfinite(r["phi"]) and np.isfinite(native_phi.get(r["problem"], math.nan))]
@@ -670,7 +689,8 @@ def count_solves(problems, settings: BenchSettings, with_casadi: bool) -> int:
     n = 0
     for mode, H, N, probs, with_ipopt, cap in _jobs(problems, settings, with_casadi):
         k = len(probs)
-        n += k * len(SCP_BACKENDS) + ((k if cap is None else min(cap, k)) if with_ipopt else 0)
+        n += k * (len(SCP_BACKENDS) + (mode != "oed" and DEFAULT_KAPPA > 0))
+        n += (k if cap is None else min(cap, k)) if with_ipopt else 0
     return n
 
 
@@ -755,6 +775,9 @@ def format_table(rows: list[dict]) -> str:
         else:
             st = r["statuses"]
             notes = ", ".join(f"{k} {v}" for k, v in st.items())
+            if r["backend"] == KAPPA_SOLVER:
+                notes += (f"; kappa {r['kappa']:g}: time {_fmt(r['time_ratio_vs_native'], '.2f')}x native at kappa 0 "
+                          f"(cpu {_fmt(r['cpu_ratio_vs_native'], '.2f')}x)")
             if r.get("merit_vs_native_max") is not None:
                 notes += f"; |merit - native| <= {r['merit_vs_native_max']:.0e}"
         lines.append((r["mode"], r["backend"], str(r["H"]), str(r["N"]), str(r["problems"]),
@@ -786,6 +809,12 @@ def summarize(rows: list[dict]) -> list[str]:
             parts.append(f"{mode} {worst['step_ms_median']:.1f} (N={worst['N']}, cpu {_fmt(worst['step_cpu_ms_median'], '.1f')})")
         out.append(f"target {backend} median <= {target:g} ms/step at H=5, N<=150, worst N per mode: "
                    + ", ".join(parts) + (" -> MET" if ok else " -> NOT MET"))
+    sel = [r for r in rows if r["backend"] == KAPPA_SOLVER and r["time_ratio_vs_native"] is not None]
+    if sel:
+        worst = max(r["time_ratio_vs_native"] for r in sel)
+        out.append(f"target uncertainty margins (kappa {DEFAULT_KAPPA:g}) under 1.2x the time per step at kappa 0, same "
+                   "problems: " + ", ".join(f"{r['mode']} H{r['H']} N{r['N']} {r['time_ratio_vs_native']:.2f}x" for r in sel)
+                   + (" -> MET" if worst < 1.2 else " -> NOT MET"))
     parts, ok = [], True
     for r in rows:
         if r["backend"] != "ipopt" or r["objective_gap_median"] is None:

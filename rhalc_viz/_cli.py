@@ -12,6 +12,8 @@ from typing import Annotated, Literal, Union
 
 import tyro
 
+from ._controller import DEFAULT_KAPPA
+
 ScenarioName = Literal["online-al", "online-noal", "oed", "random", "race"]
 ObjectiveName = Literal["logdet", "marginal", "variance", "none"]
 
@@ -32,6 +34,8 @@ class Serve:
     """Seed of the initial data and the noise."""
     speed: float = 1.0
     """Simulated seconds per wall-clock second (0 = as fast as possible)."""
+    kappa: float = DEFAULT_KAPPA
+    """Uncertainty-aware track margins: kappa times the predicted position std (0 = the paper's)."""
     max_data: int = 300
     """Bound on the training set; beyond it the rows of largest joint entropy are kept."""
 
@@ -62,6 +66,9 @@ class Run:
     """Control horizon H."""
     v_ref: float = 1.0
     """Reference speed (m/s)."""
+    kappa: float = DEFAULT_KAPPA
+    """Uncertainty-aware track margins: each horizon step's borders move inwards by kappa times the
+    predicted position std along the track normal (0 = the paper's formulation)."""
     backend: Literal["native", "cvxpy"] = "native"
     """QP backend of the SCP."""
     max_data: int = 300
@@ -78,6 +85,8 @@ class Reproduce:
     """Parallel processes."""
     out: Path = Path("out/reproduce")
     """Folder for the runs, table.md, table.json and the figures; finished runs are not redone."""
+    kappas: tuple[float, ...] = ()
+    """More kappa values for the safety ablation (0 and the default are always run)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,7 +153,8 @@ def _dispatch(cmd) -> None:
         from .viewer import serve
 
         config = SimConfig(
-            scenario=cmd.scenario, track=cmd.track, seed=cmd.seed, endless=True, quality_every=10, max_data=cmd.max_data
+            scenario=cmd.scenario, track=cmd.track, seed=cmd.seed, kappa=cmd.kappa, endless=True, quality_every=10,
+            max_data=cmd.max_data,
         )
         serve(config, host=cmd.host, port=cmd.port, speed=cmd.speed)
     elif isinstance(cmd, Run):
@@ -163,6 +173,7 @@ def _dispatch(cmd) -> None:
             dataset=cmd.dataset,
             horizon=cmd.horizon,
             v_ref=cmd.v_ref,
+            kappa=cmd.kappa,
             backend=cmd.backend,
             max_data=cmd.max_data,
         )
@@ -173,7 +184,7 @@ def _dispatch(cmd) -> None:
             raise ValueError("--seeds and --jobs must be >= 1")
         from ._reproduce import reproduce
 
-        reproduce(cmd.seeds, cmd.jobs, cmd.out)
+        reproduce(cmd.seeds, cmd.jobs, cmd.out, kappas=cmd.kappas)
     elif isinstance(cmd, Bench):
         if cmd.soak:
             from ._soak import soak

@@ -28,6 +28,13 @@ Mode = Literal["rhalc", "tracking", "oed"]
 Objective = Literal["logdet", "marginal", "variance", "none"]
 Backend = Literal["native", "cvxpy"]
 
+DEFAULT_KAPPA = 0.0
+"""Default track-margin factor kappa (see `ControllerConfig.kappa`)."""
+MAX_TIGHTENING = 0.8
+"""The uncertainty margin takes at most this fraction of each horizon row's half corridor, so the
+tightened borders never cross (the car keeps a corridor to drive in however uncertain the models);
+uncertainty beyond it is penalised by rows of its own (`_Constraints`)."""
+
 
 @dataclasses.dataclass(frozen=True)
 class SCPParams:
@@ -90,6 +97,11 @@ class ControllerConfig:
     """Reference speed along the centre line (m/s)."""
     margin: float = 0.1
     """Distance kept from the track borders (m): the car's half width."""
+    kappa: float = DEFAULT_KAPPA
+    """Uncertainty-aware track margins (not in the paper): horizon row k's borders move inwards by
+    kappa times the std of the predicted position along the track normal, propagated to first order
+    from the GPs' joint posterior (`position_covariance`), at most MAX_TIGHTENING of the half
+    corridor, with the excess penalised. 0 = the paper's formulation."""
     area: tuple[float, float, float, float] = (-4.0, 4.0, -4.0, 4.0)
     """OED free area (x_min, x_max, y_min, y_max) in m."""
     scp: SCPParams = SCPParams()
@@ -107,6 +119,8 @@ class ControllerConfig:
             raise ValueError(f"gamma must be >= 0, got {self.gamma}")
         if self.dt <= 0:
             raise ValueError(f"dt must be positive, got {self.dt}")
+        if not (np.isfinite(self.kappa) and self.kappa >= 0):
+            raise ValueError(f"kappa must be a finite number >= 0, got {self.kappa}")
         if self.second_start not in ("auto", "best", "both", "never"):
             raise ValueError(f"second_start must be auto, best, both or never, got {self.second_start!r}")
         if self.mode not in ("rhalc", "tracking", "oed"):
@@ -157,7 +171,12 @@ class Plan:
     reference: np.ndarray | None = None
     """(H, 2) reference points r_{k+1} (track modes)."""
     half_planes: object | None = None
-    """The track half-planes used for this step (track modes)."""
+    """The track half-planes used for this step (track modes), tightened when kappa > 0."""
+    position_cov: np.ndarray | None = None
+    """(H, 2, 2) first-order covariance of the predicted positions p_1..p_H (`position_covariance`)
+    at the start the step's half-planes were built from."""
+    tightening: np.ndarray | None = None
+    """(H,) how far each row's borders were moved inwards (m); zeros when kappa = 0."""
 
     @property
     def time_total(self) -> float:
@@ -186,21 +205,69 @@ class _Eval:
     cost: float  # J
     violation: np.ndarray  # penalised rows g(U)
     merit: float
+    inputs: tuple  # the GP inputs (x_p, x_a) along the horizon
+    tightening: np.ndarray | None = None  # (H,) uncertainty margin of each horizon row
+    error_weights: tuple | None = None  # see _Constraints.tighten
+    normal_std: np.ndarray | None = None  # (H,) std of n_k . p_{k+1}
 
     def set_constraints(self, constraints: "_Constraints", config: "ControllerConfig") -> None:
-        self.violation = constraints.value(self.v, self.pos)
+        self.violation = constraints.value(self)
         penalty = config.scp.penalty * float(np.maximum(self.violation, 0.0).sum())
         self.merit = self.cost - config.info_weight * self.info + penalty
 
 
 class _Constraints:
-    """The penalised rows g = Mv v_{1..H} + Mp vec(p_{1..H}) - e <= 0, fixed for one control step."""
+    """The penalised rows g(U) = Mv v_{1..H} + Mp vec(p_{1..H}) + t(U) - e <= 0, fixed for one
+    control step. With kappa > 0 both border rows of horizon step k carry the uncertainty margin
+    t_k(U) = min(kappa * sigma_k(U), cap_k), sigma_k the std of n_k . p_{k+1} (`position_covariance`),
+    and H more rows kappa * sigma_k(U) - cap_k <= 0 penalise uncertainty beyond the cap (so the
+    margin never makes the borders cross, yet more uncertainty always costs)."""
 
-    def __init__(self, Mv, Mp, e):
+    def __init__(self, Mv, Mp, e, normal=None, kappa: float = 0.0, cap=None):
         self.Mv, self.Mp, self.e = Mv, Mp, e
+        self.normal, self.kappa, self.cap = normal, kappa, cap
+        if self.tightens:  # ... the 2H border rows, then the H excess rows, last
+            H = len(cap)
+            self.border_rows, self.excess_rows = slice(-3 * H, -H), slice(-H, None)
 
-    def value(self, v, pos):
-        return self.Mv @ v[1:] + self.Mp @ pos[1:].ravel() - self.e
+    @property
+    def tightens(self) -> bool:
+        return self.kappa > 0
+
+    def tighten(self, ev: _Eval) -> np.ndarray:
+        """t(U) at the rollout `ev` (stored on it with the error weights and sigma)."""
+        w = normal_error_weights(theta_lever(ev.lins, ev.theta), self.normal)
+        var = sum(np.einsum("kj,jl,kl->k", wg, lin.cov, wg) for wg, lin in zip(w, ev.lins))
+        ev.error_weights, ev.normal_std = w, np.sqrt(np.maximum(var, 0.0))
+        ev.tightening = np.minimum(self.kappa * ev.normal_std, self.cap)
+        return ev.tightening
+
+    def value(self, ev: _Eval) -> np.ndarray:
+        g = self.Mv @ ev.v[1:] + self.Mp @ ev.pos[1:].ravel() - self.e
+        if self.tightens:
+            g[self.border_rows] += np.tile(self.tighten(ev), 2)
+            g[self.excess_rows] += self.kappa * ev.normal_std
+        return g
+
+    def add_jacobian(self, G: np.ndarray, ev: _Eval, models, Dxp, Dxa, timer) -> None:
+        """G += d g / d du of the margin terms."""
+        d = self.sigma_jacobian(ev, models, Dxp, Dxa, timer) * self.kappa
+        active = self.kappa * ev.normal_std < self.cap
+        G[self.border_rows] += np.tile(np.where(active[:, None], d, 0.0), (2, 1))
+        G[self.excess_rows] += d
+
+    def sigma_jacobian(self, ev: _Eval, models, Dxp, Dxa, timer) -> np.ndarray:
+        """d sigma / d du, (H, 2H). Through the GP covariances at the horizon inputs; the lever of the
+        heading error (d mu / d theta) is held at its nominal value (it needs the mean's Hessian)."""
+        t0 = time.perf_counter()
+        w_x, w_y, w_th = ev.error_weights
+        xp, xa = ev.inputs
+        g_x = models.gp_x.quadratic_form_grad(xp, w_x)
+        g_y = models.gp_y.quadratic_form_grad(xp, w_y)
+        g_th = models.gp_theta.quadratic_form_grad(xa, w_th)
+        timer["gp"] += time.perf_counter() - t0
+        dvar = np.einsum("kmc,mcn->kn", g_x + g_y, Dxp) + np.einsum("kmc,mcn->kn", g_th, Dxa)
+        return dvar / (2.0 * np.maximum(ev.normal_std, 1e-12))[:, None]
 
 
 class Controller:
@@ -301,8 +368,9 @@ class Controller:
             starts.append(np.zeros((H, 2)))
         return [np.clip(U, self.car.u_min, self.car.u_max) for U in starts]
 
-    def _constraints(self, config, track, s_hint, nominal_pos) -> tuple[_Constraints, object]:
-        """Speed bounds and track half-planes (at the nominal positions) or the OED area box."""
+    def _constraints(self, config, planes) -> _Constraints:
+        """Speed bounds and the track half-planes `planes` (tightened by kappa times the position std,
+        at most MAX_TIGHTENING of each row's half corridor), or (OED) the area box."""
         H = config.horizon
         car = self.car
         eye = np.eye(H)
@@ -315,9 +383,7 @@ class Controller:
             sel_y = np.kron(eye, [0.0, 1.0])
             Mp_g = np.vstack([-sel_x, sel_x, -sel_y, sel_y])
             eg = np.concatenate([np.full(H, -x0), np.full(H, x1), np.full(H, -y0), np.full(H, y1)])
-            planes = None
         else:
-            planes = track.half_planes(nominal_pos, config.margin, s_hint)
             N = np.zeros((H, 2 * H))
             for k in range(H):
                 N[k, 2 * k : 2 * k + 2] = planes.normal[k]
@@ -326,7 +392,12 @@ class Controller:
         n_g = Mp_g.shape[0]
         Mv_all = np.vstack([Mv, np.zeros((n_g, H))])
         Mp_all = np.vstack([Mp_v, Mp_g])
-        return _Constraints(Mv_all, Mp_all, np.concatenate([ev, eg])), planes
+        if planes is None or config.kappa == 0:
+            return _Constraints(Mv_all, Mp_all, np.concatenate([ev, eg]))
+        cap = MAX_TIGHTENING * 0.5 * (planes.upper - planes.lower)
+        Mv_all = np.vstack([Mv_all, np.zeros((H, H))])
+        Mp_all = np.vstack([Mp_all, np.zeros((H, 2 * H))])
+        return _Constraints(Mv_all, Mp_all, np.concatenate([ev, eg, cap]), planes.normal, config.kappa, cap)
 
     def _evaluate(self, U, state, models, config, reference, constraints, timer) -> _Eval:
         """GP-mean rollout (paper eq. 10-11), information term, cost and merit phi (when the
@@ -335,7 +406,8 @@ class Controller:
         a, alpha = U[:, ACCEL], U[:, STEER]
         v = state[3] + dt * np.concatenate([[0.0], np.cumsum(a)])
         t0 = time.perf_counter()
-        lin_th = models.gp_theta.linearize(np.column_stack([v[:-1], alpha]))
+        xa = np.column_stack([v[:-1], alpha])
+        lin_th = models.gp_theta.linearize(xa)
         theta = state[2] + np.concatenate([[0.0], np.cumsum(lin_th.mean)])
         xp = np.column_stack([np.cos(theta[:-1]), np.sin(theta[:-1]), v[:-1], alpha])
         lin_x = models.gp_x.linearize(xp)
@@ -355,12 +427,12 @@ class Controller:
             q = np.asarray(config.q_weight)
             r = np.asarray(config.r_weight)
             cost = float(np.sum(U**2 * r) + np.sum((pos[1:] - reference) ** 2 * q))
-        ev = _Eval(U, v, theta, pos, lins, info, tuple(grads), cost, np.zeros(0), float("nan"))
+        ev = _Eval(U, v, theta, pos, lins, info, tuple(grads), cost, np.zeros(0), float("nan"), (xp, xa))
         if constraints is not None:
             ev.set_constraints(constraints, config)
         return ev
 
-    def _linear_model(self, ev: _Eval, config, reference, constraints):
+    def _linear_model(self, ev: _Eval, config, reference, constraints, models, timer):
         """Sensitivities of the rollout to du (paper eq. 6) and the QP data that do not depend on rho."""
         H, dt = config.horizon, config.dt
         nd = 2 * H
@@ -393,6 +465,8 @@ class Controller:
             w0 = np.concatenate([sq * (ev.pos[1:] - reference).ravel(), sr * ev.U.ravel()])
         T = Dxp[:, :3].reshape(3 * H, nd)
         G = constraints.Mv @ Dv[1:] + constraints.Mp @ Dp_flat
+        if constraints.tightens:
+            constraints.add_jacobian(G, ev, models, Dxp, Dxa, timer)
         h = -ev.violation
         return dict(W=W, w0=w0, c=-config.info_weight * c_info, T=T, G=G, h=h), (Dv, Dth, Dp)
 
@@ -404,7 +478,8 @@ class Controller:
     def _prepare(self, U0, state, models, config, track, s_hint, reference, timer):
         """Roll out a start; fix the penalised rows for the step at its nominal positions."""
         ev = self._evaluate(U0, state, models, config, reference, None, timer)
-        constraints, planes = self._constraints(config, track, s_hint, ev.pos[1:])
+        planes = None if config.mode == "oed" else track.half_planes(ev.pos[1:], config.margin, s_hint)
+        constraints = self._constraints(config, planes)
         ev.set_constraints(constraints, config)
         if not np.isfinite(ev.merit):
             raise FloatingPointError("the merit of the initial guess is not finite")
@@ -419,7 +494,7 @@ class Controller:
         accepted = rejected = 0
         trace = [ev.merit]
         status = "max-iterations"
-        base, _ = self._linear_model(ev, config, reference, constraints)
+        base, _ = self._linear_model(ev, config, reference, constraints, models, timer)
         u_star = ev.U.ravel()
         u_min, u_max = np.tile(car.u_min, H), np.tile(car.u_max, H)
         qp = None
@@ -459,11 +534,16 @@ class Controller:
             ev = cand
             trace.append(ev.merit)
             u_star = ev.U.ravel()
-            base, _ = self._linear_model(ev, config, reference, constraints)
+            base, _ = self._linear_model(ev, config, reference, constraints, models, timer)
             rho = trust_update(rho, ratio, p)
         return ev, j, accepted, rejected, rho, status, tuple(trace)
 
     def _make_plan(self, ev, iterations, accepted, rejected, rho, status, reference, planes, timer, t_start):
+        position_cov = tightening = None
+        if planes is not None:
+            position_cov = position_covariance(ev.lins, ev.theta)
+            tightening = np.zeros(len(ev.U)) if ev.tightening is None else ev.tightening
+            planes = planes.tightened(tightening)
         lin_x, lin_y, lin_th = ev.lins
         states = np.column_stack([ev.pos, ev.theta, ev.v])
         gp_mean = np.column_stack([lin_x.mean, lin_y.mean, lin_th.mean])
@@ -490,6 +570,8 @@ class Controller:
             status=status,
             reference=reference,
             half_planes=planes,
+            position_cov=position_cov,
+            tightening=tightening,
         )
 
 
@@ -500,6 +582,53 @@ def trust_update(rho: float, ratio: float, p: SCPParams) -> float:
     if ratio < p.r2:
         return rho
     return p.beta_succ * rho
+
+
+def theta_lever(lins, theta: np.ndarray) -> np.ndarray:
+    """Q_i = sum_{m<=i} c_m, c_m = (d mu_x / d theta, d mu_y / d theta) at horizon step m, shape (H, 2):
+    a heading error made before step j moves p_{k+1} by (Q_k - Q_j) per radian."""
+    lin_x, lin_y, _ = lins
+    th = np.asarray(theta)[:-1]
+    c, s = np.cos(th), np.sin(th)
+    return np.cumsum(np.column_stack([-s * lin_x.mean_grad[:, 0] + c * lin_x.mean_grad[:, 1],
+                                      -s * lin_y.mean_grad[:, 0] + c * lin_y.mean_grad[:, 1]]), axis=0)
+
+
+def normal_error_weights(Q: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(w_x, w_y, w_theta), each (H, H): n_k . d p_{k+1} = sum_j w_x[k, j] w_x,j + w_y[k, j] w_y,j
+    + w_theta[k, j] w_theta,j in the GP errors w (see `position_covariance`), so that its variance is
+    sum over the GPs of w[k] Sigma w[k]."""
+    H = len(normal)
+    upto = np.tril(np.ones((H, H)))
+    nq = normal @ Q.T  # [k, j] = n_k . Q_j
+    return normal[:, :1] * upto, normal[:, 1:] * upto, (np.diag(nq)[:, None] - nq) * np.tril(upto, -1)
+
+
+def position_covariance(lins, theta: np.ndarray) -> np.ndarray:
+    """(H, 2, 2) covariance of the predicted positions p_1..p_H of a GP-mean rollout, to first order.
+
+    The GP errors w_j = f(z_j) - mu(z_j) at the rollout's inputs z_0..z_{H-1} are jointly Gaussian
+    with each GP's latent posterior covariance (independent across the three GPs; the true
+    increments carry no process noise). Linearising the rollout around the mean (the error in theta
+    enters the next position increments through d mu_{x,y} / d theta = -sin(theta) d mu / d cos
+    + cos(theta) d mu / d sin; the inputs' own uncertainty is not fed back into the variances):
+
+        d theta_k = sum_{j<k} w_theta,j
+        d p_{k+1} = sum_{j<=k} w_p,j + sum_{j<k} (Q_k - Q_j) w_theta,j,   Q_i = sum_{m<=i} c_m,
+
+    with c_m = (d mu_x / d theta, d mu_y / d theta) at step m. Correlated errors at nearby inputs add
+    up, as a systematic model error does."""
+    lin_x, lin_y, lin_th = lins
+    Q = theta_lever(lins, theta)
+    sum_x = np.cumsum(np.cumsum(lin_x.cov, axis=0), axis=1).diagonal()  # 1^T S[:k+1, :k+1] 1
+    sum_y = np.cumsum(np.cumsum(lin_y.cov, axis=0), axis=1).diagonal()
+    H = len(Q)
+    out = np.zeros((H, 2, 2))
+    out[:, 0, 0], out[:, 1, 1] = sum_x, sum_y
+    for k in range(1, H):
+        C = Q[k] - Q[:k]  # (k, 2): coefficients of w_theta,0..k-1
+        out[k] += C.T @ lin_th.cov[:k, :k] @ C
+    return out
 
 
 def _information(objective: Objective, gp, lin) -> tuple[float, np.ndarray]:

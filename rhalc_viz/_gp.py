@@ -124,6 +124,8 @@ class Linearization:
     """d mu_i / d x_i, shape (M, d)."""
     var: np.ndarray
     """Latent posterior variance Sigma_ii, shape (M,)."""
+    cov: np.ndarray
+    """Latent joint posterior covariance Sigma(X*), shape (M, M); its diagonal is `var`."""
     var_grad: np.ndarray
     """d Sigma_ii / d x_i, shape (M, d)."""
     entropy: float
@@ -467,6 +469,28 @@ class GP:
         Vt = self._kcross(Xs * self._inv_l) @ self._Linv.T
         return self._params.signal_var - np.einsum("mn,mn->m", Vt, Vt)
 
+    def quadratic_form_grad(self, Xs, weights) -> np.ndarray:
+        """d (w_r^T Sigma(X*) w_r) / d X* for each weight vector w_r (rows of `weights`, (R, M)),
+        shape (R, M, d): the input gradient of the variance of sum_i w_ri f(x_i).
+
+        d/dx_i = 2 w_i [sum_j w_j dk(x_i, x_j)/dx_i - sum_n u_n dk(x_i, x_n)/dx_i],  u = K^-1 K(X, X*) w
+        (dk(x_i, x_i)/dx_i = 0 for the stationary kernel).
+        """
+        Xs = self._inputs(Xs)
+        w = np.atleast_2d(np.asarray(weights, dtype=float))
+        if w.shape[1] != Xs.shape[0]:
+            raise ValueError(f"weights must have shape (R, {Xs.shape[0]}), got {w.shape}")
+        Zs = Xs * self._inv_l
+        Ksx = self._kcross(Zs)
+        Kss = _se(Zs, Zs, self._params.signal_var)
+        u = w @ (Ksx @ self._Linv.T @ self._Linv)  # (R, N): rows of w^T K(X*, X) K^-1
+        Xs_l2 = Xs * self._inv_l2
+        P_ss = w[:, :, None] * w[:, None, :] * Kss
+        P_sx = w[:, :, None] * u[:, None, :] * Ksx
+        G_ss = P_ss @ Xs_l2 - P_ss.sum(axis=2)[:, :, None] * Xs_l2
+        G_sx = P_sx @ self._X_l2 - P_sx.sum(axis=2)[:, :, None] * Xs_l2
+        return 2.0 * (G_ss - G_sx)
+
     def entropy(self, Xs) -> float:
         """log det(Sigma(X*) + sn2 I) (paper eq. 2b)."""
         A = self.cov(Xs)
@@ -494,6 +518,7 @@ class GP:
         Wt = Vt @ self._Linv  # Ksx K^-1
         Kss = _se(Zs, Zs, sf2)
         A = Kss - Vt @ Vt.T
+        cov = A.copy()
         var = A.diagonal().copy()
         A.flat[:: m + 1] += sn2
         logdet, B = _logdet_and_inverse(A)
@@ -510,6 +535,7 @@ class GP:
             mean=Ksx @ self._alpha,
             mean_grad=G[0],
             var=var,
+            cov=cov,
             var_grad=-2.0 * G[1],
             entropy=logdet,
             entropy_grad=2.0 * (Gss - G[2]),

@@ -27,6 +27,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Callable
 
+from ._controller import DEFAULT_KAPPA
 from ._io import atomic_write, write_json
 from ._sim import SimConfig
 
@@ -53,17 +54,37 @@ PAPER_TABLE_I = {
 T_INTERVAL = "95 % t-interval of the mean over seeds: mean +- t(0.975, n-1) * sd / sqrt(n)"
 
 
+SAFETY_TRACKS = ("upenn", "ucb")
+"""Learning tracks of the kappa ablation: upenn (the online scenario's) and the Berkeley L-shape."""
+
+
 @dataclasses.dataclass(frozen=True)
 class Variant:
     scenario: str
     objective: str = "logdet"
+    kappa: float = DEFAULT_KAPPA
+    track: str | None = None
+    """Learning track (None = the scenario's)."""
 
     @property
     def name(self) -> str:
-        return self.scenario if self.objective == "logdet" else f"{self.scenario}-{self.objective}"
+        parts = [self.scenario]
+        if self.objective != "logdet":
+            parts.append(self.objective)
+        if self.track is not None:
+            parts.append(self.track)
+        if self.kappa != DEFAULT_KAPPA:
+            parts.append(f"kappa{self.kappa:g}")
+        return "-".join(parts)
+
+    def describe(self) -> str:
+        extra = [f"objective {self.objective}"] if self.objective != "logdet" else []
+        extra += [f"on {self.track}"] if self.track is not None else []
+        extra += [f"kappa {self.kappa:g}"] if self.kappa != DEFAULT_KAPPA else []
+        return self.scenario + (f" ({', '.join(extra)})" if extra else "")
 
 
-VARIANTS = (
+MAIN_VARIANTS = (
     # most expensive first, so that the pool does not end on one long run
     Variant("online-al"),
     Variant("online-al", "marginal"),
@@ -74,20 +95,45 @@ VARIANTS = (
 )
 
 
+def safety_variant(scenario: str, track: str, kappa: float) -> Variant:
+    """The online run learning on `track` with `kappa` (upenn is the scenario's own track)."""
+    return Variant(scenario, kappa=float(kappa), track=None if track == "upenn" else track)
+
+
+def _kappa_list(kappas) -> list[float]:
+    """The ablation's kappas: the given ones, 0 (the paper's formulation) and the default."""
+    return sorted({float(k) for k in (*kappas, 0.0, DEFAULT_KAPPA)})
+
+
+def variants(kappas=()) -> tuple[Variant, ...]:
+    """The main runs, then the kappa ablation's (AL and non-AL on each safety track, each kappa)."""
+    out = list(MAIN_VARIANTS)
+    for kappa in _kappa_list(kappas):
+        for track in SAFETY_TRACKS:
+            for scenario in ("online-al", "online-noal"):
+                v = safety_variant(scenario, track, kappa)
+                if v not in out:
+                    out.append(v)
+    return tuple(out)
+
+
+VARIANTS = variants()
+
+
 @dataclasses.dataclass(frozen=True)
 class RunSpec:
     variant: Variant
     seed: int
 
     def config(self) -> SimConfig:
-        return SimConfig(scenario=self.variant.scenario, seed=self.seed, objective=self.variant.objective)
+        v = self.variant
+        return SimConfig(scenario=v.scenario, seed=self.seed, objective=v.objective, kappa=v.kappa, track=v.track)
 
     def path(self, out: Path) -> Path:
         return Path(out) / "runs" / self.variant.name / f"seed{self.seed}"
 
     def describe(self) -> str:
-        obj = "" if self.variant.objective == "logdet" else f" (objective {self.variant.objective})"
-        return f"{self.variant.scenario}{obj} seed {self.seed}"
+        return f"{self.variant.describe()} seed {self.seed}"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -139,7 +185,9 @@ def load_metrics(path: Path, config: SimConfig | None = None) -> dict | None:
     if not isinstance(m, dict) or "model_quality" not in m:
         return None
     if config is not None and (
-        m.get("scenario") != config.scenario or m.get("seed") != config.seed or m.get("objective", "logdet") != config.objective
+        m.get("scenario") != config.scenario or m.get("seed") != config.seed
+        or m.get("objective", "logdet") != config.objective or m.get("kappa", 0.0) != config.kappa
+        or m.get("track") != config.track
     ):
         return None
     return m
@@ -158,9 +206,11 @@ def reproduce(
     run_fn: Callable[[SimConfig, Path], object] | None = None,
     mp_context: str = "spawn",
     figures: bool = True,
+    kappas=(0.0, DEFAULT_KAPPA),
 ) -> dict:
     """Run every scenario x `seeds` seeds with `jobs` processes into `out`, then write the tables
-    and figures; returns the content of table.json.
+    and figures; returns the content of table.json. `kappas`: the kappa ablation's values (the
+    default kappa is always among them).
 
     `run_fn(config, run_dir)` replaces `run_scenario` (tests); it must be a picklable top-level
     function. Finished runs (a readable metrics.json) are not redone.
@@ -173,7 +223,10 @@ def reproduce(
         raise ValueError("seeds and jobs must be >= 1")
     out = Path(out)
     run_fn = run_fn or _run_scenario
-    specs = [RunSpec(v, s) for v in VARIANTS for s in range(seeds)]
+    if any(not (math.isfinite(k) and k >= 0) for k in kappas):
+        raise ValueError(f"--kappas must be finite numbers >= 0, got {list(kappas)}")
+    all_variants = variants(kappas)
+    specs = [RunSpec(v, s) for v in all_variants for s in range(seeds)]
     todo = [sp for sp in specs if load_metrics(sp.path(out), sp.config()) is None]
     failures: dict[RunSpec, str] = {}
     # one BLAS thread per worker (set before the spawned workers import numpy)
@@ -212,18 +265,18 @@ def reproduce(
         bar.close()
     elapsed = time.perf_counter() - t_start
 
-    runs = {v: [load_metrics(RunSpec(v, s).path(out), RunSpec(v, s).config()) for s in range(seeds)] for v in VARIANTS}
-    walls = {v: [_wall(RunSpec(v, s).path(out)) for s in range(seeds)] for v in VARIANTS}
+    runs = {v: [load_metrics(RunSpec(v, s).path(out), RunSpec(v, s).config()) for s in range(seeds)] for v in all_variants}
+    walls = {v: [_wall(RunSpec(v, s).path(out)) for s in range(seeds)] for v in all_variants}
     missing = []
-    for v in VARIANTS:
+    for v in all_variants:
         for s in range(seeds):
             if runs[v][s] is None:
                 sp = RunSpec(v, s)
                 missing.append(
-                    {"scenario": v.scenario, "objective": v.objective, "seed": s,
+                    {"scenario": v.scenario, "objective": v.objective, "kappa": v.kappa, "track": v.track, "seed": s,
                      "reason": failures.get(sp, "no metrics.json (not run or interrupted)")}
                 )
-    table = build_table(runs, walls, seeds, jobs, missing)
+    table = build_table(runs, walls, seeds, jobs, missing, kappas)
     table["this_call"] = {"runs_done": len(todo), "runs_failed": len(failures), "wall_s": elapsed, "jobs": jobs}
     write_json(out / "table.json", table)
     with atomic_write(out / "table.md") as f:
@@ -316,7 +369,58 @@ SCP_PHASES = (
 )
 
 
-def build_table(runs: dict, walls: dict, seeds: int, jobs: int, missing: list) -> dict:
+def _learning_safety(m: dict | None, key: str):
+    if m is None:
+        return None
+    st = m.get("safety", {}).get("learning")
+    if st is None:  # a run without the learning phase's counts
+        return None
+    return st.get(key)
+
+
+def safety_block(ms: list) -> dict:
+    """The learning phase's safety over runs: crashes (the car's centre left the track; it is put
+    back on the centre line), steps with part of the body beyond a border, and the worst clearance
+    (distance of the centre from the nearer border; negative = outside)."""
+    per_seed = {key: [_learning_safety(m, key) for m in ms] for key in ("crashes", "steps_body_outside", "min_clearance")}
+    crashes = [c for c in per_seed["crashes"] if c is not None]
+    body = [b for b in per_seed["steps_body_outside"] if b is not None]
+    clearance = [c for c in per_seed["min_clearance"] if c is not None]
+    return {
+        "crashes": sum(crashes), "runs_with_crash": sum(c > 0 for c in crashes), "runs": len(crashes),
+        "steps_body_outside": sum(body), "runs_with_body_outside": sum(b > 0 for b in body),
+        "min_clearance_median": _percentile(clearance, 50), "min_clearance_min": min(clearance) if clearance else None,
+        "per_seed": per_seed,
+    }
+
+
+def _scp_median(ms: list, phase: str, key: str = "step_ms_median") -> float | None:
+    """Median across runs of each run's median SCP time (or iterations) in `phase`."""
+    xs = [float(st[key]) for m in ms if m is not None
+          for st in [m.get("scp", {}).get(phase)] if st and st.get(key) is not None]
+    return _percentile(xs, 50)
+
+
+def kappa_ablation(by_name: dict, kappas) -> dict:
+    """{track: {kappa: {AL, non-AL, AL_vs_nonAL}}} for the online runs of the kappa ablation."""
+    out = {}
+    for track in SAFETY_TRACKS:
+        out[track] = {}
+        for kappa in kappas:
+            arms = {label: by_name[safety_variant(sc, track, kappa).name]
+                    for label, sc in (("AL", "online-al"), ("non-AL", "online-noal"))}
+            entry = {"kappa": kappa}
+            for label, ms in arms.items():
+                entry[label] = {"safety": safety_block(ms), "quality": quality_block(ms),
+                                "learning_ms_median": _scp_median(ms, "learning"),
+                                "learning_iterations_median": _scp_median(ms, "learning", "iterations_median")}
+            ok, parts, data = _compare(entry["AL"]["quality"], entry["non-AL"]["quality"], "AL", "non-AL")
+            entry["AL_vs_nonAL"] = {"holds": ok, "evidence": "; ".join(parts), "data": data}
+            out[track][f"{kappa:g}"] = entry
+    return out
+
+
+def build_table(runs: dict, walls: dict, seeds: int, jobs: int, missing: list, kappas=(0.0, DEFAULT_KAPPA)) -> dict:
     by_name = {v.name: ms for v, ms in runs.items()}
 
     model_quality = {label: quality_block(by_name[sc]) for label, sc in MODEL_TYPES.items()}
@@ -332,13 +436,8 @@ def build_table(runs: dict, walls: dict, seeds: int, jobs: int, missing: list) -
             }
         return out
 
-    def learning_crashes(ms: list) -> dict:
-        per_seed = [None if m is None else int(m.get("learning_crashes", 0)) for m in ms]
-        got = [c for c in per_seed if c is not None]
-        return {"total": sum(got), "runs_with_crash": sum(c > 0 for c in got), "runs": len(got), "per_seed": per_seed}
-
     races = {label: race_counts(by_name[sc], TRACKS[sc]) for label, sc in MODEL_TYPES.items()}
-    crashes_learning = {label: learning_crashes(by_name[sc]) for label, sc in MODEL_TYPES.items()}
+    learning_safety = {label: safety_block(by_name[sc]) for label, sc in MODEL_TYPES.items()}
 
     # With no information term gamma weighs nothing: online-al with objective none *is* online-noal
     # (the same configuration, bit for bit), so that run is not repeated.
@@ -347,7 +446,7 @@ def build_table(runs: dict, walls: dict, seeds: int, jobs: int, missing: list) -
     }
     ablation = {obj: quality_block(by_name[n]) for obj, n in abl_names.items()}
     ablation_races = {obj: race_counts(by_name[n], ("upenn", "ucb")) for obj, n in abl_names.items()}
-    ablation_learning_crashes = {obj: learning_crashes(by_name[n]) for obj, n in abl_names.items()}
+    ablation_learning_safety = {obj: safety_block(by_name[n]) for obj, n in abl_names.items()}
 
     scp_ms, scp_detail = {}, {}
     for label, sources, _paper in SCP_PHASES:
@@ -376,12 +475,14 @@ def build_table(runs: dict, walls: dict, seeds: int, jobs: int, missing: list) -
         "interval": T_INTERVAL,
         "model_quality": model_quality,
         "races": races,
-        "learning_crashes": crashes_learning,
+        "learning_safety": learning_safety,
         "scp_ms": scp_ms,
         "scp_ms_detail": scp_detail,
         "ablation": ablation,
         "ablation_races": ablation_races,
-        "ablation_learning_crashes": ablation_learning_crashes,
+        "ablation_learning_safety": ablation_learning_safety,
+        "default_kappa": DEFAULT_KAPPA,
+        "kappa_ablation": kappa_ablation(by_name, _kappa_list(kappas)),
         "wall_s": wall,
         "projection": {
             "per_seed_all_variants_s": per_seed_cost,
@@ -421,7 +522,7 @@ def _compare(a: dict, b: dict, name_a: str, name_b: str) -> tuple[bool, list[str
 
 
 def claims(table: dict) -> dict:
-    q, races, lc = table["model_quality"], table["races"], table["learning_crashes"]
+    q, races, lc = table["model_quality"], table["races"], table["learning_safety"]
     out = {}
 
     for key, (a, b) in {"a_OE_vs_RE": ("OE", "RE"), "a_AL_vs_nonAL": ("AL", "non-AL")}.items():
@@ -455,10 +556,22 @@ def claims(table: dict) -> dict:
         }
     out["b_AL_learning_safe"] = {
         "claim": "AL keeps the car on the track while it learns (paper: 'the safety condition is guaranteed')",
-        "holds": lc["AL"]["runs"] > 0 and lc["AL"]["total"] == 0,
-        "evidence": (f"crashes during learning: AL {lc['AL']['total']} in {lc['AL']['runs_with_crash']}/{lc['AL']['runs']} runs; "
-                     f"non-AL {lc['non-AL']['total']} in {lc['non-AL']['runs_with_crash']}/{lc['non-AL']['runs']} runs"),
+        "holds": lc["AL"]["runs"] > 0 and lc["AL"]["crashes"] == 0,
+        "evidence": (f"kappa {DEFAULT_KAPPA:g}: crashes during learning: AL {lc['AL']['crashes']} in "
+                     f"{lc['AL']['runs_with_crash']}/{lc['AL']['runs']} runs; "
+                     f"non-AL {lc['non-AL']['crashes']} in {lc['non-AL']['runs_with_crash']}/{lc['non-AL']['runs']} runs"),
     }
+    for track, by_kappa in table["kappa_ablation"].items():
+        paper, ours = by_kappa["0"], by_kappa[f"{DEFAULT_KAPPA:g}"]
+        al = ours["AL"]["safety"]
+        out[f"safe_{track}"] = {
+            "claim": (f"learning on {track} with the default kappa {DEFAULT_KAPPA:g}, AL leaves the track in at most "
+                      "10 % of the runs and its data stay better than gamma 0's (not in the paper)"),
+            "holds": al["runs"] > 0 and 10 * al["runs_with_crash"] <= al["runs"] and ours["AL_vs_nonAL"]["holds"],
+            "evidence": (f"AL runs with a learning crash: {al['runs_with_crash']}/{al['runs']} "
+                         f"(kappa 0: {paper['AL']['safety']['runs_with_crash']}/{paper['AL']['safety']['runs']}); "
+                         f"vs gamma 0 at kappa {DEFAULT_KAPPA:g}: {ours['AL_vs_nonAL']['evidence']}"),
+        }
 
     abl = table["ablation"]
     ok_m, parts_m, data_m = _compare(abl["logdet"], abl["marginal"], "logdet", "marginal")
@@ -495,6 +608,15 @@ def _n(block: dict) -> int:
     return sum(v is not None for v in block["gp_x"]["rmse"]["per_seed"])
 
 
+def _safety_rows(blocks: dict) -> list[str]:
+    rows = ["| model | runs with a crash | crashes | runs with the body outside | steps body outside "
+            "| worst clearance (m), median / min |", "|---|---|---|---|---|---|"]
+    for label, c in blocks.items():
+        rows.append(f"| {label} | {c['runs_with_crash']}/{c['runs']} | {c['crashes']} | {c['runs_with_body_outside']}/{c['runs']} "
+                    f"| {c['steps_body_outside']} | {_f(c['min_clearance_median'])} / {_f(c['min_clearance_min'])} |")
+    return rows
+
+
 def _quality_rows(blocks: dict, paper: dict | None) -> list[str]:
     head = "| model | source | GP_x RMSE | GP_x MAE | GP_y RMSE | GP_y MAE | GP_θ RMSE | GP_θ MAE |"
     rows = [head, "|" + "---|" * 8]
@@ -529,11 +651,10 @@ def render_markdown(t: dict) -> str:
     add("")
     add("Offline models (OE, RE) race one lap from rest on each track. For AL / non-AL, `upenn` is the learning "
         "lap (a crash counts only in its racing part, after learning stops) and `ucb` is the test lap.\n")
-    add("Crashes while collecting data (initial + learning phases; the car is put back on the centre line and goes on):\n")
-    add("| model | crashes | runs with a crash | runs |")
-    add("|---|---|---|---|")
-    for label, c in t["learning_crashes"].items():
-        add(f"| {label} | {c['total']} | {c['runs_with_crash']} | {c['runs']} |")
+    add(f"Safety while learning (learning phase, kappa {t['default_kappa']:g}; after a crash the car is put back on the "
+        "centre line and goes on). Body outside: steps with part of the car beyond a border. Clearance: the car "
+        "centre's distance from the nearer border, worst step of a run (negative = outside).\n")
+    L.extend(_safety_rows(t["learning_safety"]))
     add("")
 
     add("## SCP time per control step\n")
@@ -556,9 +677,39 @@ def render_markdown(t: dict) -> str:
     add("| objective | upenn completed / crashed / runs | ucb completed / crashed / runs | crashes while learning (runs with one) |")
     add("|---|---|---|---|")
     for obj, tracks in t["ablation_races"].items():
-        u, c, lc = tracks["upenn"], tracks["ucb"], t["ablation_learning_crashes"][obj]
+        u, c, lc = tracks["upenn"], tracks["ucb"], t["ablation_learning_safety"][obj]
         add(f"| {obj} | {u['completed']} / {u['crashed']} / {u['runs']} | {c['completed']} / {c['crashed']} / {c['runs']} "
-            f"| {lc['total']} ({lc['runs_with_crash']}/{lc['runs']}) |")
+            f"| {lc['crashes']} ({lc['runs_with_crash']}/{lc['runs']}) |")
+    add("")
+
+    add("## Safe active learning: the kappa ablation (not in the paper)\n")
+    add("Learning on each track (50 initial points, 100 learning steps, then the rest of the lap and a test lap on "
+        "ucb) with the track borders of every horizon step moved inwards by kappa times the predicted position std "
+        f"along the track normal; kappa 0 is the paper's formulation, {t['default_kappa']:g} the default. "
+        "AL = gamma 10, non-AL = gamma 0.\n")
+    add("| track | kappa | arm | runs with a crash | crashes | steps body outside | worst clearance (m), median / min "
+        "| GP_x RMSE | GP_y RMSE | GP_θ RMSE | SCP ms/step learning | iterations |")
+    add("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for track, by_kappa in t["kappa_ablation"].items():
+        for key, e in by_kappa.items():
+            for arm in ("AL", "non-AL"):
+                sf, q = e[arm]["safety"], e[arm]["quality"]
+                add(f"| {track} | {key} | {arm} | {sf['runs_with_crash']}/{sf['runs']} | {sf['crashes']} | "
+                    f"{sf['steps_body_outside']} | {_f(sf['min_clearance_median'])} / {_f(sf['min_clearance_min'])} | "
+                    + " | ".join(_cell(q[gp]["rmse"]) for gp in GPS)
+                    + f" | {_f(e[arm]['learning_ms_median'], 1)} | {_f(e[arm]['learning_iterations_median'], 0)} |")
+    add("")
+    for track, by_kappa in t["kappa_ablation"].items():
+        base, ours = by_kappa["0"]["AL"]["learning_ms_median"], by_kappa[f"{t['default_kappa']:g}"]["AL"]["learning_ms_median"]
+        if base and ours:
+            add(f"- Cost on {track}: AL's SCP step while learning, median over runs, {ours:.1f} ms at kappa "
+                f"{t['default_kappa']:g} vs {base:.1f} ms at kappa 0 ({ours / base - 1:+.0%}).")
+    add("")
+    add("AL against non-AL at the same kappa (lower RMSE in the mean and in most paired seeds):\n")
+    for track, by_kappa in t["kappa_ablation"].items():
+        for key, e in by_kappa.items():
+            verdict = "better" if e["AL_vs_nonAL"]["holds"] else "not better on every GP"
+            add(f"- {track}, kappa {key}: AL data {verdict}: {e['AL_vs_nonAL']['evidence']}.")
     add("")
 
     add("## The paper's claims\n")
@@ -584,11 +735,12 @@ def render_markdown(t: dict) -> str:
     if not t["missing"]:
         add("None: every run finished.")
     else:
-        add("| scenario | objective | seed | reason |")
+        add("| scenario | variant | seed | reason |")
         add("|---|---|---|---|")
         for m in t["missing"]:
             reason = str(m["reason"]).replace("|", "\\|").replace("\n", " ")
-            add(f"| {m['scenario']} | {m['objective']} | {m['seed']} | {reason} |")
+            add(f"| {m['scenario']} | {m['objective']}, kappa {m['kappa']:g}{', ' + m['track'] if m['track'] else ''} "
+                f"| {m['seed']} | {reason} |")
         add("")
         add("Means and intervals above are over the runs that finished; rerun the same command to redo the missing ones.")
     add("")

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ._car import CarParams, THETA, V, X, Y, features_p, step as car_step
-from ._controller import Backend, Controller, ControllerConfig, Objective, Plan, SCPParams
+from ._controller import DEFAULT_KAPPA, Backend, Controller, ControllerConfig, Objective, Plan, SCPParams
 from ._models import Dataset, DynamicsModels, greedy_logdet_subset
 from ._pilot import lookahead_distance, pure_pursuit_steer, speed_loop
 from ._quality import model_quality
@@ -24,6 +24,8 @@ from ._scenarios import Phase, Scenario, make_scenario
 from ._track import Track
 
 
+KAPPA_MAX = 5.0
+"""Upper end of kappa from the app's commands."""
 RECORDS_KEPT_ENDLESS = 5000
 """Step records (and SCP statistics) an endless run keeps: the app's plots and trail need far fewer."""
 
@@ -46,6 +48,9 @@ class SimConfig:
     """Information term: logdet (the paper's exact entropy), marginal, variance or none."""
     v_ref: float = 1.0
     """Reference speed (m/s)."""
+    kappa: float = DEFAULT_KAPPA
+    """Uncertainty-aware track margins: the borders of each horizon step move inwards by kappa times
+    the predicted position std along the track normal (0 = the paper's formulation)."""
     horizon: int = 5
     """Control horizon H."""
     backend: Backend = "native"
@@ -81,6 +86,8 @@ class SimConfig:
             raise ValueError(f"steps (--steps) must be >= 0, got {self.steps}")
         if not 0 < self.v_ref <= CarParams().v_max:
             raise ValueError(f"v_ref (--v-ref) must be in (0, {CarParams().v_max}], got {self.v_ref}")
+        if not (math.isfinite(self.kappa) and self.kappa >= 0):
+            raise ValueError(f"kappa (--kappa) must be a finite number >= 0, got {self.kappa}")
         if self.noise_std < 0 or self.refit_every < 1:
             raise ValueError("noise_std must be >= 0 and refit_every >= 1")
         if self.max_data < 10:
@@ -167,6 +174,7 @@ class Snapshot:
     gamma: float
     objective: str
     v_ref: float
+    kappa: float
     horizon: int
     done: bool
     crashes: tuple[tuple[float, float], ...]
@@ -209,6 +217,8 @@ class Simulation:
                     self.objective = value
                 else:
                     self.message = f"ignored unknown objective {value!r}"
+            elif name == "kappa":
+                self.kappa = float(np.clip(np.nan_to_num(value), 0.0, KAPPA_MAX))
             elif name == "v_ref":
                 self.v_ref = float(np.clip(value, 0.1, self.car.v_max))
             elif name == "horizon":
@@ -231,6 +241,7 @@ class Simulation:
         self.controller = Controller(config.backend, self.car)
         self.objective = config.objective
         self.v_ref = config.v_ref
+        self.kappa = config.kappa
         self.horizon = config.horizon
         self.gamma_override: float | None = None
         self.learning_override: bool | None = None
@@ -254,7 +265,7 @@ class Simulation:
         self.crashes: list[tuple[float, float]] = []
         self.faults = {"fallbacks": 0, "fit_failures": 0, "condition_failures": 0, "callback_errors": 0}
         self.races: dict[str, dict] = {}
-        self.learning_crashes = 0
+        self.safety: dict[str, dict] = {}
         self.pruned_rows = 0
         self.message = ""
         self._phase_stats: dict[str, dict[str, list]] = {}
@@ -378,7 +389,10 @@ class Simulation:
             self.s, lateral = proj.s, proj.lateral
             self.lap_progress += track.wrap_delta(self.s, prev_s)
             self.lap_lateral.append(lateral)
-            crashed = bool(track.is_outside(x1[[X, Y]], self.s))
+            w_left, w_right = track.half_widths(self.s)
+            clearance = w_left - lateral if lateral >= 0 else w_right + lateral
+            crashed = clearance < 0
+            self._count_safety(clearance)
         self._record(plan, crashed, lateral)
         if crashed:
             self._on_crash(track)
@@ -416,6 +430,7 @@ class Simulation:
             horizon=self.horizon,
             v_ref=self.v_ref,
             margin=self.car.width / 2,
+            kappa=self.kappa,
             area=self.area if phase.track is None else ControllerConfig.area,
             scp=self.config.scp,
         )
@@ -488,13 +503,21 @@ class Simulation:
         self.crashes.append((float(self.state[X]), float(self.state[Y])))
         if self.phase.name in ("racing", "test") and self.lap_crash is None:
             self.lap_crash = (self.lap_steps, float(self.s))
-        if self.phase.name in ("initial", "learning"):
-            self.learning_crashes += 1
+        self.safety[self.phase.name]["crashes"] += 1
         # Put the car back on the centre line, heading along the track, and go on.
         f = track.frame(self.s)
         self.state = np.array([f.point[0], f.point[1], math.atan2(f.tangent[1], f.tangent[0]), min(self.state[V], 0.5)])
         self.plan = None
         self.message = f"step {self.step_index}: crash at s = {self.s:.1f} m"
+
+    def _count_safety(self, clearance: float) -> None:
+        """Per phase: steps, steps with part of the car's body beyond a border, the worst clearance."""
+        st = self.safety.setdefault(
+            self.phase.name, {"steps": 0, "crashes": 0, "steps_body_outside": 0, "min_clearance": math.inf}
+        )
+        st["steps"] += 1
+        st["steps_body_outside"] += int(clearance < self.car.width / 2)
+        st["min_clearance"] = min(st["min_clearance"], float(clearance))
 
     def _watch_stall(self) -> None:
         """Count consecutive steps at a standstill (a stalled race lap is given up)."""
@@ -576,6 +599,7 @@ class Simulation:
             gamma=self.gamma,
             objective=self.objective,
             v_ref=self.v_ref,
+            kappa=self.kappa,
             horizon=self.horizon,
             done=self.done,
             crashes=tuple(self.crashes),
@@ -612,12 +636,15 @@ class Simulation:
         return {
             "scenario": self.config.scenario,
             "seed": self.config.seed,
+            "track": self.config.track,
             "objective": self.objective,
             "n_data": len(self.data),
             "model_quality": quality,
             "races": self.races,
             "scp": self.scp_stats(),
-            "learning_crashes": self.learning_crashes,
+            "learning_crashes": self.safety.get("learning", {}).get("crashes", 0),
+            "safety": self.safety,
+            "kappa": self.kappa,
             "pruned_rows": self.pruned_rows,
             "faults": dict(self.faults),
         }

@@ -159,6 +159,13 @@ class HalfPlanes:
     upper: np.ndarray
     """n_k . c_k + (w_left - margin), shape (H,)."""
 
+    def tightened(self, by: np.ndarray) -> "HalfPlanes":
+        """Both borders of row k moved inwards by by[k] >= 0, at most to the middle of the row."""
+        by = np.minimum(np.asarray(by, dtype=float), 0.5 * (self.upper - self.lower))
+        if np.any(~(by >= 0)):
+            raise ValueError(f"tightening must be finite and >= 0, got {by}")
+        return HalfPlanes(self.normal, self.lower + by, self.upper - by)
+
 
 # --------------------------------------------------------------------------------------------
 # Geometry back ends. Each gives, for s already wrapped into [0, L):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from rhalc_viz import _bench
-from rhalc_viz._controller import Controller
+from rhalc_viz._controller import DEFAULT_KAPPA, Controller
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +40,12 @@ def test_rows_have_the_documented_keys(problems):
     settings = _bench.BenchSettings(seeds=(0,), per_seed=1, configs=((5, 25),), ipopt_configs=((5, 25),))
     rows, extra = _bench.bench_rows(problems, settings, with_casadi)
     backends = {"native", "cvxpy"} | ({"ipopt"} if with_casadi else set())
-    assert {(r["mode"], r["backend"]) for r in rows} == {(m, b) for m in _bench.MODES for b in backends}
+    margins = {(m, _bench.KAPPA_SOLVER) for m in ("rhalc", "tracking")} if DEFAULT_KAPPA > 0 else set()
+    assert {(r["mode"], r["backend"]) for r in rows} == {(m, b) for m in _bench.MODES for b in backends} | margins
+    assert sum(r["problems"] for r in rows) == _bench.count_solves(problems, settings, with_casadi)
+    for r in rows:
+        if r["backend"] == _bench.KAPPA_SOLVER:
+            assert r["kappa"] == DEFAULT_KAPPA and r["time_ratio_vs_native"] > 0
     for r in rows:
         assert set(_bench.ROW_KEYS) <= set(r)
         assert r["H"] == 5 and r["N"] == 25 and r["problems"] == 1

@@ -45,9 +45,9 @@ def test_linearised_rollout_matches_finite_differences(models, rng, ucb):
     ref = ucb.reference(0.0, 1.0, 0.2, 5)
     timer = {"gp": 0.0, "qp": 0.0}
     ev = ctrl._evaluate(U, state, models, cfg, ref, None, timer)
-    constraints, _ = ctrl._constraints(cfg, ucb, 0.0, ev.pos[1:])
+    constraints = ctrl._constraints(cfg, ucb.half_planes(ev.pos[1:], cfg.margin, 0.0))
     ev.set_constraints(constraints, cfg)
-    base, (Dv, Dth, Dp) = ctrl._linear_model(ev, cfg, ref, constraints)
+    base, (Dv, Dth, Dp) = ctrl._linear_model(ev, cfg, ref, constraints, models, timer)
     h = 1e-3  # the fitted GPs are ill-conditioned (noise_var ~1e-6): smaller steps drown in roundoff
     for i in range(10):
         dU = np.zeros(10)

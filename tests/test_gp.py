@@ -349,3 +349,21 @@ def test_gp_is_immutable(rng):
         gp.X[0, 0] = 1.0
     with pytest.raises(AttributeError):
         gp.params.noise_var = 1.0
+
+
+@pytest.mark.parametrize("dim,n", [(2, 5), (4, 50)])
+def test_quadratic_form_gradient_matches_finite_differences(dim, n, rng):
+    X = rng.normal(size=(n, dim))
+    gp = GP(X, np.sin(X).sum(axis=1), GPParams(rng.uniform(0.5, 2.0, dim), 1.3, 1e-3))
+    Xs = rng.normal(size=(4, dim))
+    W = rng.normal(size=(3, 4))
+    grad = gp.quadratic_form_grad(Xs, W)
+    h = 1e-6
+    for r in range(3):
+        f = lambda Z: W[r] @ gp.cov(Z) @ W[r]  # noqa: E731
+        for i in range(4):
+            for c in range(dim):
+                E = np.zeros_like(Xs)
+                E[i, c] = h
+                fd = (f(Xs + E) - f(Xs - E)) / (2 * h)
+                assert grad[r, i, c] == pytest.approx(fd, rel=1e-5, abs=1e-8)

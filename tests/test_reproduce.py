@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from rhalc_viz import _reproduce as R
+from rhalc_viz._controller import DEFAULT_KAPPA
 from rhalc_viz._io import write_json
 
 T_975_DF2 = 4.302652729911275
@@ -19,20 +20,33 @@ BASE = {"oed": 1.0, "random": 2.0, "online-al": 1.5, "online-noal": 3.0}
 ABL = {"logdet": 0.0, "marginal": 0.5, "variance": 0.7, "none": 1.5}
 
 
-def _rmse(scenario: str, objective: str, seed: int, gp_index: int) -> float:
-    """Seeded, known numbers: OE gp_x rmse over seeds 0, 1, 2 is exactly 1, 2, 3."""
-    if scenario == "online-al":
-        return BASE[scenario] + ABL[objective] + seed + 0.1 * gp_index
-    return BASE[scenario] + seed + 0.1 * gp_index
+def _rmse(config, gp_index: int) -> float:
+    """Seeded, known numbers: OE gp_x rmse over seeds 0, 1, 2 is exactly 1, 2, 3; kappa costs AL 0.1 per unit,
+    learning on ucb adds 0.05."""
+    extra = 0.05 * (config.track == "ucb")
+    if config.scenario == "online-al":
+        return BASE["online-al"] + ABL[config.objective] + 0.1 * config.kappa + config.seed + 0.1 * gp_index + extra
+    return BASE[config.scenario] + config.seed + 0.1 * gp_index + extra
+
+
+def key(config) -> str:
+    return f"{config.scenario}:{config.objective}:{config.kappa:g}:{config.track or 'default'}:{config.seed}"
+
+
+def _learning_crashes(config) -> int:
+    """AL crashes once per run at kappa 0, never with kappa > 0; non-AL in odd seeds."""
+    if config.scenario == "online-al":
+        return int(config.kappa == 0)
+    return int(config.scenario == "online-noal" and config.seed % 2 == 1)
 
 
 def fake_run(config, out: Path) -> None:
     """Writes a metrics.json of the documented shape (and a tiny trajectory.csv); counts its calls."""
     calls = Path(os.environ["RHALC_FAKE_CALLS"])
     calls.mkdir(parents=True, exist_ok=True)
-    (calls / f"{config.scenario}-{config.objective}-{config.seed}-{os.getpid()}-{len(list(calls.iterdir()))}").touch()
+    (calls / f"{key(config)}:{os.getpid()}:{len(list(calls.iterdir()))}").touch()
     fail = os.environ.get("RHALC_FAKE_FAIL", "")
-    if fail == f"{config.scenario}:{config.objective}:{config.seed}":
+    if fail == key(config):
         (out / "dataset.npz").write_bytes(b"half written")
         raise RuntimeError("injected failure")
     offline = config.scenario in ("oed", "random")
@@ -47,12 +61,16 @@ def fake_run(config, out: Path) -> None:
                "iterations_median": 3.0, "fallbacks": 0} for i, p in enumerate(phases)}
     if config.scenario == "random":
         del scp["learning"]  # random inputs: no SCP while learning
+    if config.scenario == "online-al":
+        scp["learning"]["step_ms_median"] += 2.0 * config.kappa
+    crashes = _learning_crashes(config)
+    safety = {"learning": {"steps": 100, "crashes": crashes, "steps_body_outside": 3 * crashes,
+                           "min_clearance": -0.1 if crashes else 0.05 + 0.01 * config.seed}}
     metrics = {
         "scenario": config.scenario, "seed": config.seed, "objective": config.objective, "n_data": 75,
-        "model_quality": {gp: {"rmse": _rmse(config.scenario, config.objective, config.seed, i),
-                               "mae": 10 * _rmse(config.scenario, config.objective, config.seed, i)}
-                          for i, gp in enumerate(R.GPS)},
-        "races": races, "scp": scp, "learning_crashes": 1 if config.scenario == "online-al" else 0,
+        "kappa": config.kappa, "track": config.track,
+        "model_quality": {gp: {"rmse": _rmse(config, i), "mae": 10 * _rmse(config, i)} for i, gp in enumerate(R.GPS)},
+        "races": races, "scp": scp, "learning_crashes": crashes, "safety": safety,
         "faults": {"fallbacks": 0, "fit_failures": 0, "condition_failures": 0, "callback_errors": 0},
     }
     track_rows = []
@@ -136,12 +154,47 @@ def test_schema_statistics_and_claims(env):
     assert c["a_OE_vs_RE"]["holds"] and c["a_AL_vs_nonAL"]["holds"] and c["c_logdet_best"]["holds"]
     assert c["b_OE_finish"]["holds"] and c["b_AL_finish"]["holds"]
     assert c["b_RE_crash_more"]["holds"] and c["b_nonAL_crash_more"]["holds"]
-    assert not c["b_AL_learning_safe"]["holds"]
+    assert c["b_AL_learning_safe"]["holds"] == (DEFAULT_KAPPA > 0)
+    assert on_disk["learning_safety"]["non-AL"] == {
+        "crashes": 1, "runs_with_crash": 1, "runs": 3, "steps_body_outside": 3, "runs_with_body_outside": 1,
+        "min_clearance_median": pytest.approx(0.05), "min_clearance_min": -0.1,
+        "per_seed": {"crashes": [0, 1, 0], "steps_body_outside": [0, 3, 0], "min_clearance": [0.05, -0.1, 0.07]}}
     assert c["a_OE_vs_RE"]["data"]["gp_x"]["wins"] == 3
     assert on_disk["missing"] == []
     md = (out / "table.md").read_text()
     assert "t-interval" in md and "| OE | paper | 0.050 | 0.151 |" in md and "does not hold" in md
     assert len(_calls(env)) == 3 * len(R.VARIANTS)
+
+
+def test_kappa_ablation(env):
+    out = env / "rep"
+    table = _go(out, kappas=(0.5,))
+    variants = R.variants((0.5,))
+    assert len(_calls(env)) == 3 * len(variants)
+    abl = table["kappa_ablation"]
+    kappas = sorted({0.0, 0.5, DEFAULT_KAPPA})
+    assert set(abl) == {"upenn", "ucb"}
+    for track, by_kappa in abl.items():
+        assert list(by_kappa) == [f"{k:g}" for k in kappas]
+        for k in kappas:
+            e = by_kappa[f"{k:g}"]
+            al, nal = e["AL"], e["non-AL"]
+            assert al["safety"]["runs_with_crash"] == (3 if k == 0 else 0) and al["safety"]["runs"] == 3
+            assert nal["safety"]["per_seed"]["crashes"] == [0, 1, 0]
+            offset = 0.05 * (track == "ucb")
+            assert al["quality"]["gp_x"]["rmse"]["per_seed"] == pytest.approx([1.5 + 0.1 * k + s + offset for s in range(3)])
+            assert al["learning_ms_median"] == pytest.approx(11.0 + 2.0 * k)
+            assert e["AL_vs_nonAL"]["holds"]
+    # upenn at the default kappa is the main online-al run itself
+    assert abl["upenn"][f"{DEFAULT_KAPPA:g}"]["AL"]["quality"] == table["model_quality"]["AL"]
+    for track in ("upenn", "ucb"):
+        assert table["claims"][f"safe_{track}"]["holds"] == (DEFAULT_KAPPA > 0)
+    md = (out / "table.md").read_text()
+    assert "## Safe active learning: the kappa ablation" in md and "| ucb | 0.5 | AL | 0/3 |" in md
+    # a run of the ablation is found again by its kappa and track
+    assert (out / "runs" / "online-noal-ucb-kappa0.5" / "seed2" / "metrics.json").is_file()
+    _go(out, kappas=(0.5,))
+    assert len(_calls(env)) == 3 * len(variants)
 
 
 def test_resume_does_not_redo_finished_runs_but_redoes_interrupted(env):
@@ -160,8 +213,8 @@ def test_resume_does_not_redo_finished_runs_but_redoes_interrupted(env):
     _go(out, seeds=2)
     calls = _calls(env)
     assert len(calls) == n + 2
-    assert sum(c.startswith("oed-logdet-1-") for c in calls) == 2
-    assert sum(c.startswith("online-al-marginal-0-") for c in calls) == 2
+    assert sum(c.startswith(f"oed:logdet:{DEFAULT_KAPPA:g}:default:1:") for c in calls) == 2
+    assert sum(c.startswith(f"online-al:marginal:{DEFAULT_KAPPA:g}:default:0:") for c in calls) == 2
     assert (run / "metrics.json").is_file() and not (run / "stale.txt").exists()  # redone from scratch
     # more seeds later: only the new ones run
     _go(out, seeds=3)
@@ -169,12 +222,13 @@ def test_resume_does_not_redo_finished_runs_but_redoes_interrupted(env):
 
 
 def test_failing_run_is_reported_and_others_go_on(env, monkeypatch, capsys):
-    monkeypatch.setenv("RHALC_FAKE_FAIL", "online-noal:logdet:1")
+    monkeypatch.setenv("RHALC_FAKE_FAIL", f"online-noal:logdet:{DEFAULT_KAPPA:g}:default:1")
     out = env / "rep"
     table = _go(out, seeds=3)
     assert len(_calls(env)) == 3 * len(R.VARIANTS)  # every run was attempted
     assert table["missing"] == [
-        {"scenario": "online-noal", "objective": "logdet", "seed": 1, "reason": "RuntimeError: injected failure"}
+        {"scenario": "online-noal", "objective": "logdet", "kappa": DEFAULT_KAPPA, "track": None, "seed": 1,
+         "reason": "RuntimeError: injected failure"}
     ]
     assert "online-noal seed 1: RuntimeError: injected failure" in capsys.readouterr().err
     nal = table["model_quality"]["non-AL"]["gp_x"]["rmse"]

@@ -14,7 +14,7 @@ import types
 import numpy as np
 import pytest
 
-from rhalc_viz._sim import SimConfig
+from rhalc_viz._sim import KAPPA_MAX, SimConfig
 from rhalc_viz.viewer import ViewerApp
 from rhalc_viz.viewer import _geometry as geo
 from rhalc_viz.viewer._gui import gamma_from_scale, round_sig, scale_from_gamma
@@ -111,6 +111,16 @@ def test_gamma_from_gui_applies_at_next_step(app):
     assert app.sim.snapshot().gamma == 2.5
     assert app.sim.controller_config().gamma == 2.5
     assert math.isclose(app.panel.gamma_scale.value, scale_from_gamma(2.5))
+
+
+def test_kappa_from_gui_applies_at_next_step(app):
+    app.panel.kappa.value = 1.5
+    step_once(app)
+    assert app.sim.snapshot().kappa == 1.5
+    assert app.sim.controller_config().kappa == 1.5
+    app.panel.kappa.value = 9.0  # beyond the slider: clamped
+    step_once(app)
+    assert app.sim.snapshot().kappa == KAPPA_MAX and app.panel.kappa.value == KAPPA_MAX
 
 
 def test_gamma_log_slider_sets_gamma(app):

@@ -25,7 +25,7 @@ import viser
 
 from .._car import CarParams
 from .._scenarios import SCENARIO_NAMES
-from .._sim import SimConfig, Snapshot, StepRecord
+from .._sim import KAPPA_MAX, SimConfig, Snapshot, StepRecord
 from .._track import available_tracks
 from . import _heatmap
 from ._loop import SPEEDS, speed_label
@@ -172,6 +172,11 @@ class ControlPanel:
                                              hint="Add each step's observation to the GP data.")
             self.objective = gui.add_dropdown("objective", OBJECTIVES, initial_value=snap.objective,
                                               hint="Information term of the controller.")
+            self.kappa = gui.add_slider(
+                "kappa", 0.0, KAPPA_MAX, 0.05, float(snap.kappa),
+                hint="Uncertainty-aware track margins: the borders move inwards by kappa times the predicted "
+                     "position std along the track normal (0 = the paper's formulation).",
+            )
             self.v_ref = gui.add_slider("v_ref (m/s)", 0.1, CarParams().v_max, 0.05, float(snap.v_ref))
             self.horizon = gui.add_slider("horizon H", HORIZON_RANGE[0], HORIZON_RANGE[1], 1,
                                           int(min(max(snap.horizon, HORIZON_RANGE[0]), HORIZON_RANGE[1])))
@@ -247,6 +252,7 @@ class ControlPanel:
         self.gamma_scale.on_update(g(self._on_gamma_scale))
         self.learning.on_update(g(self._on_learning))
         self.objective.on_update(g(self._on_objective))
+        self.kappa.on_update(g(self._on_kappa))
         self.v_ref.on_update(g(self._on_v_ref))
         self.horizon.on_update(g(self._on_horizon))
         for name, box in self.layers.items():
@@ -309,6 +315,7 @@ class ControlPanel:
             base, scenario=scenario, track=track, gamma=None, dataset=dataset,
             objective=self.objective.value if self.objective.value in OBJECTIVES else base.objective,
             v_ref=float(clamp(self.v_ref.value, 0.1, CarParams().v_max)),
+            kappa=float(clamp(self.kappa.value, 0.0, KAPPA_MAX)),
             horizon=int(clamp(self.horizon.value, *HORIZON_RANGE)),
         )
 
@@ -341,6 +348,12 @@ class ControlPanel:
             self._set(self.objective, self.app.sim.snapshot().objective)
             raise ValueError(f"objective {value!r} is not one of {', '.join(OBJECTIVES)}")
         self._post("objective", value)
+
+    def _on_kappa(self, event: viser.GuiEvent) -> None:
+        kappa = clamp(self.kappa.value, 0.0, KAPPA_MAX)
+        if kappa != self.kappa.value:
+            self._set(self.kappa, kappa)
+        self._post("kappa", kappa)
 
     def _on_v_ref(self, event: viser.GuiEvent) -> None:
         v = clamp(self.v_ref.value, 0.1, CarParams().v_max)
@@ -407,6 +420,8 @@ class ControlPanel:
             self._set(self.learning, snap.learning)
         if idle("objective", self.objective) and self.objective.value != snap.objective:
             self._set(self.objective, snap.objective)
+        if idle("kappa", self.kappa) and not math.isclose(self.kappa.value, snap.kappa):
+            self._set(self.kappa, float(snap.kappa))
         if idle("v_ref", self.v_ref) and not math.isclose(self.v_ref.value, snap.v_ref):
             self._set(self.v_ref, float(snap.v_ref))
         if idle("horizon", self.horizon) and self.horizon.value != snap.horizon:
@@ -429,6 +444,8 @@ class ControlPanel:
             ("step", f"{snap.step} (t = {snap.time:.1f} s)" + ("  **paused**" if self.app.loop.paused else "")),
             ("phase", f"{snap.phase} on {where}, lap {snap.lap}" + ("  (done)" if snap.done else "")),
             ("gamma / learning", f"{snap.gamma:g} / {'on' if snap.learning else 'off'} ({snap.objective})"),
+            ("kappa", f"{snap.kappa:g}" + ("" if plan is None or plan.tightening is None or not np.any(plan.tightening)
+                                           else f" (borders in by up to {np.max(plan.tightening) * 100:.0f} cm)")),
             ("N data", f"{snap.n_data} ({int(np.sum(snap.data_collected))} collected)"),
         ]
         if plan is not None:

@@ -1,0 +1,217 @@
+"""Uncertainty-aware track margins (kappa) and the safety counts of a run."""
+
+import math
+
+import numpy as np
+import pytest
+
+import rhalc_viz._controller as controller_module
+from rhalc_viz._car import CarParams, features_a, features_p, step, true_increments
+from rhalc_viz._controller import MAX_TIGHTENING, Controller, ControllerConfig, position_covariance
+from rhalc_viz._models import Dataset, DynamicsModels
+from rhalc_viz._sim import SimConfig, Simulation
+from rhalc_viz._track import Track
+
+CAR = CarParams()
+
+
+def weak_models(n: int = 30, seed: int = 0) -> DynamicsModels:
+    """GPs from weakly exciting data (slow, almost straight), so that the horizon below is uncertain."""
+    rng = np.random.default_rng(seed)
+    xp = features_p(rng.uniform(-0.5, 0.5, n), rng.uniform(0.2, 1.0, n), rng.uniform(-0.1, 0.1, n))
+    dx, dy, dth = true_increments(xp, 0.2, CAR)
+    noise = 1e-3 * rng.normal(size=(3, n))
+    return DynamicsModels.fit(Dataset(xp, dx + noise[0], dy + noise[1], dth + noise[2], np.zeros(n, bool)), seed=seed)
+
+
+@pytest.fixture(scope="module")
+def models() -> DynamicsModels:
+    return weak_models()
+
+
+@pytest.fixture(scope="module")
+def ucb() -> Track:
+    return Track.from_name("ucb")
+
+
+def start_state(track: Track, s: float = 1.0, v: float = 0.8) -> np.ndarray:
+    f = track.frame(s)
+    return np.array([f.point[0], f.point[1], math.atan2(f.tangent[1], f.tangent[0]), v])
+
+
+U_TURN = np.column_stack([np.full(5, 0.6), np.linspace(0.2, 0.45, 5)])
+"""Speeding up into a turn: inputs beyond the weak data."""
+
+
+def prepare(models, track, kappa, U=U_TURN, state=None, config=None):
+    """The controller's start at inputs U: (rollout, constraints, untightened half-planes, tightened ones)."""
+    ctrl = Controller()
+    cfg = config or ControllerConfig(mode="rhalc", kappa=kappa)
+    state = start_state(track) if state is None else state
+    s = track.project(state[:2]).s
+    ev, constraints, planes = ctrl._prepare(U, state, models, cfg, track, s, track.reference(s, 1.0, 0.2, 5),
+                                            {"gp": 0.0, "qp": 0.0})
+    tight = planes if ev.tightening is None else planes.tightened(ev.tightening)
+    return ev, constraints, planes, tight
+
+
+def test_position_covariance_matches_a_finite_difference_jacobian(models, rng):
+    """Independent check: perturb each GP increment of the rollout by w and difference the positions;
+    Cov(p) = J blockdiag(Sigma_x, Sigma_y, Sigma_theta) J^T."""
+    ctrl = Controller()
+    cfg = ControllerConfig(mode="oed")
+    state = np.array([0.1, -0.3, 0.7, 0.6])
+    U = np.column_stack([rng.uniform(-1, 1, 5), rng.uniform(-0.4, 0.4, 5)])
+    ev = ctrl._evaluate(U, state, models, cfg, None, None, {"gp": 0.0, "qp": 0.0})
+    H = 5
+    v = ev.v
+
+    def rollout(w):  # w: (3, H) added to the GP means of dx, dy, dtheta
+        x, y, th = state[0], state[1], state[2]
+        out = []
+        for k in range(H):
+            dth = models.gp_theta.mean(features_a(v[k:k + 1], U[k:k + 1, 1]))[0] + w[2, k]
+            zp = features_p(np.array([th]), v[k:k + 1], U[k:k + 1, 1])
+            x += models.gp_x.mean(zp)[0] + w[0, k]
+            y += models.gp_y.mean(zp)[0] + w[1, k]
+            th += dth
+            out.append((x, y))
+        return np.array(out).ravel()
+
+    h = 1e-6
+    J = np.empty((2 * H, 3 * H))
+    for i in range(3 * H):
+        e = np.zeros(3 * H)
+        e[i] = h
+        J[:, i] = (rollout(e.reshape(3, H)) - rollout(-e.reshape(3, H))) / (2 * h)
+    S = np.zeros((3 * H, 3 * H))
+    for g, lin in enumerate(ev.lins):
+        S[g * H:(g + 1) * H, g * H:(g + 1) * H] = lin.cov
+    full = J @ S @ J.T
+    expected = np.array([full[2 * k:2 * k + 2, 2 * k:2 * k + 2] for k in range(H)])
+    np.testing.assert_allclose(position_covariance(ev.lins, ev.theta), expected, rtol=1e-5, atol=1e-12)
+
+
+def test_tightened_half_planes_lie_inside_the_untightened(models, ucb):
+    ev0, _, plain, same = prepare(models, ucb, 0.0)
+    assert ev0.tightening is None and same is plain
+    for kappa in (0.5, 2.0, 50.0):
+        ev, _, planes, tight = prepare(models, ucb, kappa)
+        np.testing.assert_array_equal(planes.lower, plain.lower)
+        np.testing.assert_array_equal(tight.normal, plain.normal)
+        assert np.all(tight.lower >= plain.lower) and np.all(tight.upper <= plain.upper)
+        by = ev.tightening
+        assert np.all(by > 0)
+        np.testing.assert_allclose(tight.lower - plain.lower, by, atol=1e-12)
+        np.testing.assert_allclose(plain.upper - tight.upper, by, atol=1e-12)
+        # sigma from the error weights = sqrt(n^T P n) from the (finite-difference checked) covariance
+        cov = position_covariance(ev.lins, ev.theta)
+        std = np.sqrt(np.einsum("ki,kij,kj->k", plain.normal, cov, plain.normal))
+        room = 0.5 * (plain.upper - plain.lower)
+        np.testing.assert_allclose(by, np.minimum(kappa * std, MAX_TIGHTENING * room), rtol=1e-9)
+        assert np.all(tight.upper - tight.lower >= 2 * (1 - MAX_TIGHTENING) * room - 1e-12)  # never crossed
+    ev, _, _, _ = prepare(models, ucb, 50.0)
+    assert np.any(np.isclose(ev.tightening, MAX_TIGHTENING * 0.3, rtol=1e-12))  # ucb: 0.4 m - the car's 0.1 m
+
+
+def test_margins_shrink_as_data_are_added_at_the_horizon_inputs(models, ucb):
+    kappa = 1.0
+    state = start_state(ucb)
+    ev, _, _, _ = prepare(models, ucb, kappa, state=state)
+    # the true car's increments at the horizon's inputs (the nominal states and planned inputs)
+    states = np.column_stack([ev.pos, ev.theta, ev.v])[:-1]
+    xp = features_p(states[:, 2], states[:, 3], U_TURN[:, 1])
+    increments = [step(x, u, 0.2, CAR) - x for x, u in zip(states, U_TURN)]
+    dx, dy, dth = np.array(increments)[:, :3].T
+    learned = models
+    margins = [ev.tightening]
+    for k in range(5):
+        learned = learned.condition_on(xp[k], dx[k], dy[k], dth[k])
+        margins.append(prepare(learned, ucb, kappa, state=state)[0].tightening)
+    for earlier, later in zip(margins, margins[1:]):
+        assert np.all(later <= earlier * (1 + 1e-9))
+    assert np.all(margins[-1] < 0.5 * margins[0])
+
+
+@pytest.mark.parametrize("scale", [0.5, 1.0])
+def test_margin_jacobian_matches_finite_differences(models, ucb, scale):
+    """The QP's rows carry d (kappa sigma) / d u: the H excess rows always, the border rows where the
+    margin is below its cap. Only the heading-error lever (d mu / d theta) is held fixed, which costs
+    a few per cent here."""
+    ctrl = Controller()
+    U = scale * U_TURN
+    kappa = 1.0
+    ev, constraints, planes, _ = prepare(models, ucb, kappa, U=U)
+    state = start_state(ucb)
+    ref = ucb.reference(ucb.project(state[:2]).s, 1.0, 0.2, 5)
+    timer = {"gp": 0.0, "qp": 0.0}
+    cfg = ControllerConfig(mode="rhalc", kappa=kappa)
+    with_margin, _ = ctrl._linear_model(ev, cfg, ref, constraints, models, timer)
+    plain, _ = ctrl._linear_model(ev, cfg, ref, ctrl._constraints(ControllerConfig(kappa=0.0), planes), models, timer)
+    J = with_margin["G"][-5:]
+    active = (kappa * ev.normal_std < constraints.cap)[:, None]
+    border = with_margin["G"][:-5] - plain["G"]
+    np.testing.assert_allclose(border[-10:], np.tile(np.where(active, J, 0.0), (2, 1)), atol=1e-15)
+    assert np.all(border[:-10] == 0)  # the speed rows
+    h = 1e-6
+    F = np.empty((5, 10))
+    for i in range(10):
+        E = np.zeros(10)
+        E[i] = h
+        E = E.reshape(5, 2)
+        up = ctrl._evaluate(U + E, state, models, cfg, ref, constraints, timer).normal_std
+        down = ctrl._evaluate(U - E, state, models, cfg, ref, constraints, timer).normal_std
+        F[:, i] = kappa * (up - down) / (2 * h)
+    assert np.linalg.norm(J - F) < 0.1 * np.linalg.norm(F)
+
+
+def test_kappa_zero_is_the_untightened_plan_exactly(models, ucb, monkeypatch):
+    """kappa = 0 plans on the plain half-planes with no margin rows; and kappa enters only through the
+    margins: with the position std forced to zero a kappa > 0 plan is the kappa = 0 plan."""
+    state = start_state(ucb)
+    plan0 = Controller().plan(state, models, ControllerConfig(mode="rhalc", kappa=0.0), track=ucb, s_hint=1.0)
+    assert plan0.status != "fallback" and np.all(plan0.tightening == 0)
+    ev, constraints, plain, _ = prepare(models, ucb, 0.0, U=np.zeros((5, 2)), state=state)
+    assert not constraints.tightens and constraints.e.size == 4 * 5  # speed and border rows only
+    planned = Controller().plan(state, models, ControllerConfig(mode="rhalc", kappa=2.0), track=ucb, s_hint=1.0)
+    assert np.any(planned.tightening > 0)
+    width = planned.half_planes.upper - planned.half_planes.lower
+    assert np.all(width < plan0.half_planes.upper - plan0.half_planes.lower)
+    monkeypatch.setattr(controller_module, "normal_error_weights", lambda Q, normal: (np.zeros((5, 5)),) * 3)
+    blind = Controller().plan(state, models, ControllerConfig(mode="rhalc", kappa=2.0), track=ucb, s_hint=1.0)
+    assert np.all(blind.tightening == 0)
+    np.testing.assert_allclose(blind.inputs, plan0.inputs, atol=1e-7)
+    assert blind.merit == pytest.approx(plan0.merit, rel=1e-9) and blind.iterations == plan0.iterations
+    np.testing.assert_array_equal(blind.half_planes.lower, plan0.half_planes.lower)
+    np.testing.assert_array_equal(blind.half_planes.upper, plan0.half_planes.upper)
+
+
+def test_kappa_is_validated():
+    with pytest.raises(ValueError, match="kappa"):
+        ControllerConfig(kappa=-1.0)
+    with pytest.raises(ValueError, match="--kappa"):
+        SimConfig(kappa=float("nan"))
+
+
+def test_safety_counts_match_the_trajectory(ucb):
+    """Crashes and steps with the body over a border, per phase, recounted from the step records."""
+    sim = Simulation(SimConfig(scenario="online-al", track="ucb", steps=40, kappa=0.0, seed=3))
+    sim.run(max_steps=90)
+    sim.post("learning", True)
+    counted: dict[str, dict] = {}
+    for r in sim.records:
+        st = counted.setdefault(r.phase, {"steps": 0, "crashes": 0, "steps_body_outside": 0, "min_clearance": math.inf})
+        w_left, w_right = ucb.half_widths(r.s)
+        clearance = w_left - r.lateral if r.lateral >= 0 else w_right + r.lateral
+        st["steps"] += 1
+        st["crashes"] += int(r.crashed)
+        st["steps_body_outside"] += int(clearance < CAR.width / 2)
+        st["min_clearance"] = min(st["min_clearance"], clearance)
+        assert r.crashed == (clearance < 0)
+    assert set(counted) == set(sim.safety) >= {"initial", "learning"}
+    for phase, st in counted.items():
+        got = sim.safety[phase]
+        assert {k: got[k] for k in ("steps", "crashes", "steps_body_outside")} == {
+            k: st[k] for k in ("steps", "crashes", "steps_body_outside")}
+        assert got["min_clearance"] == pytest.approx(st["min_clearance"], abs=1e-12)
+    assert sim.metrics()["learning_crashes"] == counted["learning"]["crashes"]
