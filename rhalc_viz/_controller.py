@@ -28,8 +28,11 @@ Mode = Literal["rhalc", "tracking", "oed"]
 Objective = Literal["logdet", "marginal", "variance", "none"]
 Backend = Literal["native", "cvxpy"]
 
-DEFAULT_KAPPA = 0.0
-"""Default track-margin factor kappa (see `ControllerConfig.kappa`)."""
+DEFAULT_KAPPA = 3.0
+"""Default track-margin factor kappa (see `ControllerConfig.kappa`), chosen from the kappa ablation of
+`reproduce` (online-al, gamma 10, 10 seeds): runs that left the track while learning, upenn / ucb,
+were 7 / 7 at kappa 0, 4 / 0 at kappa 2, 0 / 0 at kappa 3 and 4 / - at kappa 4, where the excess
+penalty starts to dominate the step (README, "Safe active learning")."""
 MAX_TIGHTENING = 0.8
 """The uncertainty margin takes at most this fraction of each horizon row's half corridor, so the
 tightened borders never cross (the car keeps a corridor to drive in however uncertain the models);
@@ -220,10 +223,13 @@ class _Constraints:
     """The penalised rows g(U) = Mv v_{1..H} + Mp vec(p_{1..H}) + t(U) - e <= 0, fixed for one
     control step. With kappa > 0 both border rows of horizon step k carry the uncertainty margin
     t_k(U) = min(kappa * sigma_k(U), cap_k), sigma_k the std of n_k . p_{k+1} (`position_covariance`),
-    and H more rows kappa * sigma_k(U) - cap_k <= 0 penalise uncertainty beyond the cap (so the
-    margin never makes the borders cross, yet more uncertainty always costs)."""
+    and H more rows kappa * sigma_k(U) - allowed_k <= 0 penalise uncertainty beyond what the cap
+    absorbs, allowed_k = max(cap_k, kappa * sigma_k of the pure-pursuit start): the margin never makes
+    the borders cross, more uncertainty than the cap always costs, except as much as plain tracking
+    would meet anyway (a turn into headings or steering the data do not cover yet)."""
 
     def __init__(self, Mv, Mp, e, normal=None, kappa: float = 0.0, cap=None):
+        # e holds allowed_k for the excess rows
         self.Mv, self.Mp, self.e = Mv, Mp, e
         self.normal, self.kappa, self.cap = normal, kappa, cap
         if self.tightens:  # ... the 2H border rows, then the H excess rows, last
@@ -236,9 +242,7 @@ class _Constraints:
 
     def tighten(self, ev: _Eval) -> np.ndarray:
         """t(U) at the rollout `ev` (stored on it with the error weights and sigma)."""
-        w = normal_error_weights(theta_lever(ev.lins, ev.theta), self.normal)
-        var = sum(np.einsum("kj,jl,kl->k", wg, lin.cov, wg) for wg, lin in zip(w, ev.lins))
-        ev.error_weights, ev.normal_std = w, np.sqrt(np.maximum(var, 0.0))
+        ev.error_weights, ev.normal_std = normal_std(ev, self.normal)
         ev.tightening = np.minimum(self.kappa * ev.normal_std, self.cap)
         return ev.tightening
 
@@ -302,12 +306,14 @@ class Controller:
                 raise FloatingPointError("the state is not finite")
             if config.mode != "oed" and track is None:
                 raise ValueError(f"mode {config.mode!r} needs a track")
-            starts = self._starts(state, config, track, s_hint, previous, guess)
+            starts, pursuit = self._starts(state, config, track, s_hint, previous, guess)
             reference = None
             if config.mode != "oed":
                 s_t = track.project(state[:2], s_hint).s
                 reference = track.reference(s_t, config.v_ref, config.dt, config.horizon)
-            prepared = [self._prepare(U0, state, models, config, track, s_hint, reference, timer) for U0 in starts]
+            rollouts = [self._evaluate(U0, state, models, config, reference, None, timer) for U0 in starts]
+            baseline = None if pursuit is None else rollouts[pursuit]
+            prepared = [self._prepare(ev, config, track, s_hint, baseline) for ev in rollouts]
             policy = config.second_start
             if policy == "auto":
                 policy = "both" if state[3] < 0.5 * config.v_ref else "best"
@@ -362,15 +368,18 @@ class Controller:
             starts.append(np.array(guess, dtype=float).reshape(H, 2))
         elif previous is not None and previous.inputs.shape == (H, 2) and np.all(np.isfinite(previous.inputs)):
             starts.append(previous.shifted())
+        pursuit = None
         if track is not None and config.mode != "oed" and (config.second_start != "never" or not starts):
+            pursuit = len(starts)
             starts.append(pursuit_inputs(state, track, s_hint, config.v_ref, config.dt, H, self.car))
         if not starts:  # OED with no warm start: cruise straight at the current speed
             starts.append(np.zeros((H, 2)))
-        return [np.clip(U, self.car.u_min, self.car.u_max) for U in starts]
+        return [np.clip(U, self.car.u_min, self.car.u_max) for U in starts], pursuit
 
-    def _constraints(self, config, planes) -> _Constraints:
+    def _constraints(self, config, planes, baseline: _Eval | None = None) -> _Constraints:
         """Speed bounds and the track half-planes `planes` (tightened by kappa times the position std,
-        at most MAX_TIGHTENING of each row's half corridor), or (OED) the area box."""
+        at most MAX_TIGHTENING of each row's half corridor, more uncertainty than the pure-pursuit
+        start `baseline` has penalised), or (OED) the area box."""
         H = config.horizon
         car = self.car
         eye = np.eye(H)
@@ -395,9 +404,11 @@ class Controller:
         if planes is None or config.kappa == 0:
             return _Constraints(Mv_all, Mp_all, np.concatenate([ev, eg]))
         cap = MAX_TIGHTENING * 0.5 * (planes.upper - planes.lower)
+        allowed = cap if baseline is None else np.maximum(cap, config.kappa * normal_std(baseline, planes.normal)[1])
         Mv_all = np.vstack([Mv_all, np.zeros((H, H))])
         Mp_all = np.vstack([Mp_all, np.zeros((H, 2 * H))])
-        return _Constraints(Mv_all, Mp_all, np.concatenate([ev, eg, cap]), planes.normal, config.kappa, cap)
+        return _Constraints(Mv_all, Mp_all, np.concatenate([ev, eg, allowed]), planes.normal,
+                            config.kappa, cap)
 
     def _evaluate(self, U, state, models, config, reference, constraints, timer) -> _Eval:
         """GP-mean rollout (paper eq. 10-11), information term, cost and merit phi (when the
@@ -475,11 +486,11 @@ class Controller:
             self._qps[shape] = BACKENDS[self.backend](*shape)
         return self._qps[shape]
 
-    def _prepare(self, U0, state, models, config, track, s_hint, reference, timer):
-        """Roll out a start; fix the penalised rows for the step at its nominal positions."""
-        ev = self._evaluate(U0, state, models, config, reference, None, timer)
+    def _prepare(self, ev, config, track, s_hint, baseline=None):
+        """Fix the penalised rows for the step at the nominal positions of the start rollout `ev`;
+        `baseline` (the pure-pursuit start's rollout) sets how much uncertainty the track itself asks for."""
         planes = None if config.mode == "oed" else track.half_planes(ev.pos[1:], config.margin, s_hint)
-        constraints = self._constraints(config, planes)
+        constraints = self._constraints(config, planes, baseline)
         ev.set_constraints(constraints, config)
         if not np.isfinite(ev.merit):
             raise FloatingPointError("the merit of the initial guess is not finite")
@@ -582,6 +593,13 @@ def trust_update(rho: float, ratio: float, p: SCPParams) -> float:
     if ratio < p.r2:
         return rho
     return p.beta_succ * rho
+
+
+def normal_std(ev: _Eval, normal: np.ndarray) -> tuple[tuple, np.ndarray]:
+    """(error weights, std of n_k . p_{k+1}) of a rollout for the normals `normal`."""
+    w = normal_error_weights(theta_lever(ev.lins, ev.theta), normal)
+    var = sum(np.einsum("kj,jl,kl->k", wg, lin.cov, wg) for wg, lin in zip(w, ev.lins))
+    return w, np.sqrt(np.maximum(var, 0.0))
 
 
 def theta_lever(lins, theta: np.ndarray) -> np.ndarray:

@@ -162,7 +162,8 @@ def test_schema_statistics_and_claims(env):
     assert c["a_OE_vs_RE"]["data"]["gp_x"]["wins"] == 3
     assert on_disk["missing"] == []
     md = (out / "table.md").read_text()
-    assert "t-interval" in md and "| OE | paper | 0.050 | 0.151 |" in md and "does not hold" in md
+    assert "t-interval" in md and "| OE | paper | 0.050 | 0.151 |" in md
+    assert ("does not hold" in md) == (not all(claim["holds"] for claim in c.values()))
     assert len(_calls(env)) == 3 * len(R.VARIANTS)
 
 

@@ -49,8 +49,8 @@ def prepare(models, track, kappa, U=U_TURN, state=None, config=None):
     cfg = config or ControllerConfig(mode="rhalc", kappa=kappa)
     state = start_state(track) if state is None else state
     s = track.project(state[:2]).s
-    ev, constraints, planes = ctrl._prepare(U, state, models, cfg, track, s, track.reference(s, 1.0, 0.2, 5),
-                                            {"gp": 0.0, "qp": 0.0})
+    ev = ctrl._evaluate(U, state, models, cfg, track.reference(s, 1.0, 0.2, 5), None, {"gp": 0.0, "qp": 0.0})
+    ev, constraints, planes = ctrl._prepare(ev, cfg, track, s)
     tight = planes if ev.tightening is None else planes.tightened(ev.tightening)
     return ev, constraints, planes, tight
 

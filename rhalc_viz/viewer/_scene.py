@@ -255,7 +255,10 @@ class SceneLayers:
             xy = np.asarray(plan.states)[:, :2]
             self.horizon_line.points = geo.polyline_segments(xy, Z_PLAN).astype(np.float32)
             self.horizon_points.points = geo.lift(xy[1:], Z_PLAN).astype(np.float32)
-            sd = geo.position_std(plan.gp_std)
+            if plan.position_cov is not None:  # the controller's first-order propagation (track modes)
+                sd = np.sqrt(np.maximum(np.diagonal(plan.position_cov, axis1=1, axis2=2), 0.0))
+            else:
+                sd = geo.position_std(plan.gp_std)
             self.sigma.points = geo.ellipse_segments(xy[1:], 2.0 * sd, Z_PLAN).astype(np.float32)
         ref = None if plan is None else plan.reference
         self.reference.visible = ref is not None
