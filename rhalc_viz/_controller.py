@@ -14,6 +14,7 @@ means and the information terms around the nominal rollout and solves one QP (se
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from typing import Literal
 
@@ -104,7 +105,8 @@ class ControllerConfig:
     """Uncertainty-aware track margins (not in the paper): horizon row k's borders move inwards by
     kappa times the std of the predicted position along the track normal, propagated to first order
     from the GPs' joint posterior (`position_covariance`), at most MAX_TIGHTENING of the half
-    corridor, with the excess penalised. 0 = the paper's formulation."""
+    corridor; uncertainty beyond that is penalised unless plain pure pursuit would meet it too
+    (`_Constraints`). 0 = the paper's formulation."""
     area: tuple[float, float, float, float] = (-4.0, 4.0, -4.0, 4.0)
     """OED free area (x_min, x_max, y_min, y_max) in m."""
     scp: SCPParams = SCPParams()
@@ -177,7 +179,7 @@ class Plan:
     """The track half-planes used for this step (track modes), tightened when kappa > 0."""
     position_cov: np.ndarray | None = None
     """(H, 2, 2) first-order covariance of the predicted positions p_1..p_H (`position_covariance`)
-    at the start the step's half-planes were built from."""
+    at the planned inputs (track modes)."""
     tightening: np.ndarray | None = None
     """(H,) how far each row's borders were moved inwards (m); zeros when kappa = 0."""
 
@@ -226,15 +228,15 @@ class _Constraints:
     and H more rows kappa * sigma_k(U) - allowed_k <= 0 penalise uncertainty beyond what the cap
     absorbs, allowed_k = max(cap_k, kappa * sigma_k of the pure-pursuit start): the margin never makes
     the borders cross, more uncertainty than the cap always costs, except as much as plain tracking
-    would meet anyway (a turn into headings or steering the data do not cover yet)."""
+    would meet anyway (a turn into headings or steering the data do not cover yet). The excess
+    rows have zero Mv and Mp; their e is allowed_k."""
 
     def __init__(self, Mv, Mp, e, normal=None, kappa: float = 0.0, cap=None):
-        # e holds allowed_k for the excess rows
         self.Mv, self.Mp, self.e = Mv, Mp, e
         self.normal, self.kappa, self.cap = normal, kappa, cap
-        if self.tightens:  # ... the 2H border rows, then the H excess rows, last
+        if self.tightens:  # ... the lower and the upper border rows, then the excess rows, last
             H = len(cap)
-            self.border_rows, self.excess_rows = slice(-3 * H, -H), slice(-H, None)
+            self.lower_rows, self.upper_rows, self.excess_rows = slice(-3 * H, -2 * H), slice(-2 * H, -H), slice(-H, None)
 
     @property
     def tightens(self) -> bool:
@@ -249,16 +251,19 @@ class _Constraints:
     def value(self, ev: _Eval) -> np.ndarray:
         g = self.Mv @ ev.v[1:] + self.Mp @ ev.pos[1:].ravel() - self.e
         if self.tightens:
-            g[self.border_rows] += np.tile(self.tighten(ev), 2)
+            t = self.tighten(ev)
+            g[self.lower_rows] += t
+            g[self.upper_rows] += t
             g[self.excess_rows] += self.kappa * ev.normal_std
         return g
 
     def add_jacobian(self, G: np.ndarray, ev: _Eval, models, Dxp, Dxa, timer) -> None:
         """G += d g / d du of the margin terms."""
         d = self.sigma_jacobian(ev, models, Dxp, Dxa, timer) * self.kappa
-        active = self.kappa * ev.normal_std < self.cap
-        G[self.border_rows] += np.tile(np.where(active[:, None], d, 0.0), (2, 1))
         G[self.excess_rows] += d
+        d[self.kappa * ev.normal_std >= self.cap] = 0.0  # a capped margin does not move
+        G[self.lower_rows] += d
+        G[self.upper_rows] += d
 
     def sigma_jacobian(self, ev: _Eval, models, Dxp, Dxa, timer) -> np.ndarray:
         """d sigma / d du, (H, 2H). Through the GP covariances at the horizon inputs; the lever of the
@@ -266,9 +271,10 @@ class _Constraints:
         t0 = time.perf_counter()
         w_x, w_y, w_th = ev.error_weights
         xp, xa = ev.inputs
-        g_x = models.gp_x.quadratic_form_grad(xp, w_x)
-        g_y = models.gp_y.quadratic_form_grad(xp, w_y)
-        g_th = models.gp_theta.quadratic_form_grad(xa, w_th)
+        lin_x, lin_y, lin_th = ev.lins
+        g_x = models.gp_x.quadratic_form_grad(xp, w_x, lin_x)
+        g_y = models.gp_y.quadratic_form_grad(xp, w_y, lin_y)
+        g_th = models.gp_theta.quadratic_form_grad(xa, w_th, lin_th)
         timer["gp"] += time.perf_counter() - t0
         dvar = np.einsum("kmc,mcn->kn", g_x + g_y, Dxp) + np.einsum("kmc,mcn->kn", g_th, Dxa)
         return dvar / (2.0 * np.maximum(ev.normal_std, 1e-12))[:, None]
@@ -598,7 +604,7 @@ def trust_update(rho: float, ratio: float, p: SCPParams) -> float:
 def normal_std(ev: _Eval, normal: np.ndarray) -> tuple[tuple, np.ndarray]:
     """(error weights, std of n_k . p_{k+1}) of a rollout for the normals `normal`."""
     w = normal_error_weights(theta_lever(ev.lins, ev.theta), normal)
-    var = sum(np.einsum("kj,jl,kl->k", wg, lin.cov, wg) for wg, lin in zip(w, ev.lins))
+    var = sum(((wg @ lin.cov) * wg).sum(axis=1) for wg, lin in zip(w, ev.lins))
     return w, np.sqrt(np.maximum(var, 0.0))
 
 
@@ -616,10 +622,19 @@ def normal_error_weights(Q: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray,
     """(w_x, w_y, w_theta), each (H, H): n_k . d p_{k+1} = sum_j w_x[k, j] w_x,j + w_y[k, j] w_y,j
     + w_theta[k, j] w_theta,j in the GP errors w (see `position_covariance`), so that its variance is
     sum over the GPs of w[k] Sigma w[k]."""
-    H = len(normal)
-    upto = np.tril(np.ones((H, H)))
+    upto, before = _triangles(len(normal))
     nq = normal @ Q.T  # [k, j] = n_k . Q_j
-    return normal[:, :1] * upto, normal[:, 1:] * upto, (np.diag(nq)[:, None] - nq) * np.tril(upto, -1)
+    return normal[:, :1] * upto, normal[:, 1:] * upto, (np.diag(nq)[:, None] - nq) * before
+
+
+@functools.lru_cache(maxsize=32)
+def _triangles(H: int) -> tuple[np.ndarray, np.ndarray]:
+    """Lower-triangular masks (j <= k, j < k) of an H x H matrix."""
+    upto = np.tril(np.ones((H, H)))
+    before = np.tril(upto, -1)
+    upto.setflags(write=False)
+    before.setflags(write=False)
+    return upto, before
 
 
 def position_covariance(lins, theta: np.ndarray) -> np.ndarray:

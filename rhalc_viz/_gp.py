@@ -132,6 +132,8 @@ class Linearization:
     """log det(Sigma(X*) + sn2 I), Sigma the latent joint posterior covariance (paper eq. 2b)."""
     entropy_grad: np.ndarray
     """d entropy / d X*_ic for every input coordinate, shape (M, d)."""
+    kernels: tuple = dataclasses.field(default=(), repr=False)
+    """(X*, K(X*, X), K(X*, X*), K(X*, X) K^-1), reused by `GP.quadratic_form_grad`."""
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -469,21 +471,26 @@ class GP:
         Vt = self._kcross(Xs * self._inv_l) @ self._Linv.T
         return self._params.signal_var - np.einsum("mn,mn->m", Vt, Vt)
 
-    def quadratic_form_grad(self, Xs, weights) -> np.ndarray:
+    def quadratic_form_grad(self, Xs, weights, lin: Linearization | None = None) -> np.ndarray:
         """d (w_r^T Sigma(X*) w_r) / d X* for each weight vector w_r (rows of `weights`, (R, M)),
-        shape (R, M, d): the input gradient of the variance of sum_i w_ri f(x_i).
+        shape (R, M, d): the input gradient of the variance of sum_i w_ri f(x_i). `lin`, this GP's
+        `linearize(Xs)`, saves recomputing the kernel matrices.
 
         d/dx_i = 2 w_i [sum_j w_j dk(x_i, x_j)/dx_i - sum_n u_n dk(x_i, x_n)/dx_i],  u = K^-1 K(X, X*) w
         (dk(x_i, x_i)/dx_i = 0 for the stationary kernel).
         """
-        Xs = self._inputs(Xs)
+        if lin is not None and lin.kernels:
+            Xs, Ksx, Kss, Wt = lin.kernels
+        else:
+            Xs = self._inputs(Xs)
+            Zs = Xs * self._inv_l
+            Ksx = self._kcross(Zs)
+            Kss = _se(Zs, Zs, self._params.signal_var)
+            Wt = Ksx @ self._Linv.T @ self._Linv
         w = np.atleast_2d(np.asarray(weights, dtype=float))
         if w.shape[1] != Xs.shape[0]:
             raise ValueError(f"weights must have shape (R, {Xs.shape[0]}), got {w.shape}")
-        Zs = Xs * self._inv_l
-        Ksx = self._kcross(Zs)
-        Kss = _se(Zs, Zs, self._params.signal_var)
-        u = w @ (Ksx @ self._Linv.T @ self._Linv)  # (R, N): rows of w^T K(X*, X) K^-1
+        u = w @ Wt  # (R, N): rows of w^T K(X*, X) K^-1
         Xs_l2 = Xs * self._inv_l2
         P_ss = w[:, :, None] * w[:, None, :] * Kss
         P_sx = w[:, :, None] * u[:, None, :] * Ksx
@@ -539,4 +546,5 @@ class GP:
             var_grad=-2.0 * G[1],
             entropy=logdet,
             entropy_grad=2.0 * (Gss - G[2]),
+            kernels=(Xs, Ksx, Kss, Wt),
         )
