@@ -29,11 +29,11 @@ Mode = Literal["rhalc", "tracking", "oed"]
 Objective = Literal["logdet", "marginal", "variance", "none"]
 Backend = Literal["native", "cvxpy"]
 
-DEFAULT_KAPPA = 3.0
-"""Default track-margin factor kappa (see `ControllerConfig.kappa`), chosen from the kappa ablation of
-`reproduce` (online-al, gamma 10, 10 seeds): runs that left the track while learning, upenn / ucb,
-were 7 / 7 at kappa 0, 4 / 0 at kappa 2, 0 / 0 at kappa 3 and 4 / - at kappa 4, where the excess
-penalty starts to dominate the step (README, "Safe active learning")."""
+DEFAULT_KAPPA = 4.0
+"""Default track-margin factor kappa (see `ControllerConfig.kappa`), chosen from measurements:
+online-al (gamma 10) learning on upenn, seeds 10-29, left the track while learning in 6/20 runs at
+kappa 3, 1/20 at kappa 4 and 2/20 at kappa 5 (ucb: 0/20 at kappa 4 and 5); `reproduce`'s kappa
+ablation (seeds 0-9) has the rest (README, "Safe active learning")."""
 MAX_TIGHTENING = 0.8
 """The uncertainty margin takes at most this fraction of each horizon row's half corridor, so the
 tightened borders never cross (the car keeps a corridor to drive in however uncertain the models);

@@ -612,6 +612,8 @@ def _safety_rows(blocks: dict) -> list[str]:
     rows = ["| model | runs with a crash | crashes | runs with the body outside | steps body outside "
             "| worst clearance (m), median / min |", "|---|---|---|---|---|---|"]
     for label, c in blocks.items():
+        if not c["runs"]:  # OE and RE learn in a free area
+            continue
         rows.append(f"| {label} | {c['runs_with_crash']}/{c['runs']} | {c['crashes']} | {c['runs_with_body_outside']}/{c['runs']} "
                     f"| {c['steps_body_outside']} | {_f(c['min_clearance_median'])} / {_f(c['min_clearance_min'])} |")
     return rows
@@ -651,8 +653,8 @@ def render_markdown(t: dict) -> str:
     add("")
     add("Offline models (OE, RE) race one lap from rest on each track. For AL / non-AL, `upenn` is the learning "
         "lap (a crash counts only in its racing part, after learning stops) and `ucb` is the test lap.\n")
-    add(f"Safety while learning (learning phase, kappa {t['default_kappa']:g}; after a crash the car is put back on the "
-        "centre line and goes on). Body outside: steps with part of the car beyond a border. Clearance: the car "
+    add(f"Safety while learning on the track (AL and non-AL; OE and RE learn in a free area), kappa {t['default_kappa']:g}. "
+        "After a crash the car is put back on the centre line and goes on. Body outside: steps with part of the car beyond a border. Clearance: the car "
         "centre's distance from the nearer border, worst step of a run (negative = outside).\n")
     L.extend(_safety_rows(t["learning_safety"]))
     add("")
