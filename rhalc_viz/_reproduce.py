@@ -3,7 +3,8 @@ SCP timings, the objective ablation, the claims, and figures laid out like the p
 
 Layout of the output folder:
 
-    DIR/runs/<scenario>[-<objective>]/seed<s>/   one `run_scenario` each (metrics.json last) + wall.json
+    DIR/runs/<scenario>[-<objective>][-<track>][-kappa<k>]/seed<s>/
+                                                  one `run_scenario` each (metrics.json last) + wall.json
     DIR/table.md, DIR/table.json                  the tables (written atomically)
     DIR/fig_offline.png, DIR/fig_online.png       seed 0, paper Figs. 2 and 3
 

@@ -643,7 +643,7 @@ class Simulation:
             "races": self.races,
             "scp": self.scp_stats(),
             "learning_crashes": self.safety.get("learning", {}).get("crashes", 0),
-            "safety": self.safety,
+            "safety": {phase: dict(st) for phase, st in self.safety.items()},
             "kappa": self.kappa,
             "pruned_rows": self.pruned_rows,
             "faults": dict(self.faults),
