@@ -636,11 +636,12 @@ def _rows(mode: str, H: int, N: int, records: dict[str, list[dict]], build_s: fl
                  status=r["status"], merit=_num(r.get("phi")))
             for r in recs
         ]
-        if name == KAPPA_SOLVER:
-            row["kappa"] = DEFAULT_KAPPA
+        if name != "native":
             row["time_ratio_vs_native"] = row["step_ms_median"] / native_ms if row["step_ms_median"] and native_ms else None
             row["cpu_ratio_vs_native"] = (row["step_cpu_ms_median"] / native_cpu
                                           if row["step_cpu_ms_median"] and native_cpu else None)
+        if name == KAPPA_SOLVER:
+            row["kappa"] = DEFAULT_KAPPA
         if name == "cvxpy":
             diffs = [abs(r["phi"] - native_phi[r["problem"]]) / max(1.0, abs(native_phi[r["problem"]]))
                      for r in recs if np.isfinite(r["phi"]) and np.isfinite(native_phi.get(r["problem"], math.nan))]
@@ -657,9 +658,6 @@ def _rows(mode: str, H: int, N: int, records: dict[str, list[dict]], build_s: fl
                 compared=len(gaps),
                 failures=int(sum(not r["success"] for r in recs)),
                 build_s=build_s,
-                time_ratio_vs_native=(row["step_ms_median"] / native_ms) if row["step_ms_median"] and native_ms else None,
-                cpu_ratio_vs_native=(row["step_cpu_ms_median"] / native_cpu)
-                if row["step_cpu_ms_median"] and native_cpu else None,
             )
         rows.append(row)
     return rows

@@ -11,3 +11,11 @@ import pytest  # noqa: E402
 def rng() -> np.random.Generator:
     """One seeded generator per test."""
     return np.random.default_rng(20211)
+
+
+@pytest.fixture(scope="session")
+def ucb():
+    """The Berkeley L-shaped track."""
+    from rhalc_viz._track import Track
+
+    return Track.from_name("ucb")

@@ -27,11 +27,6 @@ def models() -> DynamicsModels:
     return dense_models(150)
 
 
-@pytest.fixture(scope="module")
-def ucb() -> Track:
-    return Track.from_name("ucb")
-
-
 def start_state(track: Track, s: float = 0.0, v: float = 0.5) -> np.ndarray:
     f = track.frame(s)
     return np.array([f.point[0], f.point[1], math.atan2(f.tangent[1], f.tangent[0]), v])

@@ -29,11 +29,6 @@ def models() -> DynamicsModels:
     return weak_models()
 
 
-@pytest.fixture(scope="module")
-def ucb() -> Track:
-    return Track.from_name("ucb")
-
-
 def start_state(track: Track, s: float = 1.0, v: float = 0.8) -> np.ndarray:
     f = track.frame(s)
     return np.array([f.point[0], f.point[1], math.atan2(f.tangent[1], f.tangent[0]), v])
