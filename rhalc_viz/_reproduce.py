@@ -7,6 +7,7 @@ Layout of the output folder:
                                                   one `run_scenario` each (metrics.json last) + wall.json
     DIR/table.md, DIR/table.json                  the tables (written atomically)
     DIR/fig_offline.png, DIR/fig_online.png       seed 0, paper Figs. 2 and 3
+    DIR/fig_kappa.png                             the kappa ablation: crashes while learning and RMSE
 
 A run whose metrics.json exists and parses is not redone; any other run folder is wiped and redone.
 The worker `_worker` is a pure top-level function (config in, files out), so it pickles for a
@@ -284,6 +285,7 @@ def reproduce(
         f.write(render_markdown(table))
     if figures:
         make_figures(out)
+        make_kappa_figure(out, table)
     if failures:
         print(f"reproduce: {len(failures)} of {len(todo)} runs failed; see {out / 'table.md'} (missing runs)", file=sys.stderr)
     print(f"reproduce: tables in {out / 'table.md'} and {out / 'table.json'}", file=sys.stderr)
@@ -868,5 +870,43 @@ def make_figures(out: Path) -> None:
     fig.suptitle("Simultaneous learning and control (seed 0) (cf. paper Fig. 3)")
     fig.tight_layout()
     with atomic_write(out / "fig_online.png", "wb") as f:
+        fig.savefig(f, format="png", dpi=110)
+    plt.close(fig)
+
+
+def make_kappa_figure(out: Path, table: dict) -> None:
+    """fig_kappa.png: per learning track, the share of runs that left the track while learning and
+    the mean RMSE of each GP, against kappa, for AL (gamma 10) and non-AL (gamma 0)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ablation = table["kappa_ablation"]
+    fig, axes = plt.subplots(2, len(ablation), figsize=(5.5 * len(ablation), 8), squeeze=False)
+    for j, (track, by_kappa) in enumerate(ablation.items()):
+        kappas = [e["kappa"] for e in by_kappa.values()]
+        top, bottom = axes[0, j], axes[1, j]
+        for arm, style in (("AL", dict(ls="-", marker="o")), ("non-AL", dict(ls="--", marker="s", mfc="none"))):
+            safety = [e[arm]["safety"] for e in by_kappa.values()]
+            share = [s["runs_with_crash"] / s["runs"] if s["runs"] else float("nan") for s in safety]
+            top.plot(kappas, share, color="black", label=f"{arm} (gamma {10 if arm == 'AL' else 0})", **style)
+            for gp, colour in zip(GPS, ("C0", "C1", "C2")):
+                rmse = [e[arm]["quality"][gp]["rmse"]["mean"] for e in by_kappa.values()]
+                bottom.plot(kappas, [float("nan") if r is None else r for r in rmse], color=colour,
+                            label=f"{arm} {gp}", **style)
+        top.axvline(table["default_kappa"], color="grey", lw=0.8, ls=":", label="default kappa")
+        top.set_title(f"learning on {track}: runs that left the track while learning")
+        top.set_ylabel("share of runs")
+        top.set_ylim(-0.03, 1.03)
+        bottom.axvline(table["default_kappa"], color="grey", lw=0.8, ls=":")
+        bottom.set_title(f"learning on {track}: model RMSE (mean over seeds)")
+        bottom.set_ylabel("RMSE on the Table I grid")
+        for ax in (top, bottom):
+            ax.set_xlabel("kappa")
+            ax.legend(fontsize=7)
+    fig.suptitle(f"Uncertainty-aware track margins: the kappa ablation ({table['seeds']} seeds; kappa 0 = the paper)")
+    fig.tight_layout()
+    with atomic_write(Path(out) / "fig_kappa.png", "wb") as f:
         fig.savefig(f, format="png", dpi=110)
     plt.close(fig)

@@ -252,7 +252,7 @@ def test_spawned_workers_and_figures(env):
     table = R.reproduce(1, 1, out, run_fn=fake_run, figures=True)
     assert table["missing"] == []
     assert table["model_quality"]["OE"]["gp_x"]["rmse"] == {"mean": 1.0, "lo": None, "hi": None, "per_seed": [1.0]}
-    for name in ("fig_offline.png", "fig_online.png"):
+    for name in ("fig_offline.png", "fig_online.png", "fig_kappa.png"):
         data = (out / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
     assert (out / "runs" / "online-al-variance" / "seed0" / "wall.json").is_file()
