@@ -14,6 +14,7 @@ import pytest
 from rhalc_viz._sim import SimConfig
 from rhalc_viz.viewer import ViewerApp
 from rhalc_viz.viewer._browser import CHROMIUM, close_notifications, open_page
+from waiting import wait_for
 
 pytestmark = pytest.mark.browser
 
@@ -35,14 +36,6 @@ def _need_browser() -> None:
     if os.environ.get("CI") == "true":
         pytest.fail(f"CI=true but the browser tests cannot run: {problem}")
     pytest.skip(problem)
-
-
-def wait_for(predicate, timeout: float = 20.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.02)
 
 
 @pytest.fixture(scope="module")

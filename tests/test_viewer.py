@@ -18,6 +18,7 @@ from rhalc_viz._sim import KAPPA_MAX, SimConfig
 from rhalc_viz.viewer import ViewerApp
 from rhalc_viz.viewer import _geometry as geo
 from rhalc_viz.viewer._gui import gamma_from_scale, round_sig, scale_from_gamma
+from waiting import wait_for
 
 # The pilot drives the first 50 steps (each well under a millisecond), so tests that stay in the
 # initial phase never wait for the controller.
@@ -28,14 +29,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def wait_for(predicate, timeout: float = 30.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.01)
 
 
 def step_once(app: ViewerApp) -> None:
