@@ -204,6 +204,9 @@ def _print_summary(metrics: dict, out: Path) -> None:
     for track, r in metrics["races"].items():
         verdict = "completed" if r["completed"] else ("crashed" if r["crashed"] else "not finished")
         print(f"  race {track}: {verdict} in {r['steps']} steps, tracking RMSE {r['tracking_rmse']:.3f} m")
+    for phase, st in metrics["safety"].items():
+        print(f"  on track, {phase}: {st['crashes']} crashes, {st['steps_body_outside']} of {st['steps']} steps with "
+              f"the body over a border, worst clearance {st['min_clearance']:.3f} m")
     for phase, s in metrics["scp"].items():
         print(f"  SCP {phase}: median {s['step_ms_median']:.1f} ms/step, p90 {s['step_ms_p90']:.1f}, "
               f"{s['iterations_median']:.0f} iterations, {s['fallbacks']} fallbacks")
