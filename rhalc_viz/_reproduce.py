@@ -68,21 +68,23 @@ class Variant:
     track: str | None = None
     """Learning track (None = the scenario's)."""
 
+    def _differences(self) -> list[tuple[str, str]]:
+        """(folder-name part, description) of each setting that is not the scenario's default."""
+        out = []
+        if self.objective != "logdet":
+            out.append((self.objective, f"objective {self.objective}"))
+        if self.track is not None:
+            out.append((self.track, f"on {self.track}"))
+        if self.kappa != DEFAULT_KAPPA:
+            out.append((f"kappa{self.kappa:g}", f"kappa {self.kappa:g}"))
+        return out
+
     @property
     def name(self) -> str:
-        parts = [self.scenario]
-        if self.objective != "logdet":
-            parts.append(self.objective)
-        if self.track is not None:
-            parts.append(self.track)
-        if self.kappa != DEFAULT_KAPPA:
-            parts.append(f"kappa{self.kappa:g}")
-        return "-".join(parts)
+        return "-".join([self.scenario] + [short for short, _ in self._differences()])
 
     def describe(self) -> str:
-        extra = [f"objective {self.objective}"] if self.objective != "logdet" else []
-        extra += [f"on {self.track}"] if self.track is not None else []
-        extra += [f"kappa {self.kappa:g}"] if self.kappa != DEFAULT_KAPPA else []
+        extra = [long for _, long in self._differences()]
         return self.scenario + (f" ({', '.join(extra)})" if extra else "")
 
 
