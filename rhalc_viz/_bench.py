@@ -378,6 +378,7 @@ class IpoptPeer:
         e = par("e", n_pen)
         gamma = par("gamma")
         dt = par("dt")
+        mid = par("mid")  # 1 for the mid-speed GP inputs, 0 for the paper's (`feature_speed`)
         tau = par("tau")
         self._order = [(name, shape) for name, shape, _ in syms]
 
@@ -405,9 +406,10 @@ class IpoptPeer:
                 ent = logdet(A)
             return mean, ent
 
-        dth, ent_th = kernel_terms(gps["th"], ca.horzcat(v_in, al))
+        v_gp = v_in + mid * 0.5 * dt * a
+        dth, ent_th = kernel_terms(gps["th"], ca.horzcat(v_gp, al))
         theta_in = x0[2] + ca.mtimes(strict, dth)
-        xp = ca.horzcat(ca.cos(theta_in), ca.sin(theta_in), v_in, al)
+        xp = ca.horzcat(ca.cos(theta_in), ca.sin(theta_in), v_gp, al)
         dx, ent_x = kernel_terms(gps["x"], xp)
         dy, ent_y = kernel_terms(gps["y"], xp)
         px = x0[0] + ca.mtimes(incl, dx)
@@ -474,6 +476,7 @@ class IpoptPeer:
             e=constraints.e,
             gamma=config.info_weight,
             dt=config.dt,
+            mid=float(models.input_set == "mid-speed"),
             tau=config.scp.penalty,
         )
         p = np.concatenate([

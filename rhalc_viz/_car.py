@@ -9,6 +9,7 @@ State s = (x, y, theta, v), input u = (a, alpha) held constant over one step of 
 from __future__ import annotations
 
 import dataclasses
+from typing import Literal
 
 import numpy as np
 
@@ -97,6 +98,22 @@ def step(state: np.ndarray, u: np.ndarray, dt: float, params: CarParams, substep
         k4 = derivative(s + h * k3, u, params)
         s = s + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     return s
+
+
+GPInputs = Literal["mid-speed", "paper"]
+"""Which speed the GPs see. paper: v_k (Sec. IV-A), which leaves out the acceleration held over the
+step; mid-speed: v_mid = (v_k + v_{k+1}) / 2 = v_k + dt a_k / 2, known to the controller. For the
+kinematic bicycle dtheta = v_mid dt sin(beta) / l_r exactly, and dx, dy to within ~2e-6 m at
+dt = 0.2 s, so the increments are functions of the GP inputs again (docs/modelling.md)."""
+
+
+def feature_speed(v, a, dt: float, inputs: GPInputs):
+    """The speed input of the GPs for a step from speed v with acceleration a held over dt."""
+    if inputs == "mid-speed":
+        return np.asarray(v, dtype=float) + 0.5 * dt * np.asarray(a, dtype=float)
+    if inputs == "paper":
+        return np.asarray(v, dtype=float)
+    raise ValueError(f"GP inputs must be 'mid-speed' or 'paper', got {inputs!r}")
 
 
 def features_p(theta, v, alpha) -> np.ndarray:

@@ -12,6 +12,7 @@ from typing import Annotated, Literal, Union
 
 import tyro
 
+from ._car import GPInputs
 from ._controller import DEFAULT_KAPPA
 
 ScenarioName = Literal["online-al", "online-noal", "oed", "random", "race"]
@@ -71,6 +72,9 @@ class Run:
     predicted position std along the track normal (0 = the paper's formulation)."""
     backend: Literal["native", "cvxpy"] = "native"
     """QP backend of the SCP."""
+    gp_inputs: GPInputs = "mid-speed"
+    """Speed input of the GPs: mid-speed (v_k + v_k+1) / 2, which carries the acceleration, or paper
+    (v_k, the paper's inputs). A --dataset keeps the input set it was collected with."""
     max_data: int = 300
     """Bound on the training set; beyond it the rows of largest joint entropy are kept."""
 
@@ -175,6 +179,7 @@ def _dispatch(cmd) -> None:
             v_ref=cmd.v_ref,
             kappa=cmd.kappa,
             backend=cmd.backend,
+            gp_inputs=cmd.gp_inputs,
             max_data=cmd.max_data,
         )
         metrics = run_scenario(config, cmd.out, progress=True)

@@ -20,7 +20,7 @@ from typing import Literal
 
 import numpy as np
 
-from ._car import ACCEL, STEER, CarParams
+from ._car import ACCEL, STEER, CarParams, feature_speed
 from ._models import DynamicsModels
 from ._pilot import pursuit_inputs
 from ._qp import BACKENDS, QPData, model_objective
@@ -107,6 +107,10 @@ class ControllerConfig:
     from the GPs' joint posterior (`position_covariance`), at most MAX_TIGHTENING of the half
     corridor; uncertainty beyond that is penalised unless plain pure pursuit would meet it too
     (`_Constraints`). 0 = the paper's formulation."""
+    allowance_speed: float = 1.0
+    """With kappa > 0, the uncertainty that plain tracking meets anyway is not penalised: that of a
+    pure-pursuit rollout at this fraction of v_ref (1 = the pursuit start itself). Below 1 the car
+    is asked to slow down where the models do not know."""
     area: tuple[float, float, float, float] = (-4.0, 4.0, -4.0, 4.0)
     """OED free area (x_min, x_max, y_min, y_max) in m."""
     scp: SCPParams = SCPParams()
@@ -126,6 +130,8 @@ class ControllerConfig:
             raise ValueError(f"dt must be positive, got {self.dt}")
         if not (np.isfinite(self.kappa) and self.kappa >= 0):
             raise ValueError(f"kappa must be a finite number >= 0, got {self.kappa}")
+        if not 0 < self.allowance_speed <= 1:
+            raise ValueError(f"allowance_speed must be in (0, 1], got {self.allowance_speed}")
         if self.second_start not in ("auto", "best", "both", "never"):
             raise ValueError(f"second_start must be auto, best, both or never, got {self.second_start!r}")
         if self.mode not in ("rhalc", "tracking", "oed"):
@@ -319,6 +325,10 @@ class Controller:
                 reference = track.reference(s_t, config.v_ref, config.dt, config.horizon)
             rollouts = [self._evaluate(U0, state, models, config, reference, None, timer) for U0 in starts]
             baseline = None if pursuit is None else rollouts[pursuit]
+            if baseline is not None and config.kappa > 0 and config.allowance_speed < 1:
+                slow = pursuit_inputs(state, track, s_hint, config.allowance_speed * config.v_ref, config.dt,
+                                      config.horizon, self.car)
+                baseline = self._evaluate(slow, state, models, config, reference, None, timer)
             prepared = [self._prepare(ev, config, track, s_hint, baseline) for ev in rollouts]
             policy = config.second_start
             if policy == "auto":
@@ -423,10 +433,10 @@ class Controller:
         a, alpha = U[:, ACCEL], U[:, STEER]
         v = state[3] + dt * np.concatenate([[0.0], np.cumsum(a)])
         t0 = time.perf_counter()
-        xa = np.column_stack([v[:-1], alpha])
+        xa = np.column_stack([feature_speed(v[:-1], a, dt, models.input_set), alpha])
         lin_th = models.gp_theta.linearize(xa)
         theta = state[2] + np.concatenate([[0.0], np.cumsum(lin_th.mean)])
-        xp = np.column_stack([np.cos(theta[:-1]), np.sin(theta[:-1]), v[:-1], alpha])
+        xp = np.column_stack([np.cos(theta[:-1]), np.sin(theta[:-1]), xa])
         lin_x = models.gp_x.linearize(xp)
         lin_y = models.gp_y.linearize(xp)
         timer["gp"] += time.perf_counter() - t0
@@ -459,10 +469,12 @@ class Controller:
             Dv[k, 0 : 2 * k : 2] = dt
         Dal = np.zeros((H, nd))
         Dal[np.arange(H), 2 * np.arange(H) + 1] = 1.0
-        inc_th = lin_th.mean_grad[:, :1] * Dv[:-1] + lin_th.mean_grad[:, 1:] * Dal
+        # the GPs' speed input: v_k, or v_mid = (v_k + v_{k+1}) / 2 (`feature_speed`)
+        Dvf = Dv[:-1] if models.input_set == "paper" else 0.5 * (Dv[:-1] + Dv[1:])
+        inc_th = lin_th.mean_grad[:, :1] * Dvf + lin_th.mean_grad[:, 1:] * Dal
         Dth = np.vstack([np.zeros((1, nd)), np.cumsum(inc_th, axis=0)])
         c, s = np.cos(ev.theta[:-1])[:, None], np.sin(ev.theta[:-1])[:, None]
-        Dxp = np.stack([-s * Dth[:-1], c * Dth[:-1], Dv[:-1], Dal], axis=1)  # (H, 4, nd)
+        Dxp = np.stack([-s * Dth[:-1], c * Dth[:-1], Dvf, Dal], axis=1)  # (H, 4, nd)
         Dxa = Dxp[:, 2:]
         inc_x = np.einsum("kc,kcn->kn", lin_x.mean_grad, Dxp)
         inc_y = np.einsum("kc,kcn->kn", lin_y.mean_grad, Dxp)

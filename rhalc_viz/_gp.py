@@ -93,25 +93,47 @@ class GPParams:
 class GPBounds:
     """Box for the hyperparameter fit, in natural units; the optimiser works on their logs."""
 
-    length_scale: tuple[float, float] = (1e-2, 1e2)
-    """(low, high) for every length scale: 1e-2 .. 1e2, i.e. inputs of roughly unit range."""
+    length_scale: tuple = (1e-2, 1e2)
+    """(low, high) for every length scale (default 1e-2 .. 1e2: inputs of roughly unit range), or
+    one (low, high) pair per input dimension (`for_ranges`)."""
     signal_var: tuple[float, float] = (1e-6, 1e2)
     """(low, high) for sf2: 1e-6 .. 1e2, outputs of up to ~10 in standard deviation."""
     noise_var: tuple[float, float] = (1e-8, 1e-1)
     """(low, high) for sn2: the floor of 1e-8 keeps K + sn2 I factorisable."""
 
     def __post_init__(self) -> None:
-        for name in ("length_scale", "signal_var", "noise_var"):
-            lo, hi = (float(v) for v in getattr(self, name))
+        ls = np.array(self.length_scale, dtype=float)
+        if not (ls.shape == (2,) or (ls.ndim == 2 and ls.shape[1] == 2 and len(ls) > 0)):
+            raise ValueError(
+                f"GPBounds: length_scale must be (low, high) or one such pair per input, got {self.length_scale!r}"
+            )
+        object.__setattr__(self, "length_scale", tuple(map(tuple, ls.tolist())) if ls.ndim == 2 else tuple(ls.tolist()))
+        rows = [("length_scale", r) for r in ls.reshape(-1, 2)] + [("signal_var", self.signal_var), ("noise_var", self.noise_var)]
+        for name, (lo, hi) in rows:
+            lo, hi = float(lo), float(hi)
             if not (0 < lo <= hi < np.inf):
                 raise ValueError(
                     f"GPBounds: {name} must be (low, high) with 0 < low <= high < inf, got {(lo, hi)}"
                 )
 
+    @classmethod
+    def for_ranges(cls, widths, shortest: float = 0.2, longest: float = 100.0, **kwargs) -> GPBounds:
+        """Length scales between `shortest` and `longest` times each input's range `widths`.
+
+        The floor rules out optima that interpolate the noise with wiggles much shorter than the
+        scale on which the modelled function can vary (docs/modelling.md, "Hyperparameter bounds")."""
+        widths = np.asarray(widths, dtype=float).reshape(-1)
+        if widths.size == 0 or not np.all(np.isfinite(widths)) or np.any(widths <= 0):
+            raise ValueError(f"GPBounds.for_ranges: widths must be positive and finite, got {widths!r}")
+        return cls(tuple((shortest * w, longest * w) for w in widths), **kwargs)
+
     def log_box(self, dim: int) -> np.ndarray:
         """Bounds on theta, shape (d + 2, 2)."""
-        rows = [self.length_scale] * dim + [self.signal_var, self.noise_var]
-        return np.log(np.array(rows, dtype=float))
+        per_dim = np.ndim(self.length_scale) == 2
+        if per_dim and len(self.length_scale) != dim:
+            raise ValueError(f"GPBounds has length-scale bounds for {len(self.length_scale)} inputs, the data have {dim}")
+        rows = list(self.length_scale) if per_dim else [self.length_scale] * dim
+        return np.log(np.array(rows + [self.signal_var, self.noise_var], dtype=float))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -340,8 +362,11 @@ class GP:
     ) -> GP:
         """Maximise the LML (RW2006 §5.4.1) by L-BFGS-B in log space within `bounds`.
 
-        Starts: `init` (default `GPParams.default`) clipped into the box, then `restarts` points
-        drawn uniformly in the log box from `np.random.default_rng(seed)`; the best finite optimum wins.
+        Starts, all clipped into the box: `init` (the warm start; default `GPParams.default`),
+        then `restarts` fresh ones: the data's own scales (l_c = std of input c, sf2 = var y,
+        sn2 = 1e-2 var y), then that point perturbed by N(0, 1) in every log coordinate, drawn from
+        `np.random.default_rng(seed)`. The start of the highest finite LML wins, so the result is
+        never worse than the warm start's own optimum.
         """
         X = _as_float_array(X, "X")
         if X.ndim != 2:
@@ -357,8 +382,12 @@ class GP:
             raise ValueError(f"init has {init.dim} length scales but X has {dim} columns")
         box = bounds.log_box(dim)
         rng = np.random.default_rng(seed)
-        starts = [np.clip(init.to_log(), box[:, 0], box[:, 1])]
-        starts += list(rng.uniform(box[:, 0], box[:, 1], size=(restarts, dim + 2)))
+        y_var = max(float(np.var(y)), 1e-12)
+        fresh = np.concatenate([np.log(np.maximum(X.std(axis=0), 1e-6)), [np.log(y_var), np.log(1e-2 * y_var)]])
+        starts = [init.to_log()]
+        if restarts:
+            starts += [fresh, *(fresh + rng.normal(size=(restarts - 1, dim + 2)))]
+        starts = [np.clip(x0, box[:, 0], box[:, 1]) for x0 in starts]
 
         def neg_lml(theta):
             try:
@@ -423,6 +452,17 @@ class GP:
     def with_params(self, params: GPParams) -> GP:
         """The same data conditioned under other hyperparameters (a full refactorisation)."""
         return GP(self._X, self._y, params)
+
+    def scaled(self, c: float) -> GP:
+        """The GP with signal and noise variance both times c > 0: the same posterior mean, every
+        posterior (co)variance times c. O(N^2): chol(c K) = sqrt(c) L."""
+        c = float(c)
+        if not (np.isfinite(c) and c > 0):
+            raise ValueError(f"the variance scale must be finite and > 0, got {c}")
+        p = self._params
+        params = GPParams(p.length_scales, c * p.signal_var, c * p.noise_var)
+        root = np.sqrt(c)
+        return GP._from_factor(self._X, self._y, params, self._L * root, self._Linv / root, c * self._jitter)
 
     # -- queries
 

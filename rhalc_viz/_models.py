@@ -7,9 +7,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ._gp import GP, GPParams
+from ._car import CarParams, GPInputs, feature_speed, features_p
+from ._gp import GP, GPBounds, GPParams
 
 GP_NAMES = ("gp_x", "gp_y", "gp_theta")
+FIT_RESTARTS = 3
+"""Fresh starts of every hyperparameter fit besides the warm start (see `GP.fit`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -26,8 +29,11 @@ class Dataset:
     """(N,) observed heading increments."""
     collected: np.ndarray
     """(N,) True where the run collected the row, False for initial data."""
+    input_set: GPInputs = "mid-speed"
+    """Which speed column 2 of xp holds: v_mid (mid-speed) or v_k (paper); see `feature_speed`."""
 
     def __post_init__(self) -> None:
+        feature_speed(0.0, 0.0, 0.0, self.input_set)  # validates the name
         n = len(self.xp)
         if np.ndim(self.xp) != 2 or np.shape(self.xp)[1] != 4:
             raise ValueError(f"Dataset.xp must have shape (N, 4), got {np.shape(self.xp)}")
@@ -47,8 +53,12 @@ class Dataset:
         return len(self.xp)
 
     @classmethod
-    def empty(cls) -> "Dataset":
-        return cls(np.zeros((0, 4)), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool))
+    def empty(cls, input_set: GPInputs = "mid-speed") -> "Dataset":
+        return cls(np.zeros((0, 4)), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool), input_set)
+
+    def features(self, state: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        """The x_p row of a step from `state` (x, y, theta, v) with input `u` = (a, alpha)."""
+        return features_p(state[2], feature_speed(state[3], u[0], dt, self.input_set), u[1])
 
     def append(self, xp, dx, dy, dtheta, collected: bool) -> "Dataset":
         xp = np.atleast_2d(np.asarray(xp, dtype=float))
@@ -59,10 +69,13 @@ class Dataset:
             np.concatenate([self.dy, np.broadcast_to(dy, (m,))]),
             np.concatenate([self.dtheta, np.broadcast_to(dtheta, (m,))]),
             np.concatenate([self.collected, np.full(m, collected)]),
+            self.input_set,
         )
 
     def subset(self, index) -> "Dataset":
-        return Dataset(self.xp[index], self.dx[index], self.dy[index], self.dtheta[index], self.collected[index])
+        return Dataset(
+            self.xp[index], self.dx[index], self.dy[index], self.dtheta[index], self.collected[index], self.input_set
+        )
 
     def targets(self, name: str) -> np.ndarray:
         return {"gp_x": self.dx, "gp_y": self.dy, "gp_theta": self.dtheta}[name]
@@ -71,11 +84,13 @@ class Dataset:
         return self.xa if name == "gp_theta" else self.xp
 
     def save(self, path: str | Path) -> None:
-        """Write an .npz with arrays xp, xa, dx, dy, dtheta, collected (atomically)."""
+        """Write an .npz with arrays xp, xa, dx, dy, dtheta, collected and inputs, the input set
+        (atomically)."""
         from ._io import atomic_write
 
         with atomic_write(path, "wb") as f:
-            np.savez(f, xp=self.xp, xa=self.xa, dx=self.dx, dy=self.dy, dtheta=self.dtheta, collected=self.collected)
+            np.savez(f, xp=self.xp, xa=self.xa, dx=self.dx, dy=self.dy, dtheta=self.dtheta, collected=self.collected,
+                     inputs=np.array(self.input_set))
 
     @classmethod
     def load(cls, path: str | Path) -> "Dataset":
@@ -92,6 +107,7 @@ class Dataset:
         if missing:
             raise ValueError(f"{path}: missing array(s) {', '.join(missing)}; expected xp (N x 4), dx, dy, dtheta (N)")
         collected = arrays.get("collected", np.zeros(len(arrays["xp"]), dtype=bool))
+        input_set = str(arrays["inputs"]) if "inputs" in arrays else "paper"  # files from before the option
         try:
             return cls(
                 np.asarray(arrays["xp"], dtype=float),
@@ -99,6 +115,7 @@ class Dataset:
                 np.asarray(arrays["dy"], dtype=float),
                 np.asarray(arrays["dtheta"], dtype=float),
                 np.asarray(collected, dtype=bool),
+                input_set,
             )
         except (ValueError, TypeError) as exc:
             raise ValueError(f"{path}: {exc}") from None
@@ -111,6 +128,8 @@ class DynamicsModels:
     gp_x: GP
     gp_y: GP
     gp_theta: GP
+    input_set: GPInputs = "mid-speed"
+    """The speed input the GPs were trained on (`Dataset.input_set`); the controller's rollout uses it."""
 
     def __iter__(self):
         return iter((self.gp_x, self.gp_y, self.gp_theta))
@@ -125,15 +144,18 @@ class DynamicsModels:
         data: Dataset,
         *,
         init: "DynamicsModels | None" = None,
-        restarts: int = 2,
+        restarts: int = FIT_RESTARTS,
         seed: int = 0,
+        car: CarParams = CarParams(),
     ) -> "DynamicsModels":
-        """Fit each GP's hyperparameters by maximum marginal likelihood (warm start from `init`)."""
+        """Fit each GP's hyperparameters by maximum marginal likelihood: the warm start `init` against
+        `restarts` fresh starts, within `fit_bounds` (the highest likelihood wins; see `GP.fit`)."""
         gps = {}
         for i, name in enumerate(GP_NAMES):
             start = getattr(init, name).params if init is not None else None
-            gps[name] = GP.fit(data.inputs(name), data.targets(name), init=start, restarts=restarts, seed=seed + i)
-        return cls(**gps)
+            gps[name] = GP.fit(data.inputs(name), data.targets(name), init=start, bounds=fit_bounds(name, car),
+                               restarts=restarts, seed=seed + i)
+        return cls(**gps, input_set=data.input_set)
 
     def params(self) -> dict[str, GPParams]:
         """The hyperparameters of each GP, by name (the inverse of `with_params`)."""
@@ -141,7 +163,8 @@ class DynamicsModels:
 
     @classmethod
     def with_params(cls, data: Dataset, params: dict[str, GPParams]) -> "DynamicsModels":
-        return cls(**{name: GP(data.inputs(name), data.targets(name), params[name]) for name in GP_NAMES})
+        gps = {name: GP(data.inputs(name), data.targets(name), params[name]) for name in GP_NAMES}
+        return cls(**gps, input_set=data.input_set)
 
     def condition_on(self, xp: np.ndarray, dx, dy, dtheta) -> "DynamicsModels":
         """Add rows without refitting hyperparameters (cheap Cholesky update)."""
@@ -150,7 +173,21 @@ class DynamicsModels:
             self.gp_x.condition_on(xp, np.atleast_1d(dx)),
             self.gp_y.condition_on(xp, np.atleast_1d(dy)),
             self.gp_theta.condition_on(xp[:, 2:], np.atleast_1d(dtheta)),
+            self.input_set,
         )
+
+
+    def scaled(self, scales) -> "DynamicsModels":
+        """Each GP's variances times its entry of `scales` (gp_x, gp_y, gp_theta); see `GP.scaled`."""
+        return DynamicsModels(*(gp.scaled(c) for gp, c in zip(self, scales)), self.input_set)
+
+
+def fit_bounds(name: str, car: CarParams = CarParams()) -> GPBounds:
+    """Hyperparameter bounds of GP `name` from the physical range of each input: cos and sin of
+    the heading span 2, the speed v_max - v_min, the steering steer_max - steer_min (see
+    `GPBounds.for_ranges`)."""
+    speed, steer = car.v_max - car.v_min, car.steer_max - car.steer_min
+    return GPBounds.for_ranges((speed, steer) if name == "gp_theta" else (2.0, 2.0, speed, steer))
 
 
 def greedy_logdet_subset(data: Dataset, models: DynamicsModels, k: int) -> np.ndarray:

@@ -39,3 +39,11 @@ def model_quality(models, params: CarParams = CarParams(), dt: float = 0.2) -> d
         err = gp.mean(X) - truth
         out[name] = {"rmse": float(np.sqrt(np.mean(err**2))), "mae": float(np.max(np.abs(err)))}
     return out
+
+
+def fresh_fit_quality(data, restarts: int, seed: int = 0, params: CarParams = CarParams(), dt: float = 0.2) -> dict:
+    """`model_quality` of the three GPs fitted to `data` from scratch: the default start and
+    `restarts` fresh ones (`DynamicsModels.fit` without a warm start), the highest likelihood kept."""
+    from ._models import DynamicsModels
+
+    return model_quality(DynamicsModels.fit(data, restarts=restarts, seed=seed, car=params), params, dt)

@@ -29,6 +29,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Callable
 
+from ._calibration import pooled
 from ._controller import DEFAULT_KAPPA
 from ._io import atomic_write, write_json
 from ._sim import SimConfig
@@ -41,6 +42,14 @@ GPS = ("gp_x", "gp_y", "gp_theta")
 METRICS = ("rmse", "mae")
 MODEL_TYPES = {"OE": "oed", "RE": "random", "AL": "online-al", "non-AL": "online-noal"}
 """Paper Table I label -> scenario (objective logdet)."""
+PAPER_INPUTS = " (paper inputs)"
+"""Suffix of the Table I rows whose GPs take the paper's inputs (v_k instead of v_mid)."""
+TABLE_I = {**{label: sc for label, sc in MODEL_TYPES.items()},
+           **{label + PAPER_INPUTS: f"{sc}-paper-inputs" for label, sc in MODEL_TYPES.items()}}
+"""Table I row -> variant name."""
+FRESH_FIT_RESTARTS = 20
+"""The Table I runs' datasets are refitted from scratch with this many fresh restarts, to compare the
+in-loop models with the best optimum the data support (fresh_fit.json beside metrics.json)."""
 ABLATION = ("logdet", "marginal", "variance", "none")
 """Information objectives compared on the online scenario (logdet = online-al itself)."""
 TRACKS = {"oed": ("upenn", "ucb"), "random": ("upenn", "ucb"), "online-al": ("upenn", "ucb"), "online-noal": ("upenn", "ucb")}
@@ -67,6 +76,7 @@ class Variant:
     kappa: float = DEFAULT_KAPPA
     track: str | None = None
     """Learning track (None = the scenario's)."""
+    gp_inputs: str = "mid-speed"
 
     def _differences(self) -> list[tuple[str, str]]:
         """(folder-name part, description) of each setting that is not the scenario's default."""
@@ -77,6 +87,8 @@ class Variant:
             out.append((self.track, f"on {self.track}"))
         if self.kappa != DEFAULT_KAPPA:
             out.append((f"kappa{self.kappa:g}", f"kappa {self.kappa:g}"))
+        if self.gp_inputs != "mid-speed":
+            out.append((f"{self.gp_inputs}-inputs", f"{self.gp_inputs} GP inputs"))
         return out
 
     @property
@@ -96,6 +108,7 @@ MAIN_VARIANTS = (
     Variant("oed"),
     Variant("online-noal"),
     Variant("random"),
+    *(Variant(sc, gp_inputs="paper") for sc in MODEL_TYPES.values()),
 )
 
 
@@ -131,7 +144,8 @@ class RunSpec:
 
     def config(self) -> SimConfig:
         v = self.variant
-        return SimConfig(scenario=v.scenario, seed=self.seed, objective=v.objective, kappa=v.kappa, track=v.track)
+        return SimConfig(scenario=v.scenario, seed=self.seed, objective=v.objective, kappa=v.kappa, track=v.track,
+                         gp_inputs=v.gp_inputs)
 
     def path(self, out: Path) -> Path:
         return Path(out) / "runs" / self.variant.name / f"seed{self.seed}"
@@ -151,8 +165,9 @@ def _run_scenario(config: SimConfig, out: Path) -> None:
     run_scenario(config, out, progress=False)
 
 
-def _worker(run_fn: Callable[[SimConfig, Path], object], config: SimConfig, out: str) -> dict:
-    """Run one scenario from scratch into `out`; never raises for a failing run (returns ok False)."""
+def _worker(run_fn: Callable[[SimConfig, Path], object], config: SimConfig, out: str, fresh_restarts: int = 0) -> dict:
+    """Run one scenario from scratch into `out`; never raises for a failing run (returns ok False).
+    With `fresh_restarts`, also refit the run's dataset from scratch (fresh_fit.json)."""
     path = Path(out)
     if path.exists():
         shutil.rmtree(path)
@@ -169,6 +184,14 @@ def _worker(run_fn: Callable[[SimConfig, Path], object], config: SimConfig, out:
         return {"ok": False, "error": f"{type(exc).__name__}: {exc}", "wall_s": wall}
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     write_json(path / "wall.json", {"wall_s": wall, "cpu_s": cpu})
+    if fresh_restarts and (path / "dataset.npz").exists():
+        from ._models import Dataset
+        from ._quality import fresh_fit_quality
+
+        t1 = time.perf_counter()
+        quality = fresh_fit_quality(Dataset.load(path / "dataset.npz"), fresh_restarts, seed=config.seed)
+        write_json(path / "fresh_fit.json", {"restarts": fresh_restarts, "model_quality": quality,
+                                             "seconds": time.perf_counter() - t1})
     return {"ok": True, "wall_s": wall, "cpu_s": cpu}
 
 
@@ -191,7 +214,7 @@ def load_metrics(path: Path, config: SimConfig | None = None) -> dict | None:
     if config is not None and (
         m.get("scenario") != config.scenario or m.get("seed") != config.seed
         or m.get("objective", "logdet") != config.objective or m.get("kappa", 0.0) != config.kappa
-        or m.get("track") != config.track
+        or m.get("track") != config.track or m.get("gp_inputs", "paper") != config.gp_inputs
     ):
         return None
     return m
@@ -242,7 +265,9 @@ def reproduce(
             ctx = multiprocessing.get_context(mp_context)
             pool = ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=ctx, initializer=_ignore_sigint)
             with pool:
-                futures = {pool.submit(_worker, run_fn, sp.config(), str(sp.path(out))): sp for sp in todo}
+                futures = {pool.submit(_worker, run_fn, sp.config(), str(sp.path(out)),
+                                       FRESH_FIT_RESTARTS if sp.variant.name in TABLE_I.values() else 0): sp
+                           for sp in todo}
                 try:
                     for fut in as_completed(futures):
                         sp = futures[fut]
@@ -271,6 +296,8 @@ def reproduce(
 
     runs = {v: [load_metrics(RunSpec(v, s).path(out), RunSpec(v, s).config()) for s in range(seeds)] for v in all_variants}
     walls = {v: [_wall(RunSpec(v, s).path(out)) for s in range(seeds)] for v in all_variants}
+    fresh = {v.name: [_read_json(RunSpec(v, s).path(out) / "fresh_fit.json") for s in range(seeds)]
+             for v in all_variants if v.name in TABLE_I.values()}
     missing = []
     for v in all_variants:
         for s in range(seeds):
@@ -280,7 +307,7 @@ def reproduce(
                     {"scenario": v.scenario, "objective": v.objective, "kappa": v.kappa, "track": v.track, "seed": s,
                      "reason": failures.get(sp, "no metrics.json (not run or interrupted)")}
                 )
-    table = build_table(runs, walls, seeds, jobs, missing, kappas)
+    table = build_table(runs, walls, seeds, jobs, missing, kappas, fresh)
     table["this_call"] = {"runs_done": len(todo), "runs_failed": len(failures), "wall_s": elapsed, "jobs": jobs}
     write_json(out / "table.json", table)
     with atomic_write(out / "table.md") as f:
@@ -288,10 +315,19 @@ def reproduce(
     if figures:
         make_figures(out)
         make_kappa_figure(out, table)
+        make_calibration_figure(out, table)
     if failures:
         print(f"reproduce: {len(failures)} of {len(todo)} runs failed; see {out / 'table.md'} (missing runs)", file=sys.stderr)
     print(f"reproduce: tables in {out / 'table.md'} and {out / 'table.json'}", file=sys.stderr)
     return table
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, ValueError):
+        return None
 
 
 def _wall(path: Path) -> dict:
@@ -425,10 +461,48 @@ def kappa_ablation(by_name: dict, kappas) -> dict:
     return out
 
 
-def build_table(runs: dict, walls: dict, seeds: int, jobs: int, missing: list, kappas=(0.0, DEFAULT_KAPPA)) -> dict:
-    by_name = {v.name: ms for v, ms in runs.items()}
+CALIBRATION_PHASES = ("learning", "racing", "test")
 
-    model_quality = {label: quality_block(by_name[sc]) for label, sc in MODEL_TYPES.items()}
+
+def calibration_block(ms: list) -> dict:
+    """The runs' calibration counts pooled: {phase: {"one_step": {gp: coverage}, "horizon": {k: coverage}}}
+    (`_calibration.pooled`), for the phases the runs have."""
+    out = {}
+    for phase in CALIBRATION_PHASES:
+        cals = [c for m in ms if m for c in [m.get("calibration", {}).get(phase)] if c]
+        if cals:
+            steps = sorted({k for c in cals for k in c["horizon"]}, key=int)
+            out[phase] = {"one_step": {gp: pooled([c["one_step"].get(gp) for c in cals]) for gp in GPS},
+                          "horizon": {k: pooled([c["horizon"].get(k) for c in cals]) for k in steps}}
+    return out
+
+
+def fresh_fit_block(ms: list, fresh: list) -> dict:
+    """Per GP: the in-loop final models' Table I RMSE against a fit from scratch to the same dataset
+    (`FRESH_FIT_RESTARTS` fresh restarts), and the seeds where the in-loop model is over 10 % worse."""
+    out = {}
+    for gp in GPS:
+        pairs = [(s, a, b) for s, (m, f) in enumerate(zip(ms, fresh))
+                 for a, b in [(_quality_value(m, gp, "rmse"), _quality_value(f, gp, "rmse"))]
+                 if a is not None and b is not None]
+        out[gp] = {
+            "datasets": len(pairs),
+            "in_loop_mean": t_interval([a for _, a, _ in pairs])["mean"],
+            "fresh_mean": t_interval([b for _, _, b in pairs])["mean"],
+            "within_10pct": sum(a <= 1.1 * b for _, a, b in pairs),
+            "worse_seeds": {s: a / b for s, a, b in pairs if a > 1.1 * b},
+        }
+    return out
+
+
+def build_table(runs: dict, walls: dict, seeds: int, jobs: int, missing: list, kappas=(0.0, DEFAULT_KAPPA),
+                fresh: dict | None = None) -> dict:
+    by_name = {v.name: ms for v, ms in runs.items()}
+    fresh = fresh or {}
+
+    model_quality = {label: quality_block(by_name[name]) for label, name in TABLE_I.items()}
+    calibration = {label: calibration_block(by_name[name]) for label, name in TABLE_I.items()}
+    fresh_fit = {label: fresh_fit_block(by_name[name], fresh.get(name, [None] * seeds)) for label, name in TABLE_I.items()}
 
     def race_counts(ms: list, tracks) -> dict:
         out = {}
@@ -481,6 +555,9 @@ def build_table(runs: dict, walls: dict, seeds: int, jobs: int, missing: list, k
         "model_quality": model_quality,
         "races": races,
         "learning_safety": learning_safety,
+        "calibration": calibration,
+        "fresh_fit": fresh_fit,
+        "fresh_fit_restarts": FRESH_FIT_RESTARTS,
         "scp_ms": scp_ms,
         "scp_ms_detail": scp_detail,
         "ablation": ablation,
@@ -635,6 +712,45 @@ def _quality_rows(blocks: dict, paper: dict | None) -> list[str]:
     return rows
 
 
+def _coverage_cells(block: dict | None, keys=("1", "2", "3")) -> str:
+    if not block:
+        return "—"
+    return " / ".join(f"{100 * block['coverage'][k]:.0f}" for k in keys) + f" (n {block['n']})"
+
+
+def _calibration_section(t: dict) -> list[str]:
+    rows = ["## Calibration: prediction errors against the predicted uncertainty\n",
+            "Share (%) of errors inside 1 / 2 / 3 predicted standard deviations, pooled over runs. One step: the "
+            "observed increment against each GP's prediction at the applied inputs, before the GP saw it, noise "
+            "included; a calibrated model gives 68 / 95 / 100. Horizon: the true car driven open loop with the "
+            "plan's inputs against the predicted position and its first-order covariance, inside the 1 / 2 / 3 "
+            "sigma ellipse; calibrated: 39 / 86 / 99.\n",
+            "| model | phase | GP_x | GP_y | GP_θ | horizon step 1 | last horizon step |", "|---|---|---|---|---|---|---|"]
+    for label, by_phase in t["calibration"].items():
+        for phase, c in by_phase.items():
+            steps = list(c["horizon"])
+            first, last = (c["horizon"][steps[0]], c["horizon"][steps[-1]]) if steps else (None, None)
+            rows.append(f"| {label} | {phase} | " + " | ".join(_coverage_cells(c["one_step"][gp]) for gp in GPS)
+                        + f" | {_coverage_cells(first)} | {_coverage_cells(last)} |")
+    rows += ["", "fig_calibration.png: the reliability curves (observed against expected share at 0.5 .. 3 sigma).", ""]
+    return rows
+
+
+def _fresh_fit_section(t: dict) -> list[str]:
+    rows = [f"## In-loop models against a fit from scratch ({t['fresh_fit_restarts']} fresh restarts)\n",
+            "Table I RMSE of the models a run ends with against the best of a fresh fit to the same dataset "
+            "(mean over datasets), and how many in-loop models are within 10 % of it.\n",
+            "| model | GP | in-loop | fresh | within 10 % | seeds over 10 % worse (ratio) |", "|---|---|---|---|---|---|"]
+    for label, by_gp in t["fresh_fit"].items():
+        for gp, f in by_gp.items():
+            if f["datasets"]:
+                worse = ", ".join(f"{s} ({r:.2f})" for s, r in f["worse_seeds"].items()) or "none"
+                rows.append(f"| {label} | {gp} | {_f(f['in_loop_mean'], 4)} | {_f(f['fresh_mean'], 4)} | "
+                            f"{f['within_10pct']}/{f['datasets']} | {worse} |")
+    rows.append("")
+    return rows
+
+
 def render_markdown(t: dict) -> str:
     L = []
     add = L.append
@@ -647,7 +763,11 @@ def render_markdown(t: dict) -> str:
     L.extend(_quality_rows(t["model_quality"], PAPER_TABLE_I))
     add("")
     add("OE = oed, RE = random (25 initial points + 50 learning steps in a free 8 m box); "
-        "AL = online-al, non-AL = online-noal (50 initial points + 100 learning steps on upenn).\n")
+        "AL = online-al, non-AL = online-noal (50 initial points + 100 learning steps on upenn). "
+        "The GPs take the mid-step speed (v_k + v_k+1) / 2, which carries the acceleration held over the step; "
+        "rows marked (paper inputs) take the paper's v_k. The grid has a = 0, where both are the same.\n")
+    L.extend(_calibration_section(t))
+    L.extend(_fresh_fit_section(t))
 
     add("## Race laps\n")
     add("| model | track | completed | crashed | not finished (time-out) | runs |")
@@ -910,5 +1030,41 @@ def make_kappa_figure(out: Path, table: dict) -> None:
     fig.suptitle(f"Uncertainty-aware track margins: the kappa ablation ({table['seeds']} seeds; kappa 0 = the paper)")
     fig.tight_layout()
     with atomic_write(Path(out) / "fig_kappa.png", "wb") as f:
+        fig.savefig(f, format="png", dpi=110)
+    plt.close(fig)
+
+
+def make_calibration_figure(out: Path, table: dict) -> None:
+    """fig_calibration.png: reliability curves, the observed share of errors inside k sigma against
+    the share a calibrated Gaussian gives, per GP (one step) and for the horizon's last position,
+    for each Table I row without the paper's inputs; learning solid, racing and test dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 4, figsize=(19, 5))
+    titles = [f"{gp}: one-step errors" for gp in GPS] + ["position at the horizon's end"]
+    for ax, title in zip(axes, titles):
+        ax.plot([0, 1], [0, 1], color="grey", lw=0.8, ls=":", label="calibrated")
+        ax.set_title(title)
+        ax.set_xlabel("expected share inside k sigma")
+        ax.set_ylabel("observed share")
+        ax.set_aspect("equal")
+    for i, label in enumerate(MODEL_TYPES):
+        for phase, c in table["calibration"].get(label, {}).items():
+            style = dict(color=f"C{i}", ls="-" if phase == "learning" else "--", marker="o", ms=3)
+            steps = list(c["horizon"])
+            blocks = [c["one_step"][gp] for gp in GPS] + [c["horizon"][steps[-1]] if steps else None]
+            for ax, b in zip(axes, blocks):
+                if b:
+                    keys = list(b["coverage"])
+                    ax.plot([b["expected"][k] for k in keys], [b["coverage"][k] for k in keys],
+                            label=f"{label}, {phase}", **style)
+    for ax in axes:
+        ax.legend(fontsize=7)
+    fig.suptitle(f"Calibration of the learned models ({table['seeds']} seeds, pooled)")
+    fig.tight_layout()
+    with atomic_write(Path(out) / "fig_calibration.png", "wb") as f:
         fig.savefig(f, format="png", dpi=110)
     plt.close(fig)

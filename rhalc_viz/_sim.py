@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ._car import CarParams, THETA, V, X, Y, features_p, step as car_step
+from ._calibration import Coverage, VarianceScale, horizon_squared, one_step_squared
+from ._car import CarParams, GPInputs, THETA, V, X, Y, step as car_step
 from ._controller import DEFAULT_KAPPA, Backend, Controller, ControllerConfig, Objective, Plan, SCPParams
 from ._models import Dataset, DynamicsModels, greedy_logdet_subset
 from ._pilot import lookahead_distance, pure_pursuit_steer, speed_loop
@@ -51,10 +52,20 @@ class SimConfig:
     kappa: float = DEFAULT_KAPPA
     """Uncertainty-aware track margins: the borders of each horizon step move inwards by kappa times
     the predicted position std along the track normal (0 = the paper's formulation)."""
+    allowance_speed: float = 1.0
+    """Margins: the uncertainty of a pure-pursuit rollout at this fraction of v_ref is not
+    penalised (`ControllerConfig.allowance_speed`)."""
     horizon: int = 5
     """Control horizon H."""
     backend: Backend = "native"
     """QP backend: native (Clarabel's API) or cvxpy."""
+    recalibrate: bool = True
+    """Widen each GP's predictive variances by the prequential scale of its one-step errors
+    (`VarianceScale`), so that the margins and the exploration see calibrated uncertainty; False =
+    the maximum-likelihood variances as they are."""
+    gp_inputs: GPInputs = "mid-speed"
+    """Speed input of the GPs: mid-speed, v_mid = (v_k + v_{k+1}) / 2, which carries the acceleration
+    held over the step, or paper, v_k (paper Sec. IV-A). A loaded --dataset keeps its own."""
     dataset: Path | None = None
     """Models for the race scenario: an .npz written by a run (dataset.npz)."""
     noise_std: float = 1e-3
@@ -238,6 +249,8 @@ class Simulation:
             if phase.track is not None:
                 self.track_named(phase.track)
         self.rng = np.random.default_rng(config.seed)
+        self.noise_rng = np.random.default_rng([config.seed, 1])
+        """Observation noise, a stream of its own: every step is observed, learning or not."""
         self.controller = Controller(config.backend, self.car)
         self.objective = config.objective
         self.v_ref = config.v_ref
@@ -245,7 +258,7 @@ class Simulation:
         self.horizon = config.horizon
         self.gamma_override: float | None = None
         self.learning_override: bool | None = None
-        self.data = Dataset.empty()
+        self.data = Dataset.empty(config.gp_inputs)
         self.data_xy: list[tuple[float, float]] = []
         """Where each row was collected (not a GP feature; NaN for loaded rows)."""
         self.models: DynamicsModels | None = None
@@ -255,7 +268,7 @@ class Simulation:
             self.data_xy = [(math.nan, math.nan)] * len(self.data)
             if len(self.data) < 3:
                 raise ValueError(f"{config.dataset}: only {len(self.data)} rows; a model needs at least 3")
-            self.models = DynamicsModels.fit(self.data, seed=config.seed)
+            self.models = DynamicsModels.fit(self.data, seed=config.seed, car=self.car)
         self.step_index = 0
         self.time = 0.0
         self.state = np.zeros(4)
@@ -266,6 +279,10 @@ class Simulation:
         self.faults = {"fallbacks": 0, "fit_failures": 0, "condition_failures": 0, "callback_errors": 0}
         self.races: dict[str, dict] = {}
         self.safety: dict[str, dict] = {}
+        self.calibration: dict[str, dict] = {}
+        self.variance_scale = np.ones(3)
+        """The factor on each GP's variances that `self.models` carry (`VarianceScale`)."""
+        self._scale_estimates = [VarianceScale() for _ in range(3)]
         self.pruned_rows = 0
         self.message = ""
         self._phase_stats: dict[str, dict[str, list]] = {}
@@ -369,13 +386,15 @@ class Simulation:
         else:
             plan = self._controller_plan(track)
             u = plan.control
-        u = np.clip(u, self.car.u_min, self.car.u_max)
-        # The true car brakes to a stop and does not reverse (nor exceed its top speed).
-        u[0] = np.clip(u[0], (self.car.v_min - x0[V]) / dt, (self.car.v_max - x0[V]) / dt)
+        u = self._admissible(x0, u)
         x1 = car_step(x0, u, dt, self.car)
         self.control = u
+        xp = self.data.features(x0, u, dt)
+        observed = x1[[X, Y, THETA]] - x0[[X, Y, THETA]] + self.noise_rng.normal(0.0, self.config.noise_std, 3)
+        if self.models is not None:
+            self._calibrate(x0, xp, observed, plan)
         if self.learning:
-            self._collect(x0, u, x1)
+            self._collect(x0, xp, observed)
         self.state = x1
         self.step_index += 1
         self.phase_steps += 1
@@ -400,6 +419,43 @@ class Simulation:
         self._maybe_end_phase(track)
         self._snapshot = self._make_snapshot()
         return self._snapshot
+
+    def _admissible(self, state: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """u within the input bounds; the true car brakes to a stop and does not reverse (nor exceed
+        its top speed)."""
+        car, dt = self.car, ControllerConfig.dt
+        u = np.clip(u, car.u_min, car.u_max)
+        u[0] = np.clip(u[0], (car.v_min - state[V]) / dt, (car.v_max - state[V]) / dt)
+        return u
+
+    def _calibrate(self, x0: np.ndarray, xp: np.ndarray, observed: np.ndarray, plan: Plan | None) -> None:
+        """Count this step's one-step errors and, for a track plan, where the true car driven open
+        loop with the plan's inputs lands against the predicted position covariance (`_calibration`)."""
+        cal = self.calibration.setdefault(
+            self.phase.name, {"one_step": {name: Coverage(1) for name in ("gp_x", "gp_y", "gp_theta")}, "horizon": {}}
+        )
+        squared = one_step_squared(self.models, xp, observed)
+        for (name, sq), scale, estimate in zip(squared.items(), self.variance_scale, self._scale_estimates):
+            cal["one_step"][name].add(sq)
+            estimate.add(sq * scale)
+        if self.config.recalibrate:
+            self._rescale([e.value for e in self._scale_estimates])
+        if plan is None or plan.position_cov is None or plan.status == "fallback":
+            return
+        state, positions = x0, []
+        for u in plan.inputs:
+            state = car_step(state, self._admissible(state, u), ControllerConfig.dt, self.car)
+            positions.append(state[[X, Y]])
+        for k, sq in enumerate(horizon_squared(np.array(positions), plan.states[1:, :2], plan.position_cov), 1):
+            cal["horizon"].setdefault(k, Coverage(2)).add(float(sq))
+
+    def _rescale(self, scales) -> None:
+        """Carry the variance scales `scales` on the models (when one moved by more than 5 %)."""
+        scales = np.asarray(scales, dtype=float)
+        if np.all(np.abs(scales / self.variance_scale - 1.0) <= 0.05):
+            return
+        self.models = self.models.scaled(scales / self.variance_scale)
+        self.variance_scale = scales
 
     def _pilot_input(self, track) -> np.ndarray:
         """Weakly exciting initial-data driver (DESIGN §5)."""
@@ -431,6 +487,7 @@ class Simulation:
             v_ref=self.v_ref,
             margin=self.car.width / 2,
             kappa=self.kappa,
+            allowance_speed=self.config.allowance_speed,
             area=self.area if phase.track is None else ControllerConfig.area,
             scp=self.config.scp,
         )
@@ -451,11 +508,9 @@ class Simulation:
                 del stats[key][:-RECORDS_KEPT_ENDLESS]
         return plan
 
-    def _collect(self, x0, u, x1) -> None:
+    def _collect(self, x0, xp, observed) -> None:
         """Add the observed increments at the features of this step; update the models."""
-        xp = features_p(x0[THETA], x0[V], u[1])
-        noise = self.rng.normal(0.0, self.config.noise_std, 3) if self.config.noise_std > 0 else np.zeros(3)
-        dx, dy, dth = (x1[X] - x0[X], x1[Y] - x0[Y], x1[THETA] - x0[THETA]) + noise
+        dx, dy, dth = observed
         self.data = self.data.append(xp, dx, dy, dth, collected=self.phase.name != "initial")
         self.data_xy.append((float(x0[X]), float(x0[Y])))
         if self.models is None:
@@ -487,9 +542,10 @@ class Simulation:
         if len(self.data) < 3:
             raise ValueError("not enough data to fit the models (need at least 3 rows)")
         try:
-            self.models = DynamicsModels.fit(
-                self.data, init=self.models, seed=self.config.seed * 7919 + len(self.data)
+            fitted = DynamicsModels.fit(
+                self.data, init=self.models, seed=self.config.seed * 7919 + len(self.data), car=self.car
             )
+            self.models = fitted.scaled(self.variance_scale)
         except Exception as exc:
             self.faults["fit_failures"] += 1
             self.message = f"step {self.step_index}: hyperparameter fit failed ({exc}); kept the previous models"
@@ -631,6 +687,14 @@ class Simulation:
             }
         return out
 
+    def calibration_summary(self) -> dict:
+        """{phase: {"one_step": {gp: coverage}, "horizon": {k: coverage}}} (`Coverage.to_dict`)."""
+        return {
+            phase: {"one_step": {name: c.to_dict() for name, c in cal["one_step"].items()},
+                    "horizon": {str(k): c.to_dict() for k, c in sorted(cal["horizon"].items())}}
+            for phase, cal in self.calibration.items()
+        }
+
     def metrics(self) -> dict:
         quality = model_quality(self.models, self.car) if self.models is not None else {}
         return {
@@ -644,7 +708,10 @@ class Simulation:
             "scp": self.scp_stats(),
             "learning_crashes": self.safety.get("learning", {}).get("crashes", 0),
             "safety": {phase: dict(st) for phase, st in self.safety.items()},
+            "calibration": self.calibration_summary(),
+            "variance_scale": dict(zip(("gp_x", "gp_y", "gp_theta"), self.variance_scale.tolist())),
             "kappa": self.kappa,
+            "gp_inputs": self.data.input_set,
             "pruned_rows": self.pruned_rows,
             "faults": dict(self.faults),
         }

@@ -30,7 +30,7 @@ def _rmse(config, gp_index: int) -> float:
 
 
 def key(config) -> str:
-    return f"{config.scenario}:{config.objective}:{config.kappa:g}:{config.track or 'default'}:{config.seed}"
+    return f"{config.scenario}:{config.objective}:{config.kappa:g}:{config.track or 'default'}:{config.gp_inputs}:{config.seed}"
 
 
 def _learning_crashes(config) -> int:
@@ -68,11 +68,14 @@ def fake_run(config, out: Path) -> None:
                            "min_clearance": -0.1 if crashes else 0.05 + 0.01 * config.seed}}
     metrics = {
         "scenario": config.scenario, "seed": config.seed, "objective": config.objective, "n_data": 75,
-        "kappa": config.kappa, "track": config.track,
+        "kappa": config.kappa, "track": config.track, "gp_inputs": config.gp_inputs,
         "model_quality": {gp: {"rmse": _rmse(config, i), "mae": 10 * _rmse(config, i)} for i, gp in enumerate(R.GPS)},
         "races": races, "scp": scp, "learning_crashes": crashes, "safety": safety,
         "faults": {"fallbacks": 0, "fit_failures": 0, "condition_failures": 0, "callback_errors": 0},
     }
+    cov = {"n": 10, "inside": {"1": 5 + config.seed, "2": 9, "3": 10}, "expected": {"1": 0.68, "2": 0.95, "3": 1.0},
+           "coverage": {"1": (5 + config.seed) / 10, "2": 0.9, "3": 1.0}, "mean_sq": 1.0}
+    metrics["calibration"] = {p: {"one_step": {gp: cov for gp in R.GPS}, "horizon": {"1": cov}} for p in phases}
     track_rows = []
     tracks = [("free-area", "learning")] + [(t, "racing") for t in ("ucb", "upenn")] if offline else \
         [("upenn", "learning"), ("upenn", "racing"), ("ucb", "test")]
@@ -123,7 +126,13 @@ def test_schema_statistics_and_claims(env):
     assert on_disk["model_quality"] == json.loads(json.dumps(table["model_quality"]))
     for key in ("model_quality", "races", "scp_ms", "ablation", "claims", "missing", "paper"):
         assert key in on_disk
-    assert set(on_disk["model_quality"]) == {"OE", "RE", "AL", "non-AL"}
+    assert set(on_disk["model_quality"]) == {"OE", "RE", "AL", "non-AL"} | {
+        f"{label} (paper inputs)" for label in ("OE", "RE", "AL", "non-AL")}
+    # calibration: counts pooled over the three seeds (each run: seed + 5 of 10 inside 1 sigma)
+    pooled = on_disk["calibration"]["AL"]["learning"]["one_step"]["gp_y"]
+    assert pooled["n"] == 30 and pooled["inside"]["1"] == 5 + 6 + 7
+    assert pooled["coverage"]["1"] == pytest.approx(18 / 30)
+    assert on_disk["calibration"]["OE"]["learning"]["horizon"]["1"]["inside"]["2"] == 3 * 9
     for block in list(on_disk["model_quality"].values()) + list(on_disk["ablation"].values()):
         assert set(block) == {"gp_x", "gp_y", "gp_theta"}
         for gp in block.values():
@@ -165,6 +174,17 @@ def test_schema_statistics_and_claims(env):
     assert "t-interval" in md and "| OE | paper | 0.050 | 0.151 |" in md
     assert ("does not hold" in md) == (not all(claim["holds"] for claim in c.values()))
     assert len(_calls(env)) == 3 * len(R.VARIANTS)
+
+
+def test_fresh_fit_block_compares_in_loop_with_fresh_models():
+    def m(rmse):
+        return {"model_quality": {gp: {"rmse": rmse, "mae": rmse} for gp in R.GPS}}
+
+    block = R.fresh_fit_block([m(0.010), m(0.020), None, m(0.5)], [m(0.0095), m(0.010), m(0.1), None])
+    assert block["gp_x"]["datasets"] == 2 and block["gp_x"]["within_10pct"] == 1
+    assert block["gp_x"]["worse_seeds"] == {1: pytest.approx(2.0)}
+    assert block["gp_theta"]["in_loop_mean"] == pytest.approx(0.015)
+    assert block["gp_theta"]["fresh_mean"] == pytest.approx(0.00975)
 
 
 def test_kappa_ablation(env):
@@ -214,8 +234,8 @@ def test_resume_does_not_redo_finished_runs_but_redoes_interrupted(env):
     _go(out, seeds=2)
     calls = _calls(env)
     assert len(calls) == n + 2
-    assert sum(c.startswith(f"oed:logdet:{DEFAULT_KAPPA:g}:default:1:") for c in calls) == 2
-    assert sum(c.startswith(f"online-al:marginal:{DEFAULT_KAPPA:g}:default:0:") for c in calls) == 2
+    assert sum(c.startswith(f"oed:logdet:{DEFAULT_KAPPA:g}:default:mid-speed:1:") for c in calls) == 2
+    assert sum(c.startswith(f"online-al:marginal:{DEFAULT_KAPPA:g}:default:mid-speed:0:") for c in calls) == 2
     assert (run / "metrics.json").is_file() and not (run / "stale.txt").exists()  # redone from scratch
     # more seeds later: only the new ones run
     _go(out, seeds=3)
@@ -223,7 +243,7 @@ def test_resume_does_not_redo_finished_runs_but_redoes_interrupted(env):
 
 
 def test_failing_run_is_reported_and_others_go_on(env, monkeypatch, capsys):
-    monkeypatch.setenv("RHALC_FAKE_FAIL", f"online-noal:logdet:{DEFAULT_KAPPA:g}:default:1")
+    monkeypatch.setenv("RHALC_FAKE_FAIL", f"online-noal:logdet:{DEFAULT_KAPPA:g}:default:mid-speed:1")
     out = env / "rep"
     table = _go(out, seeds=3)
     assert len(_calls(env)) == 3 * len(R.VARIANTS)  # every run was attempted

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import rhalc_viz._controller as controller_module
-from rhalc_viz._car import CarParams, features_a, features_p, step, true_increments
+from rhalc_viz._car import CarParams, feature_speed, features_a, features_p, step, true_increments
 from rhalc_viz._controller import MAX_TIGHTENING, Controller, ControllerConfig, position_covariance
 from rhalc_viz._models import Dataset, DynamicsModels
 from rhalc_viz._sim import SimConfig, Simulation
@@ -59,7 +59,7 @@ def test_position_covariance_matches_a_finite_difference_jacobian(models, rng):
     U = np.column_stack([rng.uniform(-1, 1, 5), rng.uniform(-0.4, 0.4, 5)])
     ev = ctrl._evaluate(U, state, models, cfg, None, None, {"gp": 0.0, "qp": 0.0})
     H = 5
-    v = ev.v
+    v = feature_speed(ev.v[:-1], U[:, 0], cfg.dt, models.input_set)  # the GPs' speed input
 
     def rollout(w):  # w: (3, H) added to the GP means of dx, dy, dtheta
         x, y, th = state[0], state[1], state[2]
@@ -115,7 +115,7 @@ def test_margins_shrink_as_data_are_added_at_the_horizon_inputs(models, ucb):
     ev, _, _, _ = prepare(models, ucb, kappa, state=state)
     # the true car's increments at the horizon's inputs (the nominal states and planned inputs)
     states = np.column_stack([ev.pos, ev.theta, ev.v])[:-1]
-    xp = features_p(states[:, 2], states[:, 3], U_TURN[:, 1])
+    xp = features_p(states[:, 2], feature_speed(states[:, 3], U_TURN[:, 0], 0.2, models.input_set), U_TURN[:, 1])
     increments = [step(x, u, 0.2, CAR) - x for x, u in zip(states, U_TURN)]
     dx, dy, dth = np.array(increments)[:, :3].T
     learned = models

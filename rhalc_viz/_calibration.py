@@ -1,0 +1,124 @@
+"""Calibration of the learned models: do prediction errors fall inside the predicted k-sigma regions
+as often as a Gaussian says they should?
+
+Two checks, counted per phase of a run (`Simulation`):
+- one-step errors of each GP, z = (y - mu) / sqrt(var + sn2) at the applied step's inputs, with
+  y the observed (noisy) increment; inside k sigma when |z| <= k, expected P = erf(k / sqrt 2);
+- the propagated position uncertainty over the horizon: the true car driven open loop with the
+  plan's inputs lands at p_k; with the plan's prediction mu_k and first-order covariance P_k
+  (`position_covariance`), inside the k-sigma ellipse when (p_k - mu_k)^T P_k^-1 (p_k - mu_k) <= k^2,
+  expected P = 1 - exp(-k^2 / 2) in two dimensions.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+
+import numpy as np
+
+LEVELS = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
+"""The k of the k-sigma regions counted (the reliability plot's points)."""
+
+
+def expected_coverage(k: float, dim: int) -> float:
+    """P(|z| <= k) for z ~ N(0, 1) (dim 1), or P(|z|^2 <= k^2) for z ~ N(0, I_2) (dim 2)."""
+    if dim == 1:
+        return math.erf(k / math.sqrt(2.0))
+    if dim == 2:
+        return 1.0 - math.exp(-0.5 * k * k)
+    raise ValueError(f"dim must be 1 or 2, got {dim}")
+
+
+class Coverage:
+    """Counts of standardised errors inside each k-sigma region, for errors of dimension 1 or 2.
+
+    `add` takes the squared standardised error: z^2 in one dimension, the squared Mahalanobis
+    distance in two."""
+
+    def __init__(self, dim: int) -> None:
+        expected_coverage(1.0, dim)  # validates dim
+        self.dim = dim
+        self.n = 0
+        self.inside = np.zeros(len(LEVELS), dtype=int)
+        self.sum_sq = 0.0
+
+    def add(self, squared: float) -> None:
+        if not math.isfinite(squared):
+            return
+        self.n += 1
+        self.inside += squared <= np.square(LEVELS)
+        self.sum_sq += squared
+
+    def to_dict(self) -> dict:
+        """{"n", "inside": {k: count}, "coverage": {k: share}, "expected": {k: share}, "mean_sq"};
+        mean_sq is the mean squared standardised error, `dim` when calibrated."""
+        keys = [f"{k:g}" for k in LEVELS]
+        return {
+            "n": self.n,
+            "inside": dict(zip(keys, self.inside.tolist())),
+            "coverage": {k: (c / self.n if self.n else None) for k, c in zip(keys, self.inside.tolist())},
+            "expected": {k: expected_coverage(level, self.dim) for k, level in zip(keys, LEVELS)},
+            "mean_sq": self.sum_sq / self.n if self.n else None,
+        }
+
+
+class VarianceScale:
+    """Prequential recalibration of one GP's predictive variances (Dawid 1984: judge a forecaster by
+    the forecasts it made before seeing each outcome).
+
+    The maximum-likelihood hyperparameters are fitted to the data seen so far, and a GP fitted to
+    weakly exciting data is overconfident where the car goes next. Every observed step gives the
+    squared standardised error z^2 of a prediction the model made before it saw that step; under a
+    calibrated model E z^2 = 1. The scale c is the posterior-mean-like estimate
+    (prior + sum z^2) / (prior + n) over the last `window` steps, with `prior` pseudo-observations at
+    1, and never below 1: the variances are only ever widened."""
+
+    def __init__(self, window: int = 50, prior: float = 10.0) -> None:
+        self.prior = float(prior)
+        self._squared: collections.deque = collections.deque(maxlen=window)
+
+    def add(self, squared: float) -> None:
+        """One z^2, standardised by the unscaled model's predictive variance."""
+        if math.isfinite(squared):
+            self._squared.append(float(squared))
+
+    @property
+    def value(self) -> float:
+        return max(1.0, (self.prior + sum(self._squared)) / (self.prior + len(self._squared)))
+
+
+def one_step_squared(models, xp: np.ndarray, observed) -> dict[str, float]:
+    """{gp name: z^2} of one step: the observed increments (dx, dy, dtheta) against each GP's
+    prediction at the step's x_p row (GP_theta reads its x_a columns), noise included."""
+    out = {}
+    for name, gp, x, y in zip(("gp_x", "gp_y", "gp_theta"), models, (xp, xp, xp[2:]), observed):
+        var = float(gp.var(x)[0]) + gp.params.noise_var
+        out[name] = (float(y) - float(gp.mean(x)[0])) ** 2 / max(var, 1e-300)
+    return out
+
+
+def horizon_squared(true_positions: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """(H,) squared Mahalanobis distances of the true positions (H, 2) from the predicted ones
+    (H, 2) under the covariances (H, 2, 2); a singular covariance is regularised by 1e-12 m^2."""
+    e = np.asarray(true_positions, float) - np.asarray(mean, float)
+    P = np.asarray(cov, float) + 1e-12 * np.eye(2)
+    return np.einsum("ki,ki->k", e, np.linalg.solve(P, e[..., None])[..., 0])
+
+
+def pooled(blocks: list[dict]) -> dict | None:
+    """Pool `Coverage.to_dict` results (e.g. over seeds): summed counts, their shares, the expected
+    shares; None when there is nothing."""
+    blocks = [b for b in blocks if b and b.get("n")]
+    if not blocks:
+        return None
+    n = sum(b["n"] for b in blocks)
+    keys = list(blocks[0]["inside"])
+    inside = {k: sum(b["inside"][k] for b in blocks) for k in keys}
+    return {
+        "n": n,
+        "inside": inside,
+        "coverage": {k: inside[k] / n for k in keys},
+        "expected": blocks[0]["expected"],
+        "mean_sq": sum(b["mean_sq"] * b["n"] for b in blocks) / n,
+    }
