@@ -34,6 +34,10 @@ DEFAULT_KAPPA = 4.0
 online-al (gamma 10) learning on upenn, seeds 10-29, left the track while learning in 6/20 runs at
 kappa 3, 1/20 at kappa 4 and 2/20 at kappa 5 (ucb: 0/20 at kappa 4 and 5); `reproduce`'s kappa
 ablation (seeds 0-9) has the rest (README, "Safe active learning")."""
+DEFAULT_ALLOWANCE_SPEED = 0.5
+"""Default `ControllerConfig.allowance_speed`, chosen from measurements (seeds 0-29, kappa 4, with the
+mid-speed inputs and the variance scale): AL left upenn while learning in 1/30 runs at 1.0, 0/30 at
+0.5 (ucb 0/30), with lower RMSE on every GP (docs/modelling.md, "Safety while learning")."""
 MAX_TIGHTENING = 0.8
 """The uncertainty margin takes at most this fraction of each horizon row's half corridor, so the
 tightened borders never cross (the car keeps a corridor to drive in however uncertain the models);
@@ -107,7 +111,7 @@ class ControllerConfig:
     from the GPs' joint posterior (`position_covariance`), at most MAX_TIGHTENING of the half
     corridor; uncertainty beyond that is penalised unless plain pure pursuit would meet it too
     (`_Constraints`). 0 = the paper's formulation."""
-    allowance_speed: float = 1.0
+    allowance_speed: float = DEFAULT_ALLOWANCE_SPEED
     """With kappa > 0, the uncertainty that plain tracking meets anyway is not penalised: that of a
     pure-pursuit rollout at this fraction of v_ref (1 = the pursuit start itself). Below 1 the car
     is asked to slow down where the models do not know."""

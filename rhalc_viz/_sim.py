@@ -17,7 +17,7 @@ import numpy as np
 
 from ._calibration import Coverage, VarianceScale, horizon_squared, one_step_squared
 from ._car import CarParams, GPInputs, THETA, V, X, Y, step as car_step
-from ._controller import DEFAULT_KAPPA, Backend, Controller, ControllerConfig, Objective, Plan, SCPParams
+from ._controller import DEFAULT_ALLOWANCE_SPEED, DEFAULT_KAPPA, Backend, Controller, ControllerConfig, Objective, Plan, SCPParams
 from ._models import Dataset, DynamicsModels, greedy_logdet_subset
 from ._pilot import lookahead_distance, pure_pursuit_steer, speed_loop
 from ._quality import model_quality
@@ -52,7 +52,7 @@ class SimConfig:
     kappa: float = DEFAULT_KAPPA
     """Uncertainty-aware track margins: the borders of each horizon step move inwards by kappa times
     the predicted position std along the track normal (0 = the paper's formulation)."""
-    allowance_speed: float = 1.0
+    allowance_speed: float = DEFAULT_ALLOWANCE_SPEED
     """Margins: the uncertainty of a pure-pursuit rollout at this fraction of v_ref is not
     penalised (`ControllerConfig.allowance_speed`)."""
     horizon: int = 5
