@@ -13,6 +13,9 @@ from ._gp import GP, GPBounds, GPParams
 GP_NAMES = ("gp_x", "gp_y", "gp_theta")
 FIT_RESTARTS = 3
 """Fresh starts of every hyperparameter fit besides the warm start (see `GP.fit`)."""
+FIT_ROWS = 150
+"""Hyperparameters are fitted on at most this many rows (a seeded random subset; the GPs are then
+conditioned on all rows), so a refit costs at most what it costs at N = 150 (scripts/refit_cost.py)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -147,14 +150,20 @@ class DynamicsModels:
         restarts: int = FIT_RESTARTS,
         seed: int = 0,
         car: CarParams = CarParams(),
+        max_rows: int = FIT_ROWS,
     ) -> "DynamicsModels":
         """Fit each GP's hyperparameters by maximum marginal likelihood: the warm start `init` against
-        `restarts` fresh starts, within `fit_bounds` (the highest likelihood wins; see `GP.fit`)."""
+        `restarts` fresh starts, within `fit_bounds` (the highest likelihood wins; see `GP.fit`), on
+        at most `max_rows` rows; then condition on all of `data`."""
+        rows = data
+        if len(data) > max_rows:
+            rows = data.subset(np.sort(np.random.default_rng(seed).choice(len(data), max_rows, replace=False)))
         gps = {}
         for i, name in enumerate(GP_NAMES):
             start = getattr(init, name).params if init is not None else None
-            gps[name] = GP.fit(data.inputs(name), data.targets(name), init=start, bounds=fit_bounds(name, car),
-                               restarts=restarts, seed=seed + i)
+            gp = GP.fit(rows.inputs(name), rows.targets(name), init=start, bounds=fit_bounds(name, car),
+                        restarts=restarts, seed=seed + i)
+            gps[name] = gp if rows is data else GP(data.inputs(name), data.targets(name), gp.params)
         return cls(**gps, input_set=data.input_set)
 
     def params(self) -> dict[str, GPParams]:

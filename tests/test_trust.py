@@ -82,6 +82,19 @@ def test_a_refit_never_returns_a_lower_likelihood_than_its_warm_start(rng):
         assert fitted.log_marginal_likelihood() >= GP.fit(X, d[:, 2], init=warm, bounds=bounds, restarts=0).log_marginal_likelihood() - 1e-9
 
 
+def test_hyperparameters_are_fitted_on_a_bounded_subset_and_conditioned_on_all_rows(rng):
+    theta, v, a, alpha, d = random_steps(rng, 80)
+    data = Dataset(features_p(theta, v + 0.5 * DT * a, alpha), d[:, 0], d[:, 1], d[:, 2], np.ones(80, bool))
+    models = DynamicsModels.fit(data, restarts=1, seed=3, max_rows=30)
+    index = np.sort(np.random.default_rng(3).choice(80, 30, replace=False))
+    sub = DynamicsModels.fit(data.subset(index), restarts=1, seed=3)
+    for gp, gp_sub in zip(models, sub):
+        assert gp.n == 80 and gp_sub.n == 30
+        np.testing.assert_allclose(gp.params.to_log(), gp_sub.params.to_log())
+    assert DynamicsModels.fit(data, restarts=1, seed=3).gp_x.params.to_log().tolist() != \
+        models.gp_x.params.to_log().tolist()
+
+
 def test_physical_bounds_exclude_a_planted_noise_interpolating_optimum():
     """A wiggle of period 0.25 m/s in v (an unmodelled effect, like the acceleration that the
     paper's inputs leave out) is interpolated under the default box, with length scale ~0.17 m/s
