@@ -1,6 +1,6 @@
 """Entry point: `python app.py` runs the same CLI as the `rhalc-viz` console script."""
 
-from rhalc_viz._cli import main
+from rhalc_viz.cli import main
 
 if __name__ == "__main__":
     main()

@@ -10,12 +10,12 @@ import os as _os
 # (DESIGN §7); it must be set before numpy is first imported.
 _os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from ._car import CarParams  # noqa: E402
-from ._controller import Controller, ControllerConfig, Plan, SCPParams  # noqa: E402
-from ._gp import GP, GPNumericalError, GPParams  # noqa: E402
-from ._models import Dataset, DynamicsModels  # noqa: E402
-from ._sim import SimConfig, Simulation, Snapshot  # noqa: E402
-from ._track import Track, TrackFileError, available_tracks  # noqa: E402
+from .car import CarParams  # noqa: E402
+from .control.controller import Controller, ControllerConfig, Plan, SCPParams  # noqa: E402
+from .models.gp import GP, GPNumericalError, GPParams  # noqa: E402
+from .models.dynamics import Dataset, DynamicsModels  # noqa: E402
+from .sim.simulation import SimConfig, Simulation, Snapshot  # noqa: E402
+from .track.geometry import Track, TrackFileError, available_tracks  # noqa: E402
 
 __all__ = [
     "CarParams",

@@ -16,8 +16,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from rhalc_viz._car import CarParams, features_p, feature_speed, step  # noqa: E402
-from rhalc_viz._models import FIT_RESTARTS, Dataset, DynamicsModels  # noqa: E402
+from rhalc_viz.car import CarParams, features_p, feature_speed, step  # noqa: E402
+from rhalc_viz.models.dynamics import FIT_RESTARTS, Dataset, DynamicsModels  # noqa: E402
 
 DT = 0.2
 

@@ -10,8 +10,8 @@ from __future__ import annotations
 import argparse
 import time
 
-from rhalc_viz._sim import SimConfig
-from rhalc_viz._soak import rss_mb
+from rhalc_viz.sim.simulation import SimConfig
+from rhalc_viz.experiments.soak import rss_mb
 from rhalc_viz.viewer import ViewerApp
 from rhalc_viz.viewer._browser import open_page
 

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from rhalc_viz import _bench
-from rhalc_viz._controller import DEFAULT_KAPPA, Controller
+from rhalc_viz.experiments import bench as _bench
+from rhalc_viz.control.controller import DEFAULT_KAPPA, Controller
 
 
 @pytest.fixture(scope="module")

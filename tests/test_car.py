@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from rhalc_viz._car import (
+from rhalc_viz.car import (
     CarParams,
     THETA,
     V,

@@ -3,11 +3,11 @@ import math
 import numpy as np
 import pytest
 
-from rhalc_viz._car import CarParams, features_p, step, true_increments
-from rhalc_viz._controller import Controller, ControllerConfig, SCPParams, trust_update
-from rhalc_viz._models import Dataset, DynamicsModels
-from rhalc_viz._qp import QPResult
-from rhalc_viz._track import Track
+from rhalc_viz.car import CarParams, features_p, step, true_increments
+from rhalc_viz.control.controller import Controller, ControllerConfig, SCPParams, trust_update
+from rhalc_viz.models.dynamics import Dataset, DynamicsModels
+from rhalc_viz.control.qp import QPResult
+from rhalc_viz.track.geometry import Track
 
 CAR = CarParams()
 
@@ -153,7 +153,7 @@ def test_backends_return_the_same_plan(models, ucb, mode):
 
 
 def test_backends_solve_every_closed_loop_qp_alike(models, ucb, monkeypatch):
-    from rhalc_viz import _qp
+    from rhalc_viz.control import qp as _qp
 
     captured = []
     solve = _qp.NativeQP.solve

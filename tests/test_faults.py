@@ -10,8 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rhalc_viz import _gp, _qp
-from rhalc_viz._sim import SimConfig, Simulation
+from rhalc_viz.models import gp as _gp
+from rhalc_viz.control import qp as _qp
+from rhalc_viz.sim.simulation import SimConfig, Simulation
 
 SHORT = dict(scenario="online-al", track="ucb", steps=20)
 
@@ -153,7 +154,7 @@ def test_config_errors_name_the_field():
 
 
 def test_outputs_are_written_atomically(tmp_path, monkeypatch):
-    from rhalc_viz import _io
+    from rhalc_viz import files as _io
 
     target = tmp_path / "metrics.json"
     _io.write_json(target, {"a": 1})

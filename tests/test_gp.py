@@ -3,8 +3,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rhalc_viz import _gp
-from rhalc_viz._gp import (
+from rhalc_viz.models import gp as _gp
+from rhalc_viz.models.gp import (
     GP,
     GPBounds,
     GPNumericalError,

@@ -1,4 +1,4 @@
-"""The SCP subproblem QP (`rhalc_viz._qp`): both backends, optimality, and failure statuses.
+"""The SCP subproblem QP (`rhalc_viz.control.qp`): both backends, optimality, and failure statuses.
 
 Invalid data (NaN/inf, rho < 0, tau < 0) is reported as a not-ok result with status "InvalidData"
 and NaN du/s rather than raised, so the SCP treats it like any failed subproblem; only wrong array
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy import optimize
 
-from rhalc_viz._qp import CvxpyQP, NativeQP, QPData, model_objective
+from rhalc_viz.control.qp import CvxpyQP, NativeQP, QPData, model_objective
 
 TAU = 1e6  # the paper's exact-penalty weight
 

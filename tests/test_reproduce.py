@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from rhalc_viz import _reproduce as R
-from rhalc_viz._controller import DEFAULT_KAPPA
-from rhalc_viz._io import write_json
+from rhalc_viz.experiments import reproduce as R
+from rhalc_viz.control.controller import DEFAULT_KAPPA
+from rhalc_viz.files import write_json
 
 T_975_DF2 = 4.302652729911275
 """t quantile 0.975 with 2 degrees of freedom (from a table, not from scipy)."""

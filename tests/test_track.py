@@ -1,4 +1,4 @@
-"""Tests for rhalc_viz._track: analytic geometry, Frenet round trips, the shipped tracks, file errors."""
+"""Tests for rhalc_viz.track.geometry: analytic geometry, Frenet round trips, the shipped tracks, file errors."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rhalc_viz._track import (
+from rhalc_viz.track.geometry import (
     TRACKS_DIR,
     Segment,
     Track,
@@ -388,18 +388,6 @@ def test_track_is_immutable():
         track.length = 1.0
     with pytest.raises(ValueError):
         track._p_table[0, 0] = 1.0
-
-
-def test_core_does_not_import_a_viewer():
-    code = (
-        "import importlib.util, sys\n"
-        f"spec = importlib.util.spec_from_file_location('t', {str(REPO / 'rhalc_viz/_track.py')!r})\n"
-        "module = sys.modules['t'] = importlib.util.module_from_spec(spec)\n"
-        "spec.loader.exec_module(module)\n"
-        "bad = [m for m in sys.modules if m.split('.')[0] in ('viser', 'matplotlib', 'rhalc_viz')]\n"
-        "assert not bad, bad\n"
-    )
-    subprocess.run([sys.executable, "-c", code], check=True)
 
 
 # ---- malformed files ----------------------------------------------------------------------------

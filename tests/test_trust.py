@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from rhalc_viz._calibration import LEVELS, Coverage, VarianceScale, expected_coverage, horizon_squared, pooled
-from rhalc_viz._car import CarParams, feature_speed, features_p, slip_angle, step, true_increments
-from rhalc_viz._gp import GP, GPBounds, GPParams
-from rhalc_viz._models import Dataset, DynamicsModels, fit_bounds
+from rhalc_viz.models.calibration import LEVELS, Coverage, VarianceScale, expected_coverage, horizon_squared, pooled
+from rhalc_viz.car import CarParams, feature_speed, features_p, slip_angle, step, true_increments
+from rhalc_viz.models.gp import GP, GPBounds, GPParams
+from rhalc_viz.models.dynamics import Dataset, DynamicsModels, fit_bounds
 
 CAR = CarParams()
 DT = 0.2
@@ -191,7 +191,7 @@ def test_variance_scale_is_the_prior_weighted_mean_and_never_below_one():
 def test_a_runs_one_step_coverage_matches_a_recount_from_its_records(tmp_path, rng):
     """Race 30 steps with fixed models and no observation noise, then recount, from the recorded
     states and inputs, how many one-step errors fall inside each GP's 1 and 2 sigma."""
-    from rhalc_viz._sim import SimConfig, Simulation
+    from rhalc_viz.sim.simulation import SimConfig, Simulation
 
     theta, v, a, alpha, d = random_steps(rng, 60)
     xp = features_p(theta, feature_speed(v, a, DT, "mid-speed"), alpha)

@@ -21,9 +21,9 @@ import traceback
 import numpy as np
 import viser
 
-from .._sim import Simulation, SimConfig
+from ..sim.simulation import Simulation, SimConfig
 from ._gui import ControlPanel
-from ._loop import SimLoop
+from ..sim.loop import SimLoop
 from . import _geometry as geo
 from ._scene import SceneLayers
 

@@ -23,12 +23,12 @@ from typing import TYPE_CHECKING, Any, Callable
 import numpy as np
 import viser
 
-from .._car import CarParams
-from .._scenarios import SCENARIO_NAMES
-from .._sim import KAPPA_MAX, SimConfig, Snapshot, StepRecord
-from .._track import available_tracks
+from ..car import CarParams
+from ..sim.scenarios import SCENARIO_NAMES
+from ..sim.simulation import KAPPA_MAX, SimConfig, Snapshot, StepRecord
+from ..track.geometry import available_tracks
 from . import _heatmap
-from ._loop import SPEEDS, speed_label
+from ..sim.loop import SPEEDS, speed_label
 from ._scene import LAYERS, LAYERS_OFF
 
 if TYPE_CHECKING:

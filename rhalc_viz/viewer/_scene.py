@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import viser
 
-from .._sim import Simulation, Snapshot, StepRecord
+from ..sim.simulation import Simulation, Snapshot, StepRecord
 from . import _geometry as geo
 
 CAR_GLB = Path(__file__).resolve().parents[2] / "assets" / "car.glb"

@@ -20,10 +20,10 @@ from typing import Literal
 
 import numpy as np
 
-from ._car import ACCEL, STEER, CarParams, feature_speed
-from ._models import DynamicsModels
-from ._pilot import pursuit_inputs
-from ._qp import BACKENDS, QPData, model_objective
+from ..car import ACCEL, STEER, CarParams, feature_speed
+from ..models.dynamics import DynamicsModels
+from .pilot import pursuit_inputs
+from .qp import BACKENDS, QPData, model_objective
 
 Mode = Literal["rhalc", "tracking", "oed"]
 Objective = Literal["logdet", "marginal", "variance", "none"]

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._car import CarParams, THETA, V, X, Y, step
+from ..car import CarParams, THETA, V, X, Y, step
 
 
 def speed_loop(v: float, v_ref: float, params: CarParams, gain: float = 2.0) -> float:

@@ -15,14 +15,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ._calibration import Coverage, VarianceScale, horizon_squared, one_step_squared
-from ._car import CarParams, GPInputs, THETA, V, X, Y, step as car_step
-from ._controller import DEFAULT_ALLOWANCE_SPEED, DEFAULT_KAPPA, Backend, Controller, ControllerConfig, Objective, Plan, SCPParams
-from ._models import Dataset, DynamicsModels, greedy_logdet_subset
-from ._pilot import lookahead_distance, pure_pursuit_steer, speed_loop
-from ._quality import model_quality
-from ._scenarios import Phase, Scenario, make_scenario
-from ._track import Track
+from ..models.calibration import Coverage, VarianceScale, horizon_squared, one_step_squared
+from ..car import CarParams, GPInputs, THETA, V, X, Y, step as car_step
+from ..control.controller import DEFAULT_ALLOWANCE_SPEED, DEFAULT_KAPPA, Backend, Controller, ControllerConfig, Objective, Plan, SCPParams
+from ..models.dynamics import Dataset, DynamicsModels, greedy_logdet_subset
+from ..control.pilot import lookahead_distance, pure_pursuit_steer, speed_loop
+from ..models.quality import model_quality
+from .scenarios import Phase, Scenario, make_scenario
+from ..track.geometry import Track
 
 
 KAPPA_MAX = 5.0

@@ -13,8 +13,8 @@ import time
 import traceback
 from typing import Callable
 
-from .._controller import ControllerConfig
-from .._sim import Simulation
+from ..control.controller import ControllerConfig
+from .simulation import Simulation
 
 SPEEDS = {"1x": 1.0, "2x": 2.0, "5x": 5.0, "10x": 10.0, "max": math.inf}
 """Speed choices of the GUI: simulated seconds per wall-clock second."""

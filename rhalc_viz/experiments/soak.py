@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ._io import write_json
-from ._sim import SimConfig, Simulation
+from ..files import write_json
+from ..sim.simulation import SimConfig, Simulation
 
 
 def rss_mb() -> float:

@@ -47,7 +47,7 @@ __all__ = [
     "available_tracks",
 ]
 
-TRACKS_DIR: Path = Path(__file__).resolve().parent.parent / "tracks"
+TRACKS_DIR: Path = Path(__file__).resolve().parents[2] / "tracks"
 """The repository's top-level ``tracks/`` folder, where ``Track.from_name`` looks for names."""
 
 _SUFFIXES = {".toml": "segment list", ".csv": "F1TENTH/TUM centre line"}

@@ -29,10 +29,10 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Callable
 
-from ._calibration import pooled
-from ._controller import DEFAULT_KAPPA
-from ._io import atomic_write, write_json
-from ._sim import SimConfig
+from ..models.calibration import pooled
+from ..control.controller import DEFAULT_KAPPA
+from ..files import atomic_write, write_json
+from ..sim.simulation import SimConfig
 
 # ----------------------------------------------------------------------------------------------
 # What is run
@@ -160,7 +160,7 @@ class RunSpec:
 
 
 def _run_scenario(config: SimConfig, out: Path) -> None:
-    from ._runner import run_scenario
+    from .run import run_scenario
 
     run_scenario(config, out, progress=False)
 
@@ -185,8 +185,8 @@ def _worker(run_fn: Callable[[SimConfig, Path], object], config: SimConfig, out:
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     write_json(path / "wall.json", {"wall_s": wall, "cpu_s": cpu})
     if fresh_restarts and (path / "dataset.npz").exists():
-        from ._models import Dataset
-        from ._quality import fresh_fit_quality
+        from ..models.dynamics import Dataset
+        from ..models.quality import fresh_fit_quality
 
         t1 = time.perf_counter()
         quality = fresh_fit_quality(Dataset.load(path / "dataset.npz"), fresh_restarts, seed=config.seed)
@@ -891,8 +891,8 @@ def _panel(ax, rows: list[dict] | None, track_name: str, title: str, colour_by_p
            stalled: bool = False) -> None:
     import numpy as np
 
-    from ._runner import PHASE_COLOURS, draw_track
-    from ._track import Track
+    from .run import PHASE_COLOURS, draw_track
+    from ..track.geometry import Track
 
     track = Track.from_name(track_name)
     draw_track(ax, track)

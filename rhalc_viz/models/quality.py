@@ -6,7 +6,7 @@ import functools
 
 import numpy as np
 
-from ._car import CarParams, features_p, true_increments
+from ..car import CarParams, features_p, true_increments
 
 GRID_POINTS = 20
 """Points per input (paper: 20 linearly spaced points in the region of interest)."""
@@ -44,6 +44,6 @@ def model_quality(models, params: CarParams = CarParams(), dt: float = 0.2) -> d
 def fresh_fit_quality(data, restarts: int, seed: int = 0, params: CarParams = CarParams(), dt: float = 0.2) -> dict:
     """`model_quality` of the three GPs fitted to `data` from scratch: the default start and
     `restarts` fresh ones (`DynamicsModels.fit` without a warm start), the highest likelihood kept."""
-    from ._models import DynamicsModels
+    from .dynamics import DynamicsModels
 
     return model_quality(DynamicsModels.fit(data, restarts=restarts, seed=seed, car=params), params, dt)

@@ -48,8 +48,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ._controller import DEFAULT_KAPPA, Controller, ControllerConfig, Plan
-from ._models import Dataset, DynamicsModels
+from ..control.controller import DEFAULT_KAPPA, Controller, ControllerConfig, Plan
+from ..models.dynamics import Dataset, DynamicsModels
 
 MODES = ("oed", "rhalc", "tracking")
 SCP_BACKENDS = ("native", "cvxpy")
@@ -183,7 +183,7 @@ def capture_run(scenario: str, seed: int, *, steps: int | None = None, racing_st
     online-al stops after `racing_steps` steps of the racing phase; oed after its learning phase.
     Returns the recorded calls and the dataset the run collected.
     """
-    from ._sim import Simulation, SimConfig
+    from ..sim.simulation import Simulation, SimConfig
 
     sim = Simulation(SimConfig(scenario=scenario, seed=seed, steps=steps, horizon=H_CAPTURE, kappa=0.0))
     calls: list[dict] = []
@@ -835,7 +835,7 @@ def bench(out: Path, quick: bool = False, settings: BenchSettings | None = None)
     """Run the benchmark, print the table and the targets, write `out/bench.json`; returns the result."""
     from tqdm import tqdm
 
-    from ._io import write_json
+    from ..files import write_json
 
     t_start = time.perf_counter()
     out = Path(out)

@@ -12,8 +12,8 @@ from typing import Annotated, Literal, Union
 
 import tyro
 
-from ._car import GPInputs
-from ._controller import DEFAULT_KAPPA
+from .car import GPInputs
+from .control.controller import DEFAULT_KAPPA
 
 ScenarioName = Literal["online-al", "online-noal", "oed", "random", "race"]
 ObjectiveName = Literal["logdet", "marginal", "variance", "none"]
@@ -121,7 +121,7 @@ def _fail(message: str) -> None:
 def _check_track(name: str | None) -> None:
     if name is None:
         return
-    from ._track import Track
+    from .track.geometry import Track
 
     Track.from_name(name)  # raises a TrackFileError / ValueError that names the problem
 
@@ -146,7 +146,7 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def _dispatch(cmd) -> None:
-    from ._sim import SimConfig
+    from .sim.simulation import SimConfig
 
     if isinstance(cmd, Serve):
         _check_track(cmd.track)
@@ -165,7 +165,7 @@ def _dispatch(cmd) -> None:
         _check_track(cmd.track)
         if cmd.dataset is not None and cmd.scenario != "race":
             raise ValueError("--dataset only goes with --scenario race")
-        from ._runner import run_scenario
+        from .experiments.run import run_scenario
 
         config = SimConfig(
             scenario=cmd.scenario,
@@ -187,16 +187,16 @@ def _dispatch(cmd) -> None:
     elif isinstance(cmd, Reproduce):
         if cmd.seeds < 1 or cmd.jobs < 1:
             raise ValueError("--seeds and --jobs must be >= 1")
-        from ._reproduce import reproduce
+        from .experiments.reproduce import reproduce
 
         reproduce(cmd.seeds, cmd.jobs, cmd.out, kappas=cmd.kappas)
     elif isinstance(cmd, Bench):
         if cmd.soak:
-            from ._soak import soak
+            from .experiments.soak import soak
 
             soak(cmd.out)
             return
-        from ._bench import bench
+        from .experiments.bench import bench
 
         bench(cmd.out, quick=cmd.quick)
 

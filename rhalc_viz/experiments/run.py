@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ._io import atomic_write, write_json
-from ._sim import SimConfig, Simulation, StepRecord
+from ..files import atomic_write, write_json
+from ..sim.simulation import SimConfig, Simulation, StepRecord
 
 TRAJECTORY_COLUMNS = (
     "step", "time", "x", "y", "theta", "v", "a", "alpha", "s", "lateral", "phase", "track", "crashed",

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ._car import CarParams, GPInputs, feature_speed, features_p
-from ._gp import GP, GPBounds, GPParams
+from ..car import CarParams, GPInputs, feature_speed, features_p
+from .gp import GP, GPBounds, GPParams
 
 GP_NAMES = ("gp_x", "gp_y", "gp_theta")
 FIT_RESTARTS = 3
@@ -89,7 +89,7 @@ class Dataset:
     def save(self, path: str | Path) -> None:
         """Write an .npz with arrays xp, xa, dx, dy, dtheta, collected and inputs, the input set
         (atomically)."""
-        from ._io import atomic_write
+        from ..files import atomic_write
 
         with atomic_write(path, "wb") as f:
             np.savez(f, xp=self.xp, xa=self.xa, dx=self.dx, dy=self.dy, dtheta=self.dtheta, collected=self.collected,
