@@ -14,7 +14,8 @@ from .car import CarParams  # noqa: E402
 from .control.controller import Controller, ControllerConfig, Plan, SCPParams  # noqa: E402
 from .models.gp import GP, GPNumericalError, GPParams  # noqa: E402
 from .models.dynamics import Dataset, DynamicsModels  # noqa: E402
-from .sim.simulation import SimConfig, Simulation, Snapshot  # noqa: E402
+from .sim.config import SimConfig  # noqa: E402
+from .sim.simulation import Simulation, Snapshot  # noqa: E402
 from .track.geometry import Track, TrackFileError, available_tracks  # noqa: E402
 
 __all__ = [

@@ -13,6 +13,9 @@ from typing import Literal
 
 import numpy as np
 
+DT = 0.2
+"""Sampling time (s): the controller's step, over which the inputs are held."""
+
 # Named indices into a state vector (x, y, theta, v) and an input vector (a, alpha).
 X, Y, THETA, V = 0, 1, 2, 3
 ACCEL, STEER = 0, 1

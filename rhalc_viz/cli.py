@@ -146,7 +146,7 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def _dispatch(cmd) -> None:
-    from .sim.simulation import SimConfig
+    from .sim.config import SimConfig
 
     if isinstance(cmd, Serve):
         _check_track(cmd.track)

@@ -11,7 +11,7 @@ import argparse
 import time
 from pathlib import Path
 
-from rhalc_viz.sim.simulation import SimConfig
+from rhalc_viz.sim.config import SimConfig
 from rhalc_viz.viewer import ViewerApp
 from rhalc_viz.viewer._browser import close_notifications, open_page
 

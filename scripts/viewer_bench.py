@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from rhalc_viz.sim.simulation import SimConfig
+from rhalc_viz.sim.config import SimConfig
 from rhalc_viz.experiments.soak import rss_mb
 from rhalc_viz.viewer import ViewerApp
 from rhalc_viz.viewer._browser import open_page

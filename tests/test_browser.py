@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from rhalc_viz.sim.simulation import SimConfig
+from rhalc_viz.sim.config import SimConfig
 from rhalc_viz.viewer import ViewerApp
 from rhalc_viz.viewer._browser import CHROMIUM, close_notifications, open_page
 from waiting import wait_for

@@ -12,7 +12,8 @@ import pytest
 
 from rhalc_viz.models import gp as _gp
 from rhalc_viz.control import qp as _qp
-from rhalc_viz.sim.simulation import SimConfig, Simulation
+from rhalc_viz.sim.config import SimConfig
+from rhalc_viz.sim.simulation import Simulation
 
 SHORT = dict(scenario="online-al", track="ucb", steps=20)
 

@@ -9,7 +9,8 @@ import rhalc_viz.control.controller as controller_module
 from rhalc_viz.car import CarParams, feature_speed, features_a, features_p, step, true_increments
 from rhalc_viz.control.controller import MAX_TIGHTENING, Controller, ControllerConfig, position_covariance
 from rhalc_viz.models.dynamics import Dataset, DynamicsModels
-from rhalc_viz.sim.simulation import SimConfig, Simulation
+from rhalc_viz.sim.config import SimConfig
+from rhalc_viz.sim.simulation import Simulation
 from rhalc_viz.track.geometry import Track
 
 CAR = CarParams()

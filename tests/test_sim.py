@@ -10,7 +10,8 @@ import pytest
 from rhalc_viz.models.gp import GP
 from rhalc_viz.models.dynamics import Dataset
 from rhalc_viz.experiments.run import TRAJECTORY_COLUMNS, run_scenario
-from rhalc_viz.sim.simulation import SimConfig, Simulation
+from rhalc_viz.sim.config import SimConfig
+from rhalc_viz.sim.simulation import Simulation
 
 # Short versions of the scenarios: few learning steps, races on the short ucb track only.
 SHORT = dict(track="ucb", steps=3)

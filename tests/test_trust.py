@@ -191,7 +191,8 @@ def test_variance_scale_is_the_prior_weighted_mean_and_never_below_one():
 def test_a_runs_one_step_coverage_matches_a_recount_from_its_records(tmp_path, rng):
     """Race 30 steps with fixed models and no observation noise, then recount, from the recorded
     states and inputs, how many one-step errors fall inside each GP's 1 and 2 sigma."""
-    from rhalc_viz.sim.simulation import SimConfig, Simulation
+    from rhalc_viz.sim.config import SimConfig
+    from rhalc_viz.sim.simulation import Simulation
 
     theta, v, a, alpha, d = random_steps(rng, 60)
     xp = features_p(theta, feature_speed(v, a, DT, "mid-speed"), alpha)

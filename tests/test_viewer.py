@@ -14,7 +14,7 @@ import types
 import numpy as np
 import pytest
 
-from rhalc_viz.sim.simulation import KAPPA_MAX, SimConfig
+from rhalc_viz.sim.config import GAMMA_RANGE, HORIZON_RANGE, KAPPA_RANGE, V_REF_RANGE, SimConfig
 from rhalc_viz.viewer import ViewerApp
 from rhalc_viz.viewer import _geometry as geo
 from rhalc_viz.viewer._gui import gamma_from_scale, round_sig, scale_from_gamma
@@ -104,7 +104,7 @@ def test_kappa_from_gui_applies_at_next_step(app):
     assert app.sim.controller_config().kappa == 1.5
     app.panel.kappa.value = 9.0  # beyond the slider: clamped
     step_once(app)
-    assert app.sim.snapshot().kappa == KAPPA_MAX and app.panel.kappa.value == KAPPA_MAX
+    assert app.sim.snapshot().kappa == KAPPA_RANGE[1] and app.panel.kappa.value == KAPPA_RANGE[1]
 
 
 def test_gamma_log_slider_sets_gamma(app):
@@ -120,8 +120,8 @@ def test_gui_values_are_clamped(app):
     app.panel.horizon.value = 99
     step_once(app)
     snap = app.sim.snapshot()
-    assert (snap.gamma, snap.v_ref, snap.horizon) == (0.0, 2.0, 20)
-    assert app.panel.gamma.value == 0.0 and app.panel.v_ref.value == 2.0 and app.panel.horizon.value == 20
+    assert (snap.gamma, snap.v_ref, snap.horizon) == (0.0, 2.0, 30) == (GAMMA_RANGE[0], V_REF_RANGE[1], HORIZON_RANGE[1])
+    assert app.panel.gamma.value == 0.0 and app.panel.v_ref.value == 2.0 and app.panel.horizon.value == 30
     app.panel.v_ref.value = 1.0
     app.panel.horizon.value = 5
     step_once(app)

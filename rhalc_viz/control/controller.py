@@ -20,7 +20,7 @@ from typing import Literal
 
 import numpy as np
 
-from ..car import ACCEL, STEER, CarParams, feature_speed
+from ..car import ACCEL, DT, STEER, CarParams, feature_speed
 from ..models.dynamics import DynamicsModels
 from .pilot import pursuit_inputs
 from .qp import BACKENDS, QPData, model_objective
@@ -95,7 +95,7 @@ class ControllerConfig:
     the sum of predictive variances, or none."""
     horizon: int = 5
     """Control horizon H."""
-    dt: float = 0.2
+    dt: float = DT
     """Sampling time (s)."""
     q_weight: tuple[float, float] = (100.0, 100.0)
     """Diagonal of Q (position tracking)."""

@@ -183,7 +183,8 @@ def capture_run(scenario: str, seed: int, *, steps: int | None = None, racing_st
     online-al stops after `racing_steps` steps of the racing phase; oed after its learning phase.
     Returns the recorded calls and the dataset the run collected.
     """
-    from ..sim.simulation import Simulation, SimConfig
+    from ..sim.config import SimConfig
+    from ..sim.simulation import Simulation
 
     sim = Simulation(SimConfig(scenario=scenario, seed=seed, steps=steps, horizon=H_CAPTURE, kappa=0.0))
     calls: list[dict] = []

@@ -32,7 +32,7 @@ from typing import Callable
 from ..models.calibration import pooled
 from ..control.controller import DEFAULT_KAPPA
 from ..files import atomic_write, write_json
-from ..sim.simulation import SimConfig
+from ..sim.config import SimConfig
 
 # ----------------------------------------------------------------------------------------------
 # What is run
@@ -891,7 +891,8 @@ def _panel(ax, rows: list[dict] | None, track_name: str, title: str, colour_by_p
            stalled: bool = False) -> None:
     import numpy as np
 
-    from .run import PHASE_COLOURS, draw_track
+    from ..sim.scenarios import PHASE_COLOURS
+    from .run import draw_track
     from ..track.geometry import Track
 
     track = Track.from_name(track_name)

@@ -11,13 +11,14 @@ from pathlib import Path
 import numpy as np
 
 from ..files import atomic_write, write_json
-from ..sim.simulation import SimConfig, Simulation, StepRecord
+from ..sim.config import SimConfig
+from ..sim.scenarios import PHASE_COLOURS
+from ..sim.simulation import Simulation, StepRecord
 
 TRAJECTORY_COLUMNS = (
     "step", "time", "x", "y", "theta", "v", "a", "alpha", "s", "lateral", "phase", "track", "crashed",
     "scp_ms", "iterations", "status",
 )
-PHASE_COLOURS = {"initial": "#7f7f7f", "learning": "#d62728", "racing": "#1f77b4", "test": "#2ca02c"}
 
 
 def run_scenario(config: SimConfig, out: str | Path, progress: bool = False) -> dict:

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from ..files import write_json
-from ..sim.simulation import SimConfig, Simulation
+from ..sim.config import SimConfig
+from ..sim.simulation import Simulation
 
 
 def rss_mb() -> float:

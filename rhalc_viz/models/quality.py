@@ -6,14 +6,14 @@ import functools
 
 import numpy as np
 
-from ..car import CarParams, features_p, true_increments
+from ..car import DT, CarParams, features_p, true_increments
 
 GRID_POINTS = 20
 """Points per input (paper: 20 linearly spaced points in the region of interest)."""
 
 
 @functools.lru_cache(maxsize=4)
-def quality_grid(params: CarParams, dt: float = 0.2, n: int = GRID_POINTS):
+def quality_grid(params: CarParams, dt: float = DT, n: int = GRID_POINTS):
     """(x_p grid (n^3, 4), true dx, true dy; x_a grid (n^2, 2), true dtheta), with a = 0 (DESIGN §5)."""
     theta = np.linspace(-np.pi, np.pi, n)
     v = np.linspace(0.0, params.v_max, n)
@@ -27,7 +27,7 @@ def quality_grid(params: CarParams, dt: float = 0.2, n: int = GRID_POINTS):
     return xp, dx, dy, xa_p[:, 2:], dth
 
 
-def model_quality(models, params: CarParams = CarParams(), dt: float = 0.2) -> dict[str, dict[str, float]]:
+def model_quality(models, params: CarParams = CarParams(), dt: float = DT) -> dict[str, dict[str, float]]:
     """{gp_x | gp_y | gp_theta: {rmse, mae}}; mae is the maximum absolute error, as in the paper."""
     xp, dx, dy, xa, dth = quality_grid(params, dt)
     out = {}
@@ -41,7 +41,7 @@ def model_quality(models, params: CarParams = CarParams(), dt: float = 0.2) -> d
     return out
 
 
-def fresh_fit_quality(data, restarts: int, seed: int = 0, params: CarParams = CarParams(), dt: float = 0.2) -> dict:
+def fresh_fit_quality(data, restarts: int, seed: int = 0, params: CarParams = CarParams(), dt: float = DT) -> dict:
     """`model_quality` of the three GPs fitted to `data` from scratch: the default start and
     `restarts` fresh ones (`DynamicsModels.fit` without a warm start), the highest likelihood kept."""
     from .dynamics import DynamicsModels

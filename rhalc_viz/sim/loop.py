@@ -13,7 +13,7 @@ import time
 import traceback
 from typing import Callable
 
-from ..control.controller import ControllerConfig
+from ..car import DT
 from .simulation import Simulation
 
 SPEEDS = {"1x": 1.0, "2x": 2.0, "5x": 5.0, "10x": 10.0, "max": math.inf}
@@ -115,7 +115,7 @@ class SimLoop:
         return False
 
     def _run(self) -> None:
-        dt = ControllerConfig.dt
+        dt = DT
         deadline = time.perf_counter()
         while not self._stop.is_set():
             forced = False

@@ -6,6 +6,9 @@ import dataclasses
 from typing import Literal
 
 PhaseName = Literal["initial", "learning", "racing", "test"]
+PHASE_COLOURS: dict[str, str] = {"initial": "#5f5f5f", "learning": "#e67814", "racing": "#1e963c", "test": "#8c3cc8"}
+"""Colour of each phase in every picture (grey, orange, green, purple): the app's trail, the run and
+reproduce figures."""
 Driver = Literal["pilot", "controller", "random"]
 
 

@@ -15,96 +15,19 @@ from pathlib import Path
 
 import numpy as np
 
-from ..models.calibration import Coverage, VarianceScale, horizon_squared, one_step_squared
-from ..car import CarParams, GPInputs, THETA, V, X, Y, step as car_step
-from ..control.controller import DEFAULT_ALLOWANCE_SPEED, DEFAULT_KAPPA, Backend, Controller, ControllerConfig, Objective, Plan, SCPParams
-from ..models.dynamics import Dataset, DynamicsModels, greedy_logdet_subset
+from ..car import DT, THETA, V, X, Y, CarParams, step as car_step
+from ..control.controller import Controller, ControllerConfig, Plan
 from ..control.pilot import lookahead_distance, pure_pursuit_steer, speed_loop
+from ..models.calibration import Coverage, VarianceScale, horizon_squared, one_step_squared
+from ..models.dynamics import Dataset, DynamicsModels, greedy_logdet_subset
 from ..models.quality import model_quality
-from .scenarios import Phase, Scenario, make_scenario
 from ..track.geometry import Track
+from .config import GAMMA_RANGE, HORIZON_RANGE, KAPPA_RANGE, V_REF_RANGE, SimConfig
+from .scenarios import Phase, Scenario, make_scenario
 
 
-KAPPA_MAX = 5.0
-"""Upper end of kappa from the app's commands."""
 RECORDS_KEPT_ENDLESS = 5000
 """Step records (and SCP statistics) an endless run keeps: the app's plots and trail need far fewer."""
-
-
-@dataclasses.dataclass(frozen=True)
-class SimConfig:
-    """Everything that defines a run; the same seed gives the same run."""
-
-    scenario: str = "online-al"
-    """online-al | online-noal | oed | random | race."""
-    seed: int = 0
-    """Seed of the initial data, the random inputs and the observation noise."""
-    track: str | None = None
-    """Track name in tracks/ or a track file: the learning track (online) or the race track."""
-    gamma: float | None = None
-    """Information weight while learning (default: the scenario's, 10 or 0)."""
-    steps: int | None = None
-    """Learning steps (default: the scenario's, 50 or 100)."""
-    objective: Objective = "logdet"
-    """Information term: logdet (the paper's exact entropy), marginal, variance or none."""
-    v_ref: float = 1.0
-    """Reference speed (m/s)."""
-    kappa: float = DEFAULT_KAPPA
-    """Uncertainty-aware track margins: the borders of each horizon step move inwards by kappa times
-    the predicted position std along the track normal (0 = the paper's formulation)."""
-    allowance_speed: float = DEFAULT_ALLOWANCE_SPEED
-    """Margins: the uncertainty of a pure-pursuit rollout at this fraction of v_ref is not
-    penalised (`ControllerConfig.allowance_speed`)."""
-    horizon: int = 5
-    """Control horizon H."""
-    backend: Backend = "native"
-    """QP backend: native (Clarabel's API) or cvxpy."""
-    recalibrate: bool = True
-    """Widen each GP's predictive variances by the prequential scale of its one-step errors
-    (`VarianceScale`), so that the margins and the exploration see calibrated uncertainty; False =
-    the maximum-likelihood variances as they are."""
-    gp_inputs: GPInputs = "mid-speed"
-    """Speed input of the GPs: mid-speed, v_mid = (v_k + v_{k+1}) / 2, which carries the acceleration
-    held over the step, or paper, v_k (paper Sec. IV-A). A loaded --dataset keeps its own."""
-    dataset: Path | None = None
-    """Models for the race scenario: an .npz written by a run (dataset.npz)."""
-    noise_std: float = 1e-3
-    """Std of the observation noise on the increments."""
-    refit_every: int = 10
-    """Refit the GP hyperparameters after this many new points (re-condition in between)."""
-    lap_time_factor: float = 3.0
-    """A lap that takes longer than this times length / v_ref is given up."""
-    stall_steps: int = 25
-    """A race lap is given up after this many consecutive steps below 0.05 m/s."""
-    free_area: float = 8.0
-    """Side of the square free area for the offline experiments (m)."""
-    endless: bool = False
-    """After the last phase keep racing laps on the last track (the web app)."""
-    quality_every: int = 0
-    """Grade the models on the Table I grid every this many steps (0 = only at the end)."""
-    max_data: int = 300
-    """Bound on the training set: past 110 % of it, keep the max_data rows of largest joint
-    entropy (greedy log det), so the per-step time stays bounded in long runs."""
-    scp: SCPParams = SCPParams()
-    """SCP parameters."""
-
-    def __post_init__(self) -> None:
-        if self.horizon < 1:
-            raise ValueError(f"horizon (--horizon) must be >= 1, got {self.horizon}")
-        if self.gamma is not None and self.gamma < 0:
-            raise ValueError(f"gamma (--gamma) must be >= 0, got {self.gamma}")
-        if self.steps is not None and self.steps < 0:
-            raise ValueError(f"steps (--steps) must be >= 0, got {self.steps}")
-        if not 0 < self.v_ref <= CarParams().v_max:
-            raise ValueError(f"v_ref (--v-ref) must be in (0, {CarParams().v_max}], got {self.v_ref}")
-        if not (math.isfinite(self.kappa) and self.kappa >= 0):
-            raise ValueError(f"kappa (--kappa) must be a finite number >= 0, got {self.kappa}")
-        if self.noise_std < 0 or self.refit_every < 1:
-            raise ValueError("noise_std must be >= 0 and refit_every >= 1")
-        if self.max_data < 10:
-            raise ValueError(f"max_data (--max-data) must be >= 10, got {self.max_data}")
-        if self.scenario == "race" and self.dataset is None:
-            raise ValueError("the race scenario needs --dataset FILE (a dataset.npz written by `run`)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -220,7 +143,7 @@ class Simulation:
                 break
         for name, value in changes:  # values are clamped to the documented ranges
             if name == "gamma":
-                self.gamma_override = float(np.clip(np.nan_to_num(value), 0.0, 100.0))
+                self.gamma_override = float(np.clip(np.nan_to_num(value), *GAMMA_RANGE))
             elif name == "learning":
                 self.learning_override = bool(value)
             elif name == "objective":
@@ -229,11 +152,11 @@ class Simulation:
                 else:
                     self.message = f"ignored unknown objective {value!r}"
             elif name == "kappa":
-                self.kappa = float(np.clip(np.nan_to_num(value), 0.0, KAPPA_MAX))
+                self.kappa = float(np.clip(np.nan_to_num(value), *KAPPA_RANGE))
             elif name == "v_ref":
-                self.v_ref = float(np.clip(value, 0.1, self.car.v_max))
+                self.v_ref = float(np.clip(value, *V_REF_RANGE))
             elif name == "horizon":
-                self.horizon = int(np.clip(value, 1, 30))
+                self.horizon = int(np.clip(value, *HORIZON_RANGE))
                 self.plan = None
             elif name == "reset":
                 self.reset(value if value is not None else self.config)
@@ -376,7 +299,7 @@ class Simulation:
         self._apply_commands()
         if self.done:
             return self._snapshot
-        phase, track, dt = self.phase, self.track, ControllerConfig.dt
+        phase, track, dt = self.phase, self.track, DT
         x0 = self.state.copy()
         plan = None
         if phase.driver == "pilot":
@@ -423,7 +346,7 @@ class Simulation:
     def _admissible(self, state: np.ndarray, u: np.ndarray) -> np.ndarray:
         """u within the input bounds; the true car brakes to a stop and does not reverse (nor exceed
         its top speed)."""
-        car, dt = self.car, ControllerConfig.dt
+        car, dt = self.car, DT
         u = np.clip(u, car.u_min, car.u_max)
         u[0] = np.clip(u[0], (car.v_min - state[V]) / dt, (car.v_max - state[V]) / dt)
         return u
@@ -444,7 +367,7 @@ class Simulation:
             return
         state, positions = x0, []
         for u in plan.inputs:
-            state = car_step(state, self._admissible(state, u), ControllerConfig.dt, self.car)
+            state = car_step(state, self._admissible(state, u), DT, self.car)
             positions.append(state[[X, Y]])
         for k, sq in enumerate(horizon_squared(np.array(positions), plan.states[1:, :2], plan.position_cov), 1):
             cal["horizon"].setdefault(k, Coverage(2)).add(float(sq))
@@ -468,7 +391,7 @@ class Simulation:
 
     def _random_input(self) -> np.ndarray:
         """Uniform random admissible inputs, a clipped so that v stays within its bounds."""
-        car, dt, v = self.car, ControllerConfig.dt, self.state[V]
+        car, dt, v = self.car, DT, self.state[V]
         a = self.rng.uniform(car.a_min, car.a_max)
         a = np.clip(a, (car.v_min - v) / dt, (car.v_max - v) / dt)
         return np.array([a, self.rng.uniform(car.steer_min, car.steer_max)])
@@ -587,7 +510,7 @@ class Simulation:
             return
         racing_done = self.lap_progress >= track.length
         crashed_out = self.lap_crash is not None and not self.config.endless
-        too_long = self.lap_steps > self.config.lap_time_factor * track.length / (self.v_ref * ControllerConfig.dt)
+        too_long = self.lap_steps > self.config.lap_time_factor * track.length / (self.v_ref * DT)
         self.lap_stalled = self.standstill >= self.config.stall_steps
         if racing_done or crashed_out or too_long or self.lap_stalled:
             if self.config.endless and self.phase_index + 1 >= len(self.scenario.phases):

@@ -21,7 +21,8 @@ import traceback
 import numpy as np
 import viser
 
-from ..sim.simulation import Simulation, SimConfig
+from ..sim.config import SimConfig
+from ..sim.simulation import Simulation
 from ._gui import ControlPanel
 from ..sim.loop import SimLoop
 from . import _geometry as geo

@@ -9,18 +9,15 @@ import math
 
 import numpy as np
 
-PHASE_COLOURS: dict[str, tuple[int, int, int]] = {
-    "initial": (95, 95, 95),
-    "learning": (230, 120, 20),
-    "racing": (30, 150, 60),
-    "test": (140, 60, 200),
-}
-"""Trail colour per scenario phase (grey, orange, green, purple)."""
+from ..sim.scenarios import PHASE_COLOURS
+
 OTHER_COLOUR = (90, 90, 90)
 
 
 def phase_colour(phase: str) -> tuple[int, int, int]:
-    return PHASE_COLOURS.get(phase, OTHER_COLOUR)
+    """The trail colour of a phase (`PHASE_COLOURS`) as 8-bit RGB."""
+    hex_colour = PHASE_COLOURS.get(phase)
+    return OTHER_COLOUR if hex_colour is None else tuple(int(hex_colour[i:i + 2], 16) for i in (1, 3, 5))
 
 
 def lift(points_xy: np.ndarray, z: float = 0.0) -> np.ndarray:

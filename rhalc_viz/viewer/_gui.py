@@ -25,7 +25,8 @@ import viser
 
 from ..car import CarParams
 from ..sim.scenarios import SCENARIO_NAMES
-from ..sim.simulation import KAPPA_MAX, SimConfig, Snapshot, StepRecord
+from ..sim.config import GAMMA_RANGE, HORIZON_RANGE, KAPPA_RANGE, V_REF_RANGE, SimConfig
+from ..sim.simulation import Snapshot, StepRecord
 from ..track.geometry import available_tracks
 from . import _heatmap
 from ..sim.loop import SPEEDS, speed_label
@@ -34,11 +35,10 @@ from ._scene import LAYERS, LAYERS_OFF
 if TYPE_CHECKING:
     from ._app import ViewerApp
 
-GAMMA_MAX = 100.0
+GAMMA_MAX = GAMMA_RANGE[1]
 """Upper end of the gamma input (the paper uses 0 and 10)."""
 _GAMMA_DECADES = 4.0
 OBJECTIVES = ("logdet", "marginal", "variance", "none")
-HORIZON_RANGE = (1, 20)
 PLOT_POINTS = 500
 """Points kept per live plot."""
 USER_QUIET = 1.0
@@ -173,11 +173,11 @@ class ControlPanel:
             self.objective = gui.add_dropdown("objective", OBJECTIVES, initial_value=snap.objective,
                                               hint="Information term of the controller.")
             self.kappa = gui.add_slider(
-                "kappa", 0.0, KAPPA_MAX, 0.05, float(snap.kappa),
+                "kappa", *KAPPA_RANGE, 0.05, float(snap.kappa),
                 hint="Uncertainty-aware track margins: the borders move inwards by kappa times the predicted "
                      "position std along the track normal (0 = the paper's formulation).",
             )
-            self.v_ref = gui.add_slider("v_ref (m/s)", 0.1, CarParams().v_max, 0.05, float(snap.v_ref))
+            self.v_ref = gui.add_slider("v_ref (m/s)", *V_REF_RANGE, 0.05, float(snap.v_ref))
             self.horizon = gui.add_slider("horizon H", HORIZON_RANGE[0], HORIZON_RANGE[1], 1,
                                           int(min(max(snap.horizon, HORIZON_RANGE[0]), HORIZON_RANGE[1])))
         with gui.add_folder("Status"):
@@ -314,8 +314,8 @@ class ControlPanel:
         return dataclasses.replace(
             base, scenario=scenario, track=track, gamma=None, dataset=dataset,
             objective=self.objective.value if self.objective.value in OBJECTIVES else base.objective,
-            v_ref=float(clamp(self.v_ref.value, 0.1, CarParams().v_max)),
-            kappa=float(clamp(self.kappa.value, 0.0, KAPPA_MAX)),
+            v_ref=float(clamp(self.v_ref.value, *V_REF_RANGE)),
+            kappa=float(clamp(self.kappa.value, *KAPPA_RANGE)),
             horizon=int(clamp(self.horizon.value, *HORIZON_RANGE)),
         )
 
@@ -328,7 +328,7 @@ class ControlPanel:
 
     def _on_gamma(self, event: viser.GuiEvent) -> None:
         raw = float(self.gamma.value)
-        gamma = clamp(raw, 0.0, GAMMA_MAX)
+        gamma = clamp(raw, *GAMMA_RANGE)
         if gamma != raw:
             self._set(self.gamma, gamma)
         self._set(self.gamma_scale, scale_from_gamma(gamma))
@@ -350,13 +350,13 @@ class ControlPanel:
         self._post("objective", value)
 
     def _on_kappa(self, event: viser.GuiEvent) -> None:
-        kappa = clamp(self.kappa.value, 0.0, KAPPA_MAX)
+        kappa = clamp(self.kappa.value, *KAPPA_RANGE)
         if kappa != self.kappa.value:
             self._set(self.kappa, kappa)
         self._post("kappa", kappa)
 
     def _on_v_ref(self, event: viser.GuiEvent) -> None:
-        v = clamp(self.v_ref.value, 0.1, CarParams().v_max)
+        v = clamp(self.v_ref.value, *V_REF_RANGE)
         if v != self.v_ref.value:
             self._set(self.v_ref, v)
         self._post("v_ref", v)

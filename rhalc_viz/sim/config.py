@@ -1,0 +1,97 @@
+"""What defines a run (`SimConfig`), and the ranges the running simulation clamps its commands to."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+from ..car import CarParams, GPInputs
+from ..control.controller import DEFAULT_ALLOWANCE_SPEED, DEFAULT_KAPPA, Backend, Objective, SCPParams
+
+GAMMA_RANGE = (0.0, 100.0)
+"""gamma of the `gamma` command (and the app's slider)."""
+KAPPA_RANGE = (0.0, 5.0)
+"""kappa of the `kappa` command."""
+V_REF_RANGE = (0.1, CarParams().v_max)
+"""v_ref of the `v_ref` command (m/s)."""
+HORIZON_RANGE = (1, 30)
+"""H of the `horizon` command."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Everything that defines a run; the same seed gives the same run."""
+
+    scenario: str = "online-al"
+    """online-al | online-noal | oed | random | race."""
+    seed: int = 0
+    """Seed of the initial data, the random inputs and the observation noise."""
+    track: str | None = None
+    """Track name in tracks/ or a track file: the learning track (online) or the race track."""
+    gamma: float | None = None
+    """Information weight while learning (default: the scenario's, 10 or 0)."""
+    steps: int | None = None
+    """Learning steps (default: the scenario's, 50 or 100)."""
+    objective: Objective = "logdet"
+    """Information term: logdet (the paper's exact entropy), marginal, variance or none."""
+    v_ref: float = 1.0
+    """Reference speed (m/s)."""
+    kappa: float = DEFAULT_KAPPA
+    """Uncertainty-aware track margins: the borders of each horizon step move inwards by kappa times
+    the predicted position std along the track normal (0 = the paper's formulation)."""
+    allowance_speed: float = DEFAULT_ALLOWANCE_SPEED
+    """Margins: the uncertainty of a pure-pursuit rollout at this fraction of v_ref is not
+    penalised (`ControllerConfig.allowance_speed`)."""
+    horizon: int = 5
+    """Control horizon H."""
+    backend: Backend = "native"
+    """QP backend: native (Clarabel's API) or cvxpy."""
+    recalibrate: bool = True
+    """Widen each GP's predictive variances by the prequential scale of its one-step errors
+    (`VarianceScale`), so that the margins and the exploration see calibrated uncertainty; False =
+    the maximum-likelihood variances as they are."""
+    gp_inputs: GPInputs = "mid-speed"
+    """Speed input of the GPs: mid-speed, v_mid = (v_k + v_{k+1}) / 2, which carries the acceleration
+    held over the step, or paper, v_k (paper Sec. IV-A). A loaded --dataset keeps its own."""
+    dataset: Path | None = None
+    """Models for the race scenario: an .npz written by a run (dataset.npz)."""
+    noise_std: float = 1e-3
+    """Std of the observation noise on the increments."""
+    refit_every: int = 10
+    """Refit the GP hyperparameters after this many new points (re-condition in between)."""
+    lap_time_factor: float = 3.0
+    """A lap that takes longer than this times length / v_ref is given up."""
+    stall_steps: int = 25
+    """A race lap is given up after this many consecutive steps below 0.05 m/s."""
+    free_area: float = 8.0
+    """Side of the square free area for the offline experiments (m)."""
+    endless: bool = False
+    """After the last phase keep racing laps on the last track (the web app)."""
+    quality_every: int = 0
+    """Grade the models on the Table I grid every this many steps (0 = only at the end)."""
+    max_data: int = 300
+    """Bound on the training set: past 110 % of it, keep the max_data rows of largest joint
+    entropy (greedy log det), so the per-step time stays bounded in long runs."""
+    scp: SCPParams = SCPParams()
+    """SCP parameters."""
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1:
+            raise ValueError(f"horizon (--horizon) must be >= 1, got {self.horizon}")
+        if self.gamma is not None and self.gamma < 0:
+            raise ValueError(f"gamma (--gamma) must be >= 0, got {self.gamma}")
+        if self.steps is not None and self.steps < 0:
+            raise ValueError(f"steps (--steps) must be >= 0, got {self.steps}")
+        if not 0 < self.v_ref <= CarParams().v_max:
+            raise ValueError(f"v_ref (--v-ref) must be in (0, {CarParams().v_max}], got {self.v_ref}")
+        if not (math.isfinite(self.kappa) and self.kappa >= 0):
+            raise ValueError(f"kappa (--kappa) must be a finite number >= 0, got {self.kappa}")
+        if self.noise_std < 0 or self.refit_every < 1:
+            raise ValueError("noise_std must be >= 0 and refit_every >= 1")
+        if self.max_data < 10:
+            raise ValueError(f"max_data (--max-data) must be >= 10, got {self.max_data}")
+        if self.scenario == "race" and self.dataset is None:
+            raise ValueError("the race scenario needs --dataset FILE (a dataset.npz written by `run`)")
+
+
