@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from rhalc_viz.car import CarParams, features_p, step, true_increments
-from rhalc_viz.control.controller import Controller, ControllerConfig, SCPParams, trust_update
+from rhalc_viz.control import Controller, ControllerConfig, SCPParams, trust_update
+from rhalc_viz.control.margins import penalised_rows
 from rhalc_viz.models.dynamics import Dataset, DynamicsModels
 from rhalc_viz.control.qp import QPResult
 from rhalc_viz.track.geometry import Track
@@ -40,7 +41,7 @@ def test_linearised_rollout_matches_finite_differences(models, rng, ucb):
     ref = ucb.reference(0.0, 1.0, 0.2, 5)
     timer = {"gp": 0.0, "qp": 0.0}
     ev = ctrl._evaluate(U, state, models, cfg, ref, None, timer)
-    constraints = ctrl._constraints(cfg, ucb.half_planes(ev.pos[1:], cfg.margin, 0.0))
+    constraints = penalised_rows(cfg, ctrl.car, ucb.half_planes(ev.pos[1:], cfg.margin, 0.0))
     ev.set_constraints(constraints, cfg)
     base, (Dv, Dth, Dp) = ctrl._linear_model(ev, cfg, ref, constraints, models, timer)
     h = 1e-3  # the fitted GPs are ill-conditioned (noise_var ~1e-6): smaller steps drown in roundoff
@@ -210,4 +211,17 @@ def test_solver_failure_and_nan_give_fallback(models, ucb, monkeypatch):
     np.testing.assert_array_equal(plan.control, [CAR.a_min, 0.0])
 
     plan = Controller().plan(np.array([np.nan, 0, 0, 0]), models, cfg, track=ucb)
+    assert plan.status == "fallback" and "not finite" in plan.reason
+
+
+def test_configuration_errors_raise_and_numerical_faults_fall_back(models, ucb):
+    ctrl = Controller()
+    state = np.array([0.0, 0.0, 0.0, 0.5])
+    with pytest.raises(ValueError, match="needs a track"):
+        ctrl.plan(state, models, ControllerConfig(mode="rhalc"))
+    with pytest.raises(ValueError, match=r"guess must have shape \(horizon, 2\) = \(5, 2\)"):
+        ctrl.plan(state, models, ControllerConfig(mode="oed"), guess=np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="state must be"):
+        ctrl.plan(state[:3], models, ControllerConfig(mode="oed"))
+    plan = ctrl.plan(np.array([0.0, 0.0, np.nan, 0.5]), models, ControllerConfig(mode="tracking"), track=ucb)
     assert plan.status == "fallback" and "not finite" in plan.reason

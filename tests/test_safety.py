@@ -5,9 +5,10 @@ import math
 import numpy as np
 import pytest
 
-import rhalc_viz.control.controller as controller_module
+import rhalc_viz.control.margins as margins_module
+from rhalc_viz.control.margins import penalised_rows
 from rhalc_viz.car import CarParams, feature_speed, features_a, features_p, step, true_increments
-from rhalc_viz.control.controller import MAX_TIGHTENING, Controller, ControllerConfig, position_covariance
+from rhalc_viz.control import MAX_TIGHTENING, Controller, ControllerConfig, position_covariance
 from rhalc_viz.models.dynamics import Dataset, DynamicsModels
 from rhalc_viz.sim.config import SimConfig
 from rhalc_viz.sim.simulation import Simulation
@@ -143,7 +144,7 @@ def test_margin_jacobian_matches_finite_differences(models, ucb, scale):
     timer = {"gp": 0.0, "qp": 0.0}
     cfg = ControllerConfig(mode="rhalc", kappa=kappa)
     with_margin, _ = ctrl._linear_model(ev, cfg, ref, constraints, models, timer)
-    plain, _ = ctrl._linear_model(ev, cfg, ref, ctrl._constraints(ControllerConfig(kappa=0.0), planes), models, timer)
+    plain, _ = ctrl._linear_model(ev, cfg, ref, penalised_rows(ControllerConfig(kappa=0.0), ctrl.car, planes), models, timer)
     J = with_margin["G"][-5:]
     active = (kappa * ev.normal_std < constraints.cap)[:, None]
     border = with_margin["G"][:-5] - plain["G"]
@@ -173,7 +174,7 @@ def test_kappa_zero_is_the_untightened_plan_exactly(models, ucb, monkeypatch):
     assert np.any(planned.tightening > 0)
     width = planned.half_planes.upper - planned.half_planes.lower
     assert np.all(width < plan0.half_planes.upper - plan0.half_planes.lower)
-    monkeypatch.setattr(controller_module, "normal_error_weights", lambda Q, normal: (np.zeros((5, 5)),) * 3)
+    monkeypatch.setattr(margins_module, "normal_error_weights", lambda Q, normal: (np.zeros((5, 5)),) * 3)
     blind = Controller().plan(state, models, ControllerConfig(mode="rhalc", kappa=2.0), track=ucb, s_hint=1.0)
     assert np.all(blind.tightening == 0)
     np.testing.assert_allclose(blind.inputs, plan0.inputs, atol=1e-7)

@@ -1,0 +1,32 @@
+"""The controller: RHALC by sequential convex programming (`controller`), what it optimises and
+returns (`config`), the uncertainty-aware track margins (`margins`), the convex subproblem and its
+two QP backends (`qp`), and the pure-pursuit pilot (`pilot`)."""
+
+from .config import (
+    DEFAULT_ALLOWANCE_SPEED,
+    DEFAULT_KAPPA,
+    MAX_TIGHTENING,
+    Backend,
+    ControllerConfig,
+    Mode,
+    Objective,
+    Plan,
+    SCPParams,
+)
+from .controller import Controller, trust_update
+from .margins import position_covariance
+
+__all__ = [
+    "DEFAULT_ALLOWANCE_SPEED",
+    "DEFAULT_KAPPA",
+    "MAX_TIGHTENING",
+    "Backend",
+    "Controller",
+    "ControllerConfig",
+    "Mode",
+    "Objective",
+    "Plan",
+    "SCPParams",
+    "position_covariance",
+    "trust_update",
+]

@@ -14,7 +14,7 @@ straight into Clarabel's API and only overwrites values between calls.
 Accuracy. The penalty weight tau (1e6) makes the objective badly scaled and the captured problems are
 degenerate (many weakly active rows), so an interior-point solution alone is only accurate to about
 sqrt(gap): even at Clarabel tolerances of 1e-10, du was off the true optimum by up to 2e-3 on the
-captured closed-loop problems. Both backends therefore finish with an active-set *polish* (`_polish`):
+captured closed-loop problems. Both backends therefore finish with an active-set *polish* (`_polish.polish`):
 the rows the IPM found active define an equality-constrained QP in du alone (violated penalty rows
 enter the objective with weight tau), which is solved directly, and the result is accepted only
 if it passes a full KKT check (primal feasibility, stationarity, multiplier signs / tau bounds,
@@ -38,17 +38,13 @@ import numpy as np
 from scipy import sparse
 from scipy.linalg import get_lapack_funcs
 
+from ._polish import ActiveSetQP, polish, warm_polish
+
+_dpotrf = get_lapack_funcs("potrf", dtype=np.float64)
+
 _OK = {"Solved", "AlmostSolved"}
 _INFEASIBLE = {"PrimalInfeasible", "DualInfeasible", "AlmostPrimalInfeasible", "AlmostDualInfeasible"}
 _INVALID = "InvalidData"
-
-# Tolerances of the polished KKT check: primal rows to 1e-9 (relative to 1 + |rhs|), stationarity and
-# multiplier signs to 1e-12 of the objective scale max(1, tau, |q|). A multiplier of -eps on a row c
-# moves du by at most eps |c| / lambda_min(P), so this keeps du within ~1e-8 of the optimum.
-_POLISH_TOL_P = 1e-9
-_POLISH_TOL_D = 1e-12
-_POLISH_ROUNDS = 2
-_WARM_ROUNDS = 0
 
 # Clarabel settings. Fast (every solve): default tolerances (1e-8), as the polish provides the accuracy;
 # no iterative refinement (~40% of the time per iteration, no gain with the polish); static
@@ -135,144 +131,6 @@ def _usable(data: QPData, *assembled: np.ndarray) -> bool:
 
 def _failed(shape, status: str, t0: float) -> QPResult:
     return QPResult(np.full(shape[0], np.nan), np.full(shape[3], np.nan), status, time.perf_counter() - t0)
-
-
-_dgesv = get_lapack_funcs("gesv", dtype=np.float64)
-_dpotrf = get_lapack_funcs("potrf", dtype=np.float64)
-_dgelsy, _dgelsy_lwork = get_lapack_funcs(("gelsy", "gelsy_lwork"), dtype=np.float64)
-_LWORK: dict[tuple[int, int], int] = {}
-
-
-def _lstsq(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Minimum-norm least-squares solution (LAPACK gelsy: ~3x less overhead than np.linalg.lstsq)."""
-    m, n = A.shape
-    lwork = _LWORK.get((m, n))
-    if lwork is None:
-        lwork = _LWORK[(m, n)] = int(_dgelsy_lwork(m, n, 1, 1e-12)[0]) + 1
-    bb = np.zeros((max(m, n), 1))
-    bb[:m, 0] = b
-    _, x, _, _, info = _dgelsy(A, bb, np.zeros(n, dtype=np.int32), 1e-12, lwork)
-    if info != 0:
-        return np.full(n, np.nan)
-    return x[:n, 0]
-
-
-def _kkt_step(P, qdu, C, bC, n_hard, tau, act, viol, z, tol_p, cheap=False):
-    """Solve the equality-constrained QP of one active set and check its KKT conditions.
-
-    act: rows of C held as equalities (hard rows at their bound, penalty rows at g = h);
-    viol: rows of C (penalty rows only) with s > 0: their multiplier is tau, they enter the objective.
-    Returns (du, None) if every KKT condition holds, (None, (add, drop, over)) for a repair, or
-    (None, None) if the active set gives an inconsistent system. cheap: skip the least-squares
-    fallbacks for degenerate active sets (for the warm start, where a miss only costs an IPM run).
-    """
-    n = P.shape[0]
-    qe = qdu + tau * C[viol].sum(axis=0) if viol.any() else qdu
-    tol_d = _POLISH_TOL_D * max(1.0, tau, np.abs(qe).max())
-    ia = np.flatnonzero(act)
-    k = ia.size
-    Ca = C[ia]
-    K = np.zeros((n + k, n + k))
-    K[:n, :n] = P
-    K[:n, n:] = Ca.T
-    K[n:, :n] = Ca
-    rhs = np.concatenate((-qe, bC[ia]))
-    tol_r = np.concatenate((np.full(n, tol_d), tol_p[ia]))
-    _, _, sol, info = _dgesv(K, rhs)
-    if info != 0 or not (np.abs(K @ sol - rhs) <= tol_r).all():
-        # Singular or ill-conditioned: dependent active rows (degenerate vertex) or an LP face.
-        if cheap:
-            return None, None
-        sol = _lstsq(K, rhs)
-        if not (np.abs(K @ sol - rhs) <= tol_r).all():
-            return None, None
-    du = sol[:n]
-    lam = sol[n:]
-    v = C @ du - bC
-    # Rows not in `viol` must hold (active ones do, to tol_r); rows in `viol` must really be violated.
-    primal_ok = (np.where(viol, -v, v) <= tol_p).all()
-    is_pen = ia >= n_hard
-    hi = tau + tol_d
-
-    def lam_ok(lam):
-        return k == 0 or (lam.min() >= -tol_d and (not is_pen.any() or lam[is_pen].max() <= hi))
-
-    good = lam_ok(lam)
-    if not good and not cheap:
-        # With dependent active rows the multipliers are not unique: take the ones nearest the IPM's.
-        za = z[ia]
-        r = -(P @ du + qe)
-        lam2 = za + _lstsq(Ca.T, r - Ca.T @ za)
-        if np.abs(Ca.T @ lam2 - r).max() <= tol_d:
-            lam = lam2
-            good = lam_ok(lam)
-    if good and primal_ok:
-        return du, None
-    add = ((v > tol_p) & ~viol) | (viol & (v < -tol_p))
-    return None, (add, ia[lam < -tol_d], ia[is_pen & (lam > hi)])
-
-
-def _polish(P, qdu, C, bC, n_hard, tau, du, s, z):
-    """Active-set polish of an IPM solution, or None if no certified KKT point was found.
-
-    Rows of C (du-block) are [hard rows (n_hard); penalty rows G], all of the form C du <= bC except that
-    the penalty rows may be violated at cost tau * (G du - h). z are the IPM's multipliers of these rows
-    (>= 0); the multipliers of s >= 0 follow from stationarity in s as tau - z_G.
-    Returns (du, s, act, viol) with s = max(0, G du - h) and the certified active set, or None.
-    """
-    slack = bC - C @ du
-    slack[n_hard:] += s
-    z_s = tau - z[n_hard:]
-    tol_p = _POLISH_TOL_P * (1.0 + np.abs(bC))
-    big = max(1.0, tau)
-    tried = set()
-    # Which rows count as active depends on how multipliers (objective units, up to tau) compare with
-    # slacks (constraint units); try the scale of tau first, then milder ones.
-    for zscale in (big, math.sqrt(big), 1.0):
-        act = z > zscale * slack
-        viol = np.zeros_like(act)
-        viol[n_hard:] = act[n_hard:] & (z_s <= zscale * s)
-        act ^= viol
-        for _ in range(_POLISH_ROUNDS + 1):
-            key = act.tobytes() + viol.tobytes()
-            if key in tried:
-                break
-            tried.add(key)
-            du_p, repair = _kkt_step(P, qdu, C, bC, n_hard, tau, act, viol, z, tol_p)
-            if du_p is not None:
-                return du_p, np.maximum(C[n_hard:] @ du_p - bC[n_hard:], 0.0), act, viol
-            if repair is None:
-                break
-            _repair(act, viol, repair)
-    return None
-
-
-def _repair(act, viol, repair) -> None:
-    add, drop, over = repair
-    act |= add  # violated rows become equalities (a "violated" penalty row moves to g = h)
-    viol &= ~add
-    act[drop] = False
-    act[over] = False
-    viol[over] = True
-
-
-def _warm_polish(P, qdu, C, bC, n_hard, tau, act, viol):
-    """Try the active set of the previous solution (SCP iterates change little) without any IPM.
-
-    Only used when P is positive definite: then du is unique and a point passing the KKT check is the
-    same optimum the IPM + polish would find.
-    """
-    tol_p = _POLISH_TOL_P * (1.0 + np.abs(bC))
-    z = np.zeros(act.size)
-    act, viol = act.copy(), viol.copy()
-    for _ in range(_WARM_ROUNDS + 1):
-        du_p, repair = _kkt_step(P, qdu, C, bC, n_hard, tau, act, viol, z, tol_p, cheap=True)
-        if du_p is not None:
-            return du_p, np.maximum(C[n_hard:] @ du_p - bC[n_hard:], 0.0), act, viol
-        if repair is None:
-            return None
-        _repair(act, viol, repair)
-    return None
 
 
 def _finish(status: str, polished, fallback, shape, t0) -> QPResult:
@@ -427,23 +285,21 @@ class NativeQP:
 
         self.iterations = 0
         self.warm = False
-        C = A[: r + m, :n]
-        bC = b[: r + m]
-        tau = float(data.tau)
+        qp = ActiveSetQP(P, qdu, A[: r + m, :n], b[: r + m], r, float(data.tau))
         polished = fallback = None
         status = "Solved"
         if self._warm_set is not None and self.warm_start and _dpotrf(P)[1] == 0:
-            polished = _warm_polish(P, qdu, C, bC, r, tau, *self._warm_set)
+            polished = warm_polish(qp, *self._warm_set)
             self.warm = polished is not None
         if polished is None:
-            polished, fallback, status = self._solve_ipm(P, q, qdu, C, bC, tau)
+            polished, fallback, status = self._solve_ipm(q, qp)
         self._warm_set = None if polished is None else polished[2:]
         self.polished = polished is not None
         return _finish(status, polished, fallback, self.shape, t0)
 
-    def _solve_ipm(self, P, q, qdu, C, bC, tau):
+    def _solve_ipm(self, q, qp: ActiveSetQP):
         """Clarabel (fast settings, then robust ones if needed) + polish: (polished, fallback, status)."""
-        n, r = self._n_du, self._n_hard
+        n, P = self._n_du, qp.P
         if self._solver is None:
             self._build(P)
         else:
@@ -458,7 +314,7 @@ class NativeQP:
         for robust in (False, True):
             status, x, z = self._run(robust)
             if status in _OK and np.isfinite(x).all():
-                polished = _polish(P, qdu, C, bC, r, tau, x[:n], x[n:], z[: C.shape[0]])
+                polished = polish(qp, x[:n], x[n:], z[: qp.C.shape[0]])
                 if polished is not None:
                     break
                 if fallback is None:
@@ -563,7 +419,7 @@ class CvxpyQP:
             duals = [con.dual_value for con in self._constraints]
             if all(dv is not None for dv in duals):
                 z = np.maximum(np.concatenate([np.atleast_1d(dv) for dv in duals]).astype(float), 0.0)
-                polished = _polish(P, qdu, C, bC, n_hard, float(data.tau), du_ipm, s_ipm, z)
+                polished = polish(ActiveSetQP(P, qdu, C, bC, n_hard, float(data.tau)), du_ipm, s_ipm, z)
                 if polished is not None:
                     break
             if fallback is None:
