@@ -23,7 +23,7 @@ ACCEL, STEER = 0, 1
 
 @dataclasses.dataclass(frozen=True)
 class CarParams:
-    """Geometry and limits of the car (BARC values; DESIGN §1)."""
+    """Geometry and limits of the car (BARC values; docs/modelling.md, "The plant")."""
 
     l_f: float = 0.125
     """Distance from the centre of mass to the front axle (m)."""

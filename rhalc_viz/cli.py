@@ -8,15 +8,26 @@ from __future__ import annotations
 import dataclasses
 import sys
 from pathlib import Path
-from typing import Annotated, Literal, Union
+from typing import Annotated, Union
 
 import tyro
 
-from .car import GPInputs
-from .control.controller import DEFAULT_KAPPA
+from .sim.config import SimConfig
 
-ScenarioName = Literal["online-al", "online-noal", "oed", "random", "race"]
-ObjectiveName = Literal["logdet", "marginal", "variance", "none"]
+@dataclasses.dataclass(frozen=True)
+class _SimFields(SimConfig):
+    """Everything that defines a run; the same seed gives the same run."""
+
+    def __post_init__(self) -> None:
+        """Checked when `config` builds the SimConfig, so that a bad value is a one-line error."""
+
+    def config(self) -> SimConfig:
+        return SimConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(SimConfig)})
+
+
+SimOptions = Annotated[_SimFields, tyro.conf.OmitArgPrefixes]
+"""The run's options: every `SimConfig` field (and its `SCPParams`) is an option of its own name,
+with the field's docstring as its help."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -27,56 +38,20 @@ class Serve:
     """Interface to bind; the default is reachable from this machine only."""
     port: int = 8080
     """Port of the web app."""
-    scenario: ScenarioName = "online-al"
-    """Scenario to start with (it can be changed in the app)."""
-    track: str = "upenn"
-    """Track to start on: a name in tracks/ or a track file."""
-    seed: int = 0
-    """Seed of the initial data and the noise."""
     speed: float = 1.0
     """Simulated seconds per wall-clock second (0 = as fast as possible)."""
-    kappa: float = DEFAULT_KAPPA
-    """Uncertainty-aware track margins: kappa times the predicted position std (0 = the paper's)."""
-    max_data: int = 300
-    """Bound on the training set; beyond it the rows of largest joint entropy are kept."""
+    sim: SimOptions = _SimFields(track="upenn", endless=True, quality_every=10)
+    """The simulation to start with (scenario and track can be changed in the app)."""
 
 
 @dataclasses.dataclass(frozen=True)
 class Run:
     """Run one scenario headless and write metrics.json, dataset.npz, trajectory.csv and trajectory.png."""
 
-    scenario: ScenarioName = "online-al"
-    """online-al / online-noal: learn while racing with gamma 10 / 0; oed / random: offline experiment
-    design or random inputs in a free area, then race; race: one lap with models from --dataset."""
     out: Path = Path("out/run")
     """Folder for the four result files."""
-    seed: int = 0
-    """Seed of the initial data, the random inputs and the noise."""
-    track: str | None = None
-    """Learning track (online scenarios) or race track: a name in tracks/ or a track file."""
-    gamma: float | None = None
-    """Information weight while learning (default: the scenario's)."""
-    steps: int | None = None
-    """Learning steps (default: the scenario's, 50 or 100)."""
-    objective: ObjectiveName = "logdet"
-    """Information term: logdet (exact joint entropy), marginal (sum of per-step entropies),
-    variance (sum of variances) or none."""
-    dataset: Path | None = None
-    """Training data for the race scenario: a dataset.npz written by a run."""
-    horizon: int = 5
-    """Control horizon H."""
-    v_ref: float = 1.0
-    """Reference speed (m/s)."""
-    kappa: float = DEFAULT_KAPPA
-    """Uncertainty-aware track margins: each horizon step's borders move inwards by kappa times the
-    predicted position std along the track normal (0 = the paper's formulation)."""
-    backend: Literal["native", "cvxpy"] = "native"
-    """QP backend of the SCP."""
-    gp_inputs: GPInputs = "mid-speed"
-    """Speed input of the GPs: mid-speed (v_k + v_k+1) / 2, which carries the acceleration, or paper
-    (v_k, the paper's inputs). A --dataset keeps the input set it was collected with."""
-    max_data: int = 300
-    """Bound on the training set; beyond it the rows of largest joint entropy are kept."""
+    sim: SimOptions = _SimFields()
+    """The run."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,7 +96,7 @@ def _fail(message: str) -> None:
 def _check_track(name: str | None) -> None:
     if name is None:
         return
-    from .track.geometry import Track
+    from .track import Track
 
     Track.from_name(name)  # raises a TrackFileError / ValueError that names the problem
 
@@ -133,9 +108,8 @@ def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] not in (*SUBCOMMANDS, "-h", "--help"):
         argv.insert(0, "serve")  # `app.py --port 9000` is `app.py serve --port 9000`
-    cmd = tyro.cli(Command, default=Serve(), args=argv, prog="rhalc-viz")
     try:
-        _dispatch(cmd)
+        _dispatch(tyro.cli(Command, default=Serve(), args=argv, prog="rhalc-viz"))  # tyro builds (and checks) the configs
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         raise SystemExit(130)
@@ -146,42 +120,21 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def _dispatch(cmd) -> None:
-    from .sim.config import SimConfig
-
     if isinstance(cmd, Serve):
-        _check_track(cmd.track)
+        config = cmd.sim.config()
+        _check_track(config.track)
         if not 0 < cmd.port < 65536:
             raise ValueError(f"--port must be in 1..65535, got {cmd.port}")
         if cmd.speed < 0:
             raise ValueError(f"--speed must be >= 0 (0 = as fast as possible), got {cmd.speed}")
         from .viewer import serve
 
-        config = SimConfig(
-            scenario=cmd.scenario, track=cmd.track, seed=cmd.seed, kappa=cmd.kappa, endless=True, quality_every=10,
-            max_data=cmd.max_data,
-        )
         serve(config, host=cmd.host, port=cmd.port, speed=cmd.speed)
     elif isinstance(cmd, Run):
-        _check_track(cmd.track)
-        if cmd.dataset is not None and cmd.scenario != "race":
-            raise ValueError("--dataset only goes with --scenario race")
+        config = cmd.sim.config()
+        _check_track(config.track)
         from .experiments.run import run_scenario
 
-        config = SimConfig(
-            scenario=cmd.scenario,
-            seed=cmd.seed,
-            track=cmd.track,
-            gamma=cmd.gamma,
-            steps=cmd.steps,
-            objective=cmd.objective,
-            dataset=cmd.dataset,
-            horizon=cmd.horizon,
-            v_ref=cmd.v_ref,
-            kappa=cmd.kappa,
-            backend=cmd.backend,
-            gp_inputs=cmd.gp_inputs,
-            max_data=cmd.max_data,
-        )
         metrics = run_scenario(config, cmd.out, progress=True)
         _print_summary(metrics, cmd.out)
     elif isinstance(cmd, Reproduce):

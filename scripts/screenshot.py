@@ -31,7 +31,7 @@ def main() -> None:
         with open_page(app.url) as page:
             print(f"panel after {page.first_frame_s:.1f} s")
             deadline = time.monotonic() + args.seconds
-            while time.monotonic() < deadline and app.sim.snapshot().step < args.step:
+            while time.monotonic() < deadline and app.snapshot().step < args.step:
                 time.sleep(0.2)
                 close_notifications(page)
             app.loop.pause()  # hold still: the picture shows one consistent step
@@ -40,7 +40,7 @@ def main() -> None:
             page.mouse.move(5, 5)
             args.out.parent.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(args.out))
-            snap = app.sim.snapshot()
+            snap = app.snapshot()
             print(f"wrote {args.out}: step {snap.step}, phase {snap.phase}, {snap.n_data} data points")
     finally:
         app.stop()

@@ -10,12 +10,11 @@ from __future__ import annotations
 import argparse
 import time
 
-from rhalc_viz.sim.config import SimConfig
+from rhalc_viz.car import DT
 from rhalc_viz.experiments.soak import rss_mb
+from rhalc_viz.sim.config import SimConfig
 from rhalc_viz.viewer import ViewerApp
 from rhalc_viz.viewer._browser import open_page
-
-DT = 0.2
 
 
 def main() -> None:
@@ -31,7 +30,7 @@ def main() -> None:
             samples = []  # (wall time, step, phase, rss)
             t0 = time.monotonic()
             while time.monotonic() - t0 < args.seconds:
-                snap = app.sim.snapshot()
+                snap = app.snapshot()
                 samples.append((time.monotonic(), snap.step, snap.phase, rss_mb()))
                 time.sleep(1.0)
     finally:

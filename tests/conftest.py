@@ -16,6 +16,6 @@ def rng() -> np.random.Generator:
 @pytest.fixture(scope="session")
 def ucb():
     """The Berkeley L-shaped track."""
-    from rhalc_viz.track.geometry import Track
+    from rhalc_viz.track import Track
 
     return Track.from_name("ucb")

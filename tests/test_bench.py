@@ -14,11 +14,12 @@ def problems():
     """One problem per mode from short closed-loop runs (N = 25 models need >= 25 rows)."""
     rng = np.random.default_rng(0)
     out = {}
-    calls, data = _bench.capture_run("online-al", 0, steps=2, racing_steps=2)
-    out["rhalc"] = _bench.sample_problems(calls, data, "rhalc", "online-al/seed0", 0, 1, rng)
-    out["tracking"] = _bench.sample_problems(calls, data, "tracking", "online-al/seed0", 0, 1, rng)
-    calls, data = _bench.capture_run("oed", 0, steps=2)
-    out["oed"] = _bench.sample_problems(calls, data, "oed", "oed/seed0", 0, 1, rng)
+    run = _bench.capture_run("online-al", 0, steps=2, racing_steps=2)
+    assert run.source == "online-al/seed0"
+    out["rhalc"] = _bench.sample_problems(run, "rhalc", 1, rng)
+    out["tracking"] = _bench.sample_problems(run, "tracking", 1, rng)
+    run = _bench.capture_run("oed", 0, steps=2)
+    out["oed"] = _bench.sample_problems(run, "oed", 1, rng)
     return out
 
 
@@ -38,7 +39,7 @@ def test_problems_are_real_controller_calls(problems):
 def test_rows_have_the_documented_keys(problems):
     with_casadi = _bench.casadi_available()
     settings = _bench.BenchSettings(seeds=(0,), per_seed=1, configs=((5, 25),), ipopt_configs=((5, 25),))
-    rows, extra = _bench.bench_rows(problems, settings, with_casadi)
+    rows = _bench.bench_rows(problems, settings, with_casadi).rows
     backends = {"native", "cvxpy"} | ({"ipopt"} if with_casadi else set())
     margins = {(m, _bench.KAPPA_SOLVER) for m in ("rhalc", "tracking")} if DEFAULT_KAPPA > 0 else set()
     assert {(r["mode"], r["backend"]) for r in rows} == {(m, b) for m in _bench.MODES for b in backends} | margins
@@ -71,21 +72,21 @@ def test_ipopt_peer_solves_the_controllers_problem(problems, mode):
     (p,) = problems[mode]
     ctrl = Controller("native")
     models = _bench.ModelCache().get(p, 25)
-    config, starts = _bench.prepared_starts(ctrl.car, p, models, 5)
-    start, reference, constraints = starts[0]
-    peer = _bench.IpoptPeer(mode, 5, 25, constraints.e.size)
-    out = peer.solve(p.state, models, config, reference, constraints, start, ctrl.car)
-    U = out["inputs"]
+    prepared = _bench.prepared_starts(ctrl.car, p, models, 5)
+    config, start = prepared.config, prepared.starts[0]
+    peer = _bench.IpoptPeer(mode, 5, 25, start.constraints.e.size)
+    out = peer.solve(p.state, models, config, start, ctrl.car)
+    U = out.inputs
     assert U.shape == (5, 2) and np.all(np.isfinite(U))
     assert np.all(U >= ctrl.car.u_min - 1e-12) and np.all(U <= ctrl.car.u_max + 1e-12)
-    merit = _bench.merit_at(ctrl, U, p, models, config, reference, constraints)
+    merit = _bench.merit_at(ctrl, U, p, models, config, start)
     # the CasADi problem is the controller's: IPOPT's objective is our merit at its inputs
-    assert abs(out["objective"] - merit) <= 1e-5 * max(1.0, abs(merit)) + 1e-3
-    assert merit <= start.merit + 1e-6 * max(1.0, abs(start.merit))
+    assert abs(out.objective - merit) <= 1e-5 * max(1.0, abs(merit)) + 1e-3
+    assert merit <= start.rollout.merit + 1e-6 * max(1.0, abs(start.rollout.merit))
     # the SCP's merit is phi with the rows of its start; IPOPT from the same starts is close
-    plan, _, _ = _bench.time_scp(ctrl, p, models, 5)
-    if len(starts) == 1:
-        assert _bench.merit_at(ctrl, plan.inputs, p, models, config, reference, constraints) == pytest.approx(
+    plan = _bench.time_scp(ctrl, p, models, 5).plan
+    if len(prepared.starts) == 1:
+        assert _bench.merit_at(ctrl, plan.inputs, p, models, config, start) == pytest.approx(
             plan.merit, rel=1e-9, abs=1e-9)
-    best, _, _ = _bench.time_ipopt(lambda *key: peer, ctrl.car, p, models, 5)
-    assert abs(best["merit"] - plan.merit) <= 0.5 * max(1.0, abs(plan.merit))
+    best = _bench.time_ipopt(lambda *key: peer, ctrl.car, p, models, 5)
+    assert abs(best.merit - plan.merit) <= 0.5 * max(1.0, abs(plan.merit))

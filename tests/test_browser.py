@@ -71,11 +71,11 @@ def test_pause_and_step_buttons(app, page):
     click_run(page, "Pause")
     wait_for(lambda: app.loop.paused, what="the Pause click")
     time.sleep(0.2)
-    step = app.sim.snapshot().step
+    step = app.snapshot().step
     click_run(page, "Step")
-    wait_for(lambda: app.sim.snapshot().step == step + 1, what="the Step click")
+    wait_for(lambda: app.snapshot().step == step + 1, what="the Step click")
     time.sleep(0.3)
-    assert app.sim.snapshot().step == step + 1
+    assert app.snapshot().step == step + 1
 
 
 def test_gamma_typed_in_the_browser_reaches_the_controller(app, page):
@@ -86,10 +86,10 @@ def test_gamma_typed_in_the_browser_reaches_the_controller(app, page):
     wait_for(lambda: app.panel.gamma.value == 2.5, what="the server to get gamma")
     time.sleep(0.3)  # viser runs the callback (which posts) on its thread pool
     assert app.sim.controller_config().gamma != 2.5  # not before the next step
-    step = app.sim.snapshot().step
+    step = app.snapshot().step
     click_run(page, "Step")
-    wait_for(lambda: app.sim.snapshot().step == step + 1, what="one step")
-    assert app.sim.snapshot().gamma == 2.5
+    wait_for(lambda: app.snapshot().step == step + 1, what="one step")
+    assert app.snapshot().gamma == 2.5
     assert app.sim.controller_config().gamma == 2.5
 
 
@@ -109,18 +109,18 @@ def test_a_second_tab_sees_the_same_gamma(app, page):
 
 
 def test_unchecking_learning_stops_the_data(app, page):
-    records = app.sim.records
-    app.sim.post("reset", CHEAP)  # back to the start of the pilot's initial phase
+    run = app.snapshot().run
+    app.post("reset", CHEAP)  # back to the start of the pilot's initial phase
     app.loop.request_step()
-    wait_for(lambda: app.sim.records is not records, what="the reset")
+    wait_for(lambda: app.snapshot().run == run + 1, what="the reset")
     click_run(page, "Play")
     wait_for(lambda: not app.loop.paused, what="the Play click")
-    assert app.sim.snapshot().phase == "initial" and app.sim.snapshot().learning
+    assert app.snapshot().phase == "initial" and app.snapshot().learning
     page.get_by_label("learning", exact=True).uncheck()
-    wait_for(lambda: not app.sim.snapshot().learning, what="learning off in the simulation")
-    n, step = app.sim.snapshot().n_data, app.sim.snapshot().step
-    wait_for(lambda: app.sim.snapshot().step >= step + 10, what="ten more steps")
-    assert app.sim.snapshot().n_data == n
+    wait_for(lambda: not app.snapshot().learning, what="learning off in the simulation")
+    n, step = app.snapshot().n_data, app.snapshot().step
+    wait_for(lambda: app.snapshot().step >= step + 10, what="ten more steps")
+    assert app.snapshot().n_data == n
     assert not page.get_by_label("learning", exact=True).is_checked()
 
 

@@ -8,7 +8,7 @@ from rhalc_viz.control import Controller, ControllerConfig, SCPParams, trust_upd
 from rhalc_viz.control.margins import penalised_rows
 from rhalc_viz.models.dynamics import Dataset, DynamicsModels
 from rhalc_viz.control.qp import QPResult
-from rhalc_viz.track.geometry import Track
+from rhalc_viz.track import Track
 
 CAR = CarParams()
 

@@ -5,6 +5,7 @@ import socket
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -104,6 +105,30 @@ def test_failed_conditioning_refits(monkeypatch):
     assert sim.models.n_data == len(sim.data) == n0 + 3
 
 
+def test_a_step_that_raises_pauses_the_loop_and_is_counted():
+    from rhalc_viz.sim.loop import SimLoop
+
+    sim = Simulation(SimConfig(**SHORT))
+    errors = []
+    pilot = sim._pilot_input
+    sim._pilot_input = lambda track: (_ for _ in ()).throw(RuntimeError("injected pilot failure"))
+    loop = SimLoop(sim, speed=0, on_error=errors.append)
+    loop.start()
+    try:
+        deadline = time.monotonic() + 20
+        while not errors and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert loop.paused and loop.alive
+        assert errors == ["step 0: RuntimeError: injected pilot failure"]
+        sim._pilot_input = pilot
+        loop.request_step()
+        while sim.snapshot().step < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    finally:
+        loop.stop()
+    assert sim.snapshot().step == 1 and sim.snapshot().faults["loop_errors"] == 1
+
+
 def cli(*args: str) -> subprocess.CompletedProcess:
     root = Path(__file__).resolve().parents[1]
     return subprocess.run([sys.executable, "app.py", *args], capture_output=True, text=True, timeout=120, cwd=root)
@@ -150,8 +175,8 @@ def test_unknown_scenario_is_refused():
 def test_config_errors_name_the_field():
     with pytest.raises(ValueError, match=re.escape("horizon (--horizon) must be >= 1")):
         SimConfig(horizon=0)
-    with pytest.raises(ValueError, match="unknown scenario 'x'"):
-        Simulation(SimConfig(scenario="x"))
+    with pytest.raises(ValueError, match=re.escape("scenario (--scenario) must be one of online-al, online-noal")):
+        SimConfig(scenario="x")
 
 
 def test_outputs_are_written_atomically(tmp_path, monkeypatch):

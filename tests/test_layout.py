@@ -6,9 +6,9 @@ import sys
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "rhalc_viz"
-LAYERS = ("car", "files", "track", "models", "control", "sim", "experiments", "viewer", "cli")
+LAYERS = ("threads", "car", "files", "track", "models", "control", "sim", "experiments", "viewer", "cli")
 """Bottom to top: a module may import only from its own layer or the layers below it."""
-CORE = ("car", "files", "track", "models", "control", "sim", "experiments")
+CORE = ("threads", "car", "files", "track", "models", "control", "sim", "experiments")
 
 
 def _module(path: Path) -> str:

@@ -12,7 +12,7 @@ from rhalc_viz.control import MAX_TIGHTENING, Controller, ControllerConfig, posi
 from rhalc_viz.models.dynamics import Dataset, DynamicsModels
 from rhalc_viz.sim.config import SimConfig
 from rhalc_viz.sim.simulation import Simulation
-from rhalc_viz.track.geometry import Track
+from rhalc_viz.track import Track
 
 CAR = CarParams()
 

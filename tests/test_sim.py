@@ -1,8 +1,6 @@
 import csv
 import json
 import re
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -206,3 +204,78 @@ def test_record_log_keeps_the_newest_and_indexes_by_step():
     for k in range(10):
         unbounded.append(k)
     assert list(unbounded) == list(range(10)) and unbounded[2:4] == [2, 3]
+
+
+def test_post_returns_ids_and_the_snapshot_says_the_last_applied():
+    sim = Simulation(SimConfig(scenario="online-al", track="ucb", steps=5))
+    assert sim.snapshot().applied == 0
+    first, second = sim.post("kappa", 1.0), sim.post("v_ref", 0.5)
+    assert second > first > 0
+    assert sim.snapshot().applied == 0 and sim.snapshot().kappa != 1.0  # nothing before the next step
+    snap = sim.step()
+    assert snap.applied == second and (snap.kappa, snap.v_ref) == (1.0, 0.5)
+    reset = sim.post("reset", None)
+    snap = sim.step()
+    assert snap.applied == reset and snap.run == 1 and snap.step == 1  # the ids go on across a reset
+    bad = sim.post("objective", "entropy")
+    snap = sim.step()
+    assert snap.applied == bad and snap.objective == "logdet" and "entropy" in snap.message
+    with pytest.raises(ValueError, match="unknown command"):
+        sim.post("speed", 2.0)
+    with pytest.raises(ValueError, match="unknown fault"):
+        sim.post("fault", "typo_errors")
+
+
+def test_a_snapshot_stays_as_it_was_while_the_run_goes_on():
+    """Records, data, counts and metrics of an old snapshot do not change, even after the record
+    log drops its oldest records."""
+    from rhalc_viz.sim import records as records_module
+
+    sim = Simulation(SimConfig(scenario="online-al", track="ucb", steps=3, endless=True))
+    sim.records = records_module.RecordLog(keep=4)  # trims after 8 records
+    sim.run(max_steps=55)
+    old = sim.snapshot()
+    tail = [(r.step, r.x) for r in old.records]
+    metrics = json.dumps(old.metrics(), sort_keys=True, default=str)
+    n, xa = old.n_data, old.data.xa.copy()
+    assert metrics == json.dumps(sim.metrics(), sort_keys=True, default=str)
+    sim.run(max_steps=12)
+    assert len(old.records) == 55 and [(r.step, r.x) for r in old.records] == tail
+    assert old.records[-1].step == 55 and old.records[54:] == [old.records[-1]]
+    assert len(sim.snapshot().records) == 67 and sim.snapshot().records[-1].step == 67
+    assert old.n_data == n == len(old.data) and np.array_equal(old.data.xa, xa)
+    assert json.dumps(old.metrics(), sort_keys=True, default=str) == metrics
+    assert sim.snapshot().metrics()["safety"]["racing"]["steps"] == old.metrics()["safety"]["racing"]["steps"] + 12
+
+
+def test_names_come_from_one_literal_each():
+    import typing
+
+    from rhalc_viz.control.controller import Objective
+    from rhalc_viz.sim.commands import OBJECTIVES
+    from rhalc_viz.sim.scenarios import SCENARIO_NAMES, ScenarioName, make_scenario
+
+    assert OBJECTIVES == typing.get_args(Objective)
+    assert SCENARIO_NAMES == typing.get_args(ScenarioName)
+    for name in SCENARIO_NAMES:
+        assert make_scenario(name).name == name
+    with pytest.raises(ValueError, match="choose one of online-al"):
+        make_scenario("nonsense")
+
+
+def test_a_scenario_of_your_own_runs_and_a_plain_reset_keeps_it():
+    from rhalc_viz.sim.scenarios import Phase, Scenario
+
+    mine = Scenario("mine", "20 pilot steps on ucb", (Phase("initial", "pilot", "ucb", 20, True, fresh_start=True),), "")
+    sim = Simulation(SimConfig(), scenario=mine)
+    sim.run()
+    assert sim.done and len(sim.records) == 20 and sim.metrics()["scenario"] == "mine"
+    sim.post("reset")
+    snap = sim.step()
+    assert snap.run == 1 and snap.scenario is mine and snap.step == 1 and not snap.done
+    with pytest.raises(ValueError, match="needs a number of steps"):
+        Phase("learning", "random", None, None, True)
+    with pytest.raises(ValueError, match="driver 'robot'"):
+        Phase("learning", "robot", "ucb", 5, True)
+    with pytest.raises(TypeError, match="must be a Scenario"):
+        Simulation(SimConfig(), scenario="online-al")

@@ -1,4 +1,4 @@
-"""Tests for rhalc_viz.track.geometry: analytic geometry, Frenet round trips, the shipped tracks, file errors."""
+"""Tests for rhalc_viz.track: analytic geometry, Frenet round trips, the shipped tracks, file errors."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import dataclasses
 import functools
 import importlib.util
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -15,18 +16,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rhalc_viz.track.geometry import (
-    TRACKS_DIR,
-    Segment,
-    Track,
-    TrackFileError,
-    available_tracks,
-)
+from rhalc_viz.track import Segment, Track, TrackFileError, available_tracks
+from rhalc_viz.track.formats import shipped_tracks_dir
 
 REPO = Path(__file__).resolve().parents[1]
+TRACKS_DIR = shipped_tracks_dir()
 OSCHERSLEBEN = Path(__file__).resolve().parents[2] / "shared/reference/tracks/Oschersleben_centerline.csv"
 R_UCB = 4.5 / math.pi  # radius of every arc of the Berkeley track
-BICYCLE_LR = 0.125  # m, l_f = l_r (DESIGN.md section 1)
+BICYCLE_LR = 0.125  # m, l_f = l_r (docs/modelling.md, "The plant")
 HEADER = "# x_m, y_m, w_tr_right_m, w_tr_left_m\n"
 
 
@@ -317,7 +314,7 @@ def test_overlap_check_finds_parallel_legs_of_a_tight_hairpin():
 
 
 def load_generator():
-    spec = importlib.util.spec_from_file_location("make_upenn", TRACKS_DIR / "make_upenn.py")
+    spec = importlib.util.spec_from_file_location("make_upenn", REPO / "tracks" / "make_upenn.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules["make_upenn"] = module
     spec.loader.exec_module(module)
@@ -328,7 +325,7 @@ def test_generator_reproduces_upenn_csv_and_the_csv_follows_the_segments(tmp_pat
     generator = load_generator()
     out = tmp_path / "upenn.csv"
     generator.main(["--out", str(out)])
-    assert out.read_bytes() == (TRACKS_DIR / "upenn.csv").read_bytes()
+    assert out.read_bytes() == (REPO / "tracks" / "upenn.csv").read_bytes()
     segments, csv = generator.build(), shipped("upenn")
     assert csv.length == pytest.approx(segments.length, rel=1e-4)
     lateral = segments.project(csv.centre_line(2000)).lateral  # the spline between the samples
@@ -369,6 +366,16 @@ def test_available_tracks_and_from_name(tmp_path):
         Track.from_name("nowhere")
     with pytest.raises(FileNotFoundError, match="missing.csv"):
         Track.from_name(tmp_path / "missing.csv")
+
+
+def test_from_name_finds_the_shipped_tracks_from_any_working_directory(tmp_path):
+    code = ("from rhalc_viz.track import Track\n"
+            "print(repr(Track.from_name('ucb').length), repr(Track.from_name('upenn').length))")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # the installed package only
+    run = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True,
+                         text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert [float(x) for x in run.stdout.split()] == [shipped("ucb").length, shipped("upenn").length]
 
 
 def test_segment_file_options(tmp_path):

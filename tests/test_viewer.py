@@ -5,11 +5,11 @@ from __future__ import annotations
 import io
 import json
 import math
+import re
 import socket
-import subprocess
-import sys
 import time
 import types
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -34,9 +34,9 @@ def free_port() -> int:
 def step_once(app: ViewerApp) -> None:
     """Take exactly one step with the loop paused and wait for its snapshot."""
     assert app.loop.paused
-    before = app.sim.snapshot()
+    before = app.snapshot()
     app.loop.request_step()
-    wait_for(lambda: app.sim.snapshot() is not before, what="one step")  # a new snapshot per step
+    wait_for(lambda: app.snapshot() is not before, what="one step")  # a new snapshot per step
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +54,7 @@ def test_lifecycle_frees_the_port():
     app = ViewerApp(CHEAP, port=port, speed=0).start()
     try:
         assert app.url == f"http://127.0.0.1:{port}"
-        wait_for(lambda: app.sim.snapshot().step >= 20, what="20 steps")
+        wait_for(lambda: app.snapshot().step >= 20, what="20 steps")
         wait_for(lambda: app.frames >= 2, what="two rendered frames")
     finally:
         app.stop()
@@ -69,9 +69,9 @@ def test_real_time_pacing():
     app = ViewerApp(CHEAP, port=0, speed=5.0).start()
     try:
         time.sleep(0.3)
-        s0, t0 = app.sim.snapshot().step, time.perf_counter()
+        s0, t0 = app.snapshot().step, time.perf_counter()
         time.sleep(1.0)
-        rate = (app.sim.snapshot().step - s0) / (time.perf_counter() - t0)
+        rate = (app.snapshot().step - s0) / (time.perf_counter() - t0)
     finally:
         app.stop()
     assert 15 <= rate <= 27, rate
@@ -83,16 +83,17 @@ def test_scene_holds_track_and_car(app):
                  "/uncertainty/ellipses", "/data/points", "/crashes/points", "/constraints/lines"):
         assert name in names
     left = app.scene.border_left.points
-    track = app.sim.track_named("ucb")
+    track = app.snapshot().geometry
+    assert app.snapshot().track == "ucb"
     assert np.allclose(left[0, 0, :2], track.borders(len(left))[0][0], atol=1e-5)
 
 
 def test_gamma_from_gui_applies_at_next_step(app):
-    before = app.sim.snapshot().gamma
+    before = app.snapshot().gamma
     app.panel.gamma.value = 2.5
-    assert app.sim.snapshot().gamma == before  # nothing changes between steps
+    assert app.snapshot().gamma == before  # nothing changes between steps
     step_once(app)
-    assert app.sim.snapshot().gamma == 2.5
+    assert app.snapshot().gamma == 2.5
     assert app.sim.controller_config().gamma == 2.5
     assert math.isclose(app.panel.gamma_scale.value, scale_from_gamma(2.5))
 
@@ -100,18 +101,18 @@ def test_gamma_from_gui_applies_at_next_step(app):
 def test_kappa_from_gui_applies_at_next_step(app):
     app.panel.kappa.value = 1.5
     step_once(app)
-    assert app.sim.snapshot().kappa == 1.5
+    assert app.snapshot().kappa == 1.5
     assert app.sim.controller_config().kappa == 1.5
     app.panel.kappa.value = 9.0  # beyond the slider: clamped
     step_once(app)
-    assert app.sim.snapshot().kappa == KAPPA_RANGE[1] and app.panel.kappa.value == KAPPA_RANGE[1]
+    assert app.snapshot().kappa == KAPPA_RANGE[1] and app.panel.kappa.value == KAPPA_RANGE[1]
 
 
 def test_gamma_log_slider_sets_gamma(app):
     app.panel.gamma_scale.value = scale_from_gamma(0.05)
     assert app.panel.gamma.value == pytest.approx(0.05)
     step_once(app)
-    assert app.sim.snapshot().gamma == pytest.approx(0.05)
+    assert app.snapshot().gamma == pytest.approx(0.05)
 
 
 def test_gui_values_are_clamped(app):
@@ -119,7 +120,7 @@ def test_gui_values_are_clamped(app):
     app.panel.v_ref.value = 7.0
     app.panel.horizon.value = 99
     step_once(app)
-    snap = app.sim.snapshot()
+    snap = app.snapshot()
     assert (snap.gamma, snap.v_ref, snap.horizon) == (0.0, 2.0, 30) == (GAMMA_RANGE[0], V_REF_RANGE[1], HORIZON_RANGE[1])
     assert app.panel.gamma.value == 0.0 and app.panel.v_ref.value == 2.0 and app.panel.horizon.value == 30
     app.panel.v_ref.value = 1.0
@@ -128,41 +129,44 @@ def test_gui_values_are_clamped(app):
 
 
 def test_learning_off_stops_the_data(app):
-    assert app.sim.snapshot().phase == "initial"
+    assert app.snapshot().phase == "initial"
     step_once(app)
-    grew = app.sim.snapshot().n_data
+    grew = app.snapshot().n_data
     step_once(app)
-    assert app.sim.snapshot().n_data == grew + 1  # learning: one row per step
+    assert app.snapshot().n_data == grew + 1  # learning: one row per step
     app.panel.learning.value = False
     step_once(app)
-    n = app.sim.snapshot().n_data
+    n = app.snapshot().n_data
     for _ in range(5):
         step_once(app)
-    assert app.sim.snapshot().n_data == n
-    assert not app.sim.snapshot().learning
+    assert app.snapshot().n_data == n
+    assert not app.snapshot().learning
     app.panel.learning.value = True
     step_once(app)
 
 
 def test_callback_error_is_counted_and_the_loop_goes_on(app):
-    """race needs a model; choosing it with < 3 data rows fails in the callback, not in the loop."""
-    app.sim.post("reset", CHEAP)
+    """race needs a model; choosing it with < 3 data rows fails in the callback, not in the loop.
+
+    The callback counts the error with a `fault` command: the next step's snapshot shows it."""
+    app.post("reset", CHEAP)
     step_once(app)
-    errors = app.sim.faults["callback_errors"]
+    errors = app.snapshot().faults["callback_errors"]
     app.panel.scenario.value = "race"
-    assert app.sim.faults["callback_errors"] == errors + 1
     assert app.panel.scenario.value == "online-al"  # reverted
     step_once(app)
+    assert app.snapshot().faults["callback_errors"] == errors + 1
+    assert app.snapshot().metrics()["faults"]["callback_errors"] == errors + 1
     assert app.loop.alive
 
 
 def test_track_change_rebuilds_the_track(app):
     app.panel.track.value = "upenn"
     step_once(app)
-    assert app.sim.snapshot().track == "upenn"
+    assert app.snapshot().track == "upenn"
     wait_for(lambda: app.scene.track_key == "upenn", what="the upenn track drawn")
     left = app.scene.border_left.points
-    assert np.allclose(left[0, 0, :2], app.sim.track_named("upenn").borders(len(left))[0][0], atol=1e-4)
+    assert np.allclose(left[0, 0, :2], app.snapshot().geometry.borders(len(left))[0][0], atol=1e-4)
     app.panel.track.value = "ucb"
     step_once(app)
     wait_for(lambda: app.scene.track_key == "ucb", what="the ucb track drawn")
@@ -171,10 +175,10 @@ def test_track_change_rebuilds_the_track(app):
 def test_trail_restarts_after_a_reset(app):
     for _ in range(3):
         step_once(app)
-    app.sim.post("reset", CHEAP)
+    app.post("reset", CHEAP)
     for _ in range(6):
         step_once(app)
-    records = app.sim.records
+    records = app.snapshot().records
     assert len(records) == 6
     wait_for(lambda: app.scene._trail_seen == 6, what="the trail to catch up")
     trail = app.scene._trail
@@ -190,9 +194,32 @@ def test_downloads(app):
     app.panel._on_download_data(event)
     app.panel._on_download_metrics(event)
     data = np.load(io.BytesIO(sent["dataset.npz"]))
-    assert data["xp"].shape == (app.sim.snapshot().n_data, 4)
+    assert data["xp"].shape == (app.snapshot().n_data, 4)
     metrics = json.loads(sent["metrics.json"])
     assert metrics["scenario"] == "online-al"
+    assert metrics["n_data"] == app.snapshot().n_data and set(metrics["model_quality"]) <= {"gp_x", "gp_y", "gp_theta"}
+
+
+def test_a_change_waits_for_its_command_id(app):
+    """The panel holds an input's value until the snapshot says its command was applied."""
+    step_once(app)
+    app.panel.kappa.value = 2.0
+    posted = app.panel._pending["kappa"]
+    assert app.snapshot().applied < posted
+    step_once(app)
+    assert app.snapshot().applied >= posted and app.snapshot().kappa == 2.0
+    wait_for(lambda: "kappa" not in app.panel._pending, what="the panel to see the kappa applied")
+
+
+def test_the_viewer_reaches_the_simulation_only_by_snapshot_and_post():
+    """No viewer module reads or writes the simulation's attributes (SimLoop's controls are the loop's)."""
+    viewer = Path(__file__).resolve().parents[1] / "rhalc_viz" / "viewer"
+    used = set()
+    for path in viewer.glob("*.py"):
+        code = "\n".join(line for line in path.read_text().splitlines()
+                         if not line.lstrip().startswith(("from ", "import ")))
+        used |= set(re.findall(r"\bsim\.(\w+)", code))
+    assert used <= {"snapshot", "post"}, used
 
 
 # ---------------------------------------------------------------------------- drawing helpers

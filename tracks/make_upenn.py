@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from rhalc_viz.track.geometry import Segment, Track  # noqa: E402
+from rhalc_viz.track import Segment, Track  # noqa: E402
 
 HALF_WIDTH = 0.5  # m, both sides
 HAIRPIN_RADIUS = 0.65  # m; |steer| = 0.37 rad at 1 m/s for l_f = l_r = 0.125 m

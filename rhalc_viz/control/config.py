@@ -27,7 +27,7 @@ mid-speed inputs and the variance scale): AL left upenn while learning in 1/30 r
 MAX_TIGHTENING = 0.8
 """The uncertainty margin takes at most this fraction of each horizon row's half corridor, so the
 tightened borders never cross (the car keeps a corridor to drive in however uncertain the models);
-uncertainty beyond it is penalised by rows of its own (`_Constraints`)."""
+uncertainty beyond it is penalised by rows of its own (`margins.PenalisedRows`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,7 +55,7 @@ class SCPParams:
     i.e. when the predicted decrease is a small fraction of the decrease this step has already
     achieved and of the merit, once the trust radius is back at or below rho0. The linear model of
     the log det makes steps ride the trust region, so the paper's absolute rule alone spends most
-    iterations shrinking rho after the merit has settled (DESIGN §7). 0 = the paper's rule."""
+    iterations shrinking rho after the merit has settled (docs/modelling.md, "The controller"). 0 = the paper's rule."""
     penalty: float = 1e6
     """Exact-penalty weight tau for the speed, track and area constraints."""
 
@@ -96,7 +96,7 @@ class ControllerConfig:
     kappa times the std of the predicted position along the track normal, propagated to first order
     from the GPs' joint posterior (`position_covariance`), at most MAX_TIGHTENING of the half
     corridor; uncertainty beyond that is penalised unless plain pure pursuit would meet it too
-    (`_Constraints`). 0 = the paper's formulation."""
+    (`margins.PenalisedRows`). 0 = the paper's formulation."""
     allowance_speed: float = DEFAULT_ALLOWANCE_SPEED
     """With kappa > 0, the uncertainty that plain tracking meets anyway is not penalised: that of a
     pure-pursuit rollout at this fraction of v_ref (1 = the pursuit start itself). Below 1 the car
@@ -108,7 +108,7 @@ class ControllerConfig:
     second_start: SecondStart = "auto"
     """On a track, a pure-pursuit guess is a second start besides the shifted previous plan:
     both = run the SCP from both and keep the lower final merit (twice the time; removes stalls,
-    DESIGN §10); best = only from the start of lower initial merit; auto = both while the car is
+    docs/modelling.md, "The controller"); best = only from the start of lower initial merit; auto = both while the car is
     slower than half of v_ref (where the SCP can stall), else best; never = only the previous plan."""
 
     def __post_init__(self) -> None:

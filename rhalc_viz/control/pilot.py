@@ -1,7 +1,7 @@
 """Simple automatic drivers: a speed loop with pure-pursuit steering.
 
-They drive the weakly exciting initial-data runs (DESIGN §5) and give the SCP a second starting
-guess (DESIGN §10). They use only the car's geometry and the track, never a learned model.
+They drive the weakly exciting initial-data runs (docs/modelling.md, "Scenarios") and give the SCP a second starting
+guess (`ControllerConfig.second_start`). They use only the car's geometry and the track, never a learned model.
 """
 
 from __future__ import annotations

@@ -5,12 +5,11 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
-import math
 from pathlib import Path
 
 import numpy as np
 
-from ..files import atomic_write, write_json
+from ..files import atomic_write, jsonable, write_json
 from ..sim.config import SimConfig
 from ..sim.scenarios import PHASE_COLOURS
 from ..sim.simulation import Simulation, StepRecord
@@ -46,11 +45,11 @@ def run_scenario(config: SimConfig, out: str | Path, progress: bool = False) -> 
         if bar is not None:
             bar.close()
     metrics = sim.metrics()
-    metrics["config"] = _jsonable(dataclasses.asdict(config))
+    metrics["config"] = jsonable(dataclasses.asdict(config))
     sim.data.save(out / "dataset.npz")
     write_trajectory_csv(sim.records, out / "trajectory.csv")
     plot_trajectory(sim, out / "trajectory.png")
-    write_json(out / "metrics.json", _jsonable(metrics))
+    write_json(out / "metrics.json", metrics)
     return metrics
 
 
@@ -91,6 +90,13 @@ def plot_trajectory(sim: Simulation, path: Path) -> None:
         ax.set_ylabel("y (m)")
         ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
+    save_figure(fig, path)
+
+
+def save_figure(fig, path: Path) -> None:
+    """Write `fig` as a PNG (110 dpi) atomically and close it."""
+    import matplotlib.pyplot as plt
+
     with atomic_write(path, "wb") as f:
         fig.savefig(f, format="png", dpi=110)
     plt.close(fig)
@@ -107,20 +113,3 @@ def draw_track(ax, track) -> None:
     closed = np.vstack([centre, centre[:1]])
     ax.plot(closed[:, 0], closed[:, 1], color="#bbbbbb", lw=0.8, ls="--")
 
-
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, Path):
-        return str(obj)
-    if isinstance(obj, (np.floating, float)):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    return obj

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..car import CarParams, GPInputs, feature_speed, features_p
-from .gp import GP, GPBounds, GPParams
+from .gp import GP, GPBounds, GPParams, se_kernel, sq_dist
 
 GP_NAMES = ("gp_x", "gp_y", "gp_theta")
 FIT_RESTARTS = 3
@@ -215,8 +215,7 @@ def greedy_logdet_subset(data: Dataset, models: DynamicsModels, k: int) -> np.nd
         gp = getattr(models, name)
         p = gp.params
         Z = data.inputs(name) / p.length_scales
-        sq = np.sum(Z**2, axis=1)
-        K = p.signal_var * np.exp(-0.5 * np.maximum(sq[:, None] + sq[None, :] - 2 * Z @ Z.T, 0.0))
+        K = se_kernel(sq_dist(Z, Z), p.signal_var)
         K[np.diag_indices(n)] += p.noise_var
         factors.append((K, K.diagonal().copy(), np.zeros((k, n))))
     chosen = np.zeros(k, dtype=int)

@@ -14,7 +14,7 @@ GRID_POINTS = 20
 
 @functools.lru_cache(maxsize=4)
 def quality_grid(params: CarParams, dt: float = DT, n: int = GRID_POINTS):
-    """(x_p grid (n^3, 4), true dx, true dy; x_a grid (n^2, 2), true dtheta), with a = 0 (DESIGN §5)."""
+    """(x_p grid (n^3, 4), true dx, true dy; x_a grid (n^2, 2), true dtheta), with a = 0 (docs/modelling.md, "Scenarios")."""
     theta = np.linspace(-np.pi, np.pi, n)
     v = np.linspace(0.0, params.v_max, n)
     alpha = np.linspace(params.steer_min, params.steer_max, n)

@@ -5,9 +5,11 @@ from __future__ import annotations
 import dataclasses
 import math
 from pathlib import Path
+from typing import get_args
 
 from ..car import CarParams, GPInputs
-from ..control.controller import DEFAULT_ALLOWANCE_SPEED, DEFAULT_KAPPA, Backend, Objective, SCPParams
+from ..control import DEFAULT_ALLOWANCE_SPEED, DEFAULT_KAPPA, Backend, Objective, SCPParams
+from .scenarios import ScenarioName
 
 GAMMA_RANGE = (0.0, 100.0)
 """gamma of the `gamma` command (and the app's slider)."""
@@ -23,8 +25,11 @@ HORIZON_RANGE = (1, 30)
 class SimConfig:
     """Everything that defines a run; the same seed gives the same run."""
 
-    scenario: str = "online-al"
-    """online-al | online-noal | oed | random | race."""
+    scenario: ScenarioName = "online-al"
+    """online-al / online-noal: 50 initial points, 100 learning steps on upenn with gamma 10 / 0, the
+    rest of the lap without learning, then a test lap on ucb; oed / random: 25 initial points, 50 steps
+    of optimal experiment design / random inputs in a free 8 m x 8 m area, then one race lap on ucb and
+    on upenn; race: one lap with models from --dataset."""
     seed: int = 0
     """Seed of the initial data, the random inputs and the observation noise."""
     track: str | None = None
@@ -77,6 +82,11 @@ class SimConfig:
     """SCP parameters."""
 
     def __post_init__(self) -> None:
+        for name, choices in (("scenario", ScenarioName), ("objective", Objective), ("backend", Backend),
+                              ("gp_inputs", GPInputs)):
+            if getattr(self, name) not in get_args(choices):
+                flag = "--" + name.replace("_", "-")
+                raise ValueError(f"{name} ({flag}) must be one of {', '.join(get_args(choices))}, got {getattr(self, name)!r}")
         if self.horizon < 1:
             raise ValueError(f"horizon (--horizon) must be >= 1, got {self.horizon}")
         if self.gamma is not None and self.gamma < 0:
@@ -91,6 +101,8 @@ class SimConfig:
             raise ValueError("noise_std must be >= 0 and refit_every >= 1")
         if self.max_data < 10:
             raise ValueError(f"max_data (--max-data) must be >= 10, got {self.max_data}")
+        if self.dataset is not None and self.scenario != "race":
+            raise ValueError("--dataset only goes with --scenario race")
         if self.scenario == "race" and self.dataset is None:
             raise ValueError("the race scenario needs --dataset FILE (a dataset.npz written by `run`)")
 

@@ -2,7 +2,8 @@
 
 It never touches the viewer; the viewer reads `sim.snapshot()` and posts commands. Pausing,
 single steps and the speed are the only things the viewer sets here, each a plain attribute
-or an event, so neither side ever waits on the other.
+or an event, so neither side ever waits on the other. A step that raises pauses the loop and is
+counted in the run's faults (a `fault` command, as the viewer's own errors are).
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ from .simulation import Simulation
 
 SPEEDS = {"1x": 1.0, "2x": 2.0, "5x": 5.0, "10x": 10.0, "max": math.inf}
 """Speed choices of the GUI: simulated seconds per wall-clock second."""
+SPEED_RANGE = (0.01, 1000.0)
+"""Speeds a typed-in factor is clamped to (the choices' max runs flat out)."""
 
 
 def speed_label(speed: float) -> str:
@@ -130,12 +133,12 @@ class SimLoop:
             try:
                 self.sim.step()
             except Exception as exc:  # keep the thread alive; the user sees the error and can reset
-                self.sim.faults["loop_errors"] = self.sim.faults.get("loop_errors", 0) + 1
+                self.sim.post("fault", "loop_errors")
                 traceback.print_exc()
                 self.pause()
                 if self.on_error is not None:
                     try:
-                        self.on_error(f"step {self.sim.step_index}: {type(exc).__name__}: {exc}")
+                        self.on_error(f"step {self.sim.snapshot().step}: {type(exc).__name__}: {exc}")
                     except Exception:
                         traceback.print_exc()
                 continue

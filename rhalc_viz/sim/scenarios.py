@@ -1,10 +1,14 @@
-"""The paper's experiments (Sec. IV-B) as lists of phases, fixed before any result is seen (DESIGN §5)."""
+"""The paper's experiments (Sec. IV-B) as lists of phases, fixed before any result is seen (docs/modelling.md, "Scenarios")."""
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from typing import Literal, get_args
 
+ScenarioName = Literal["online-al", "online-noal", "oed", "random", "race"]
+"""The scenarios `make_scenario` builds (the CLI's and the app's choices)."""
+SCENARIO_NAMES: tuple[str, ...] = get_args(ScenarioName)
+"""The scenario names, in the order the menus list them."""
 PhaseName = Literal["initial", "learning", "racing", "test"]
 PHASE_COLOURS: dict[str, str] = {"initial": "#5f5f5f", "learning": "#e67814", "racing": "#1e963c", "test": "#8c3cc8"}
 """Colour of each phase in every picture (grey, orange, green, purple): the app's trail, the run and
@@ -27,25 +31,42 @@ class Phase:
     learning: bool
     """Add the collected data to the models."""
     mode: Literal["rhalc", "tracking", "oed"] = "tracking"
+    """Controller mode (`ControllerConfig.mode`); on a track gamma > 0 makes it rhalc, 0 tracking."""
     gamma: float = 0.0
+    """Information weight of the controller."""
     fresh_start: bool = False
     """Start at rest at the track's start line instead of continuing from the current state."""
+
+    def __post_init__(self) -> None:
+        if self.driver not in get_args(Driver):
+            raise ValueError(f"phase {self.name!r}: driver {self.driver!r} is not one of {', '.join(get_args(Driver))}")
+        if self.steps is None and self.track is None:
+            raise ValueError(f"phase {self.name!r}: a phase in the free area (track None) needs a number of steps")
+        if self.steps is not None and self.steps < 0:
+            raise ValueError(f"phase {self.name!r}: steps must be >= 0 (or None: until the lap ends), got {self.steps}")
+        if self.gamma < 0:
+            raise ValueError(f"phase {self.name!r}: gamma must be >= 0, got {self.gamma}")
 
 
 @dataclasses.dataclass(frozen=True)
 class Scenario:
+    """A run's phases, in order: one of `make_scenario`'s or your own (`Simulation(config, scenario=...)`)."""
+
     name: str
+    """A `ScenarioName`, or any name of your own."""
     description: str
+    """One line for people."""
     phases: tuple[Phase, ...]
     model_type: str
     """Label in the paper's Table I (OE, RE, AL, non-AL), or '' when not one of them."""
 
-
-SCENARIO_NAMES = ("online-al", "online-noal", "oed", "random", "race")
+    def __post_init__(self) -> None:
+        if not self.phases or not all(isinstance(p, Phase) for p in self.phases):
+            raise ValueError(f"scenario {self.name!r}: phases must be a non-empty tuple of Phase")
 
 
 def make_scenario(
-    name: str,
+    name: ScenarioName,
     *,
     track: str | None = None,
     gamma: float | None = None,

@@ -3,10 +3,14 @@
 Three threads, none waiting on another:
 
 - the loop thread (`SimLoop`) steps the simulation at real time x speed or flat out;
-- the render thread reads `sim.snapshot()` ~15 times a second and updates the scene handles
+- the render thread reads the latest snapshot ~15 times a second and updates the scene handles
   in one `server.atomic()` block, the status panel 4 times a second, the plots twice a second
   and the GP picture every 2 s;
 - viser's own threads run the GUI callbacks, which only `post()` commands to the simulation.
+
+Snapshots and commands are the only way between the simulation and the viewer (`snapshot()`,
+`post()`): nothing here reads or writes the simulation's attributes. Errors of the viewer's own
+threads are counted in the run's faults by `fault` commands.
 """
 
 from __future__ import annotations
@@ -22,10 +26,11 @@ import numpy as np
 import viser
 
 from ..sim.config import SimConfig
-from ..sim.simulation import Simulation
-from ._gui import ControlPanel
 from ..sim.loop import SimLoop
+from ..sim.simulation import Simulation
+from ..sim.snapshot import Snapshot
 from . import _geometry as geo
+from ._gui import ControlPanel
 from ._scene import SceneLayers
 
 RENDER_HZ = 15.0
@@ -62,6 +67,7 @@ class ViewerApp:
         self.host = host
         self._port = int(port)
         self.sim = Simulation(sim_config)
+        """The simulation the loop steps; the viewer only calls its `snapshot()` and `post()`."""
         self.loop = SimLoop(self.sim, speed, on_error=self._on_loop_error)
         self.server: viser.ViserServer | None = None
         self.scene: SceneLayers | None = None
@@ -70,8 +76,19 @@ class ViewerApp:
         self._render_thread: threading.Thread | None = None
         self._rate: float | None = None
         self.render_errors = 0
+        """Errors of the render thread (also counted in the run's faults), to thin their notifications."""
         self.frames = 0
         """Scene updates pushed so far."""
+
+    # ------------------------------------------------------------------ the channel to the simulation
+
+    def snapshot(self) -> Snapshot:
+        """The simulation after its latest step."""
+        return self.sim.snapshot()
+
+    def post(self, name: str, value=None) -> int:
+        """Queue a command for the simulation's next step; returns its id (`Snapshot.applied`)."""
+        return self.sim.post(name, value)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -102,12 +119,12 @@ class ViewerApp:
             if self._port != 0 and self.server.get_port() != self._port:  # viser moved on to the next port
                 raise OSError(f"port {self._port} on {self.host} is in use; choose another with --port")
             self.server.scene.set_up_direction("+z")
-            self.scene = SceneLayers(self.server, self.sim)
+            self.scene = SceneLayers(self.server, self.snapshot().car)
             self.scene.on_track_change = self._aim_cameras
             self.panel = ControlPanel(self)
             self.server.on_client_connect(self._on_connect)
             with self.server.atomic():
-                self.scene.update(self.sim.snapshot())
+                self.scene.update(self.snapshot())
             self._render_thread = threading.Thread(target=self._render_loop, name="rhalc-render", daemon=True)
             self._render_thread.start()
             self.loop.start()
@@ -186,11 +203,10 @@ class ViewerApp:
 
     def report_error(self, message: str, client: viser.ClientHandle | None = None,
                      count: str | None = "callback_errors") -> None:
-        """Count an error in sim.faults[count] (unless None), print it and show it to `client`
-        (or every client)."""
+        """Count an error in the run's faults[count] (a `fault` command, unless None), print it and
+        show it to `client` (or every client)."""
         if count is not None:
-            faults = self.sim.faults
-            faults[count] = faults.get(count, 0) + 1
+            self.post("fault", count)
         print(f"rhalc viewer: {message}", file=sys.stderr)
         traceback.print_exc()
         if self.server is None:
@@ -203,7 +219,7 @@ class ViewerApp:
                 pass
 
     def _on_loop_error(self, message: str) -> None:
-        self.report_error(f"the simulation paused: {message}", count=None)  # SimLoop counted it
+        self.report_error(f"the simulation paused: {message}", count=None)  # SimLoop counts it
 
     # ------------------------------------------------------------------ render thread
 
@@ -215,7 +231,7 @@ class ViewerApp:
         while not self._stop.wait(period):
             try:
                 now = time.perf_counter()
-                snap = self.sim.snapshot()
+                snap = self.snapshot()
                 if snap is not last_snap:
                     with self.server.atomic():
                         self.scene.update(snap)
@@ -233,7 +249,7 @@ class ViewerApp:
                     self.panel.update_status(snap, self._rate)
                 if now >= next_plots:
                     next_plots = now + PLOT_PERIOD
-                    self.panel.update_plots()
+                    self.panel.update_plots(snap)
                 if now >= next_heat:
                     next_heat = now + HEATMAP_PERIOD
                     self.panel.update_heatmap(snap)

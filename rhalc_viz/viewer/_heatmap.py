@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
-V_RANGE = (0.0, 2.0)
-"""Speed axis (m/s): CarParams v_min .. v_max."""
-ALPHA_RANGE = (-np.pi / 4, np.pi / 4)
-"""Steering axis (rad): CarParams steer_min .. steer_max."""
+from ..car import CarParams
+
+V_RANGE = (CarParams().v_min, CarParams().v_max)
+"""Speed axis (m/s): the car's speed range."""
+ALPHA_RANGE = (CarParams().steer_min, CarParams().steer_max)
+"""Steering axis (rad): the car's steering range."""
 
 
 def std_grid(gp, n: int = 48) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -9,15 +9,18 @@ nodes while running (a new chunk every `TRAIL_CHUNK` steps, the oldest dropped a
 from __future__ import annotations
 
 import math
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
 import viser
 
-from ..sim.simulation import Simulation, Snapshot, StepRecord
+from ..car import CarParams
+from ..sim.records import StepRecord
+from ..sim.snapshot import Snapshot
 from . import _geometry as geo
 
-CAR_GLB = Path(__file__).resolve().parents[2] / "assets" / "car.glb"
+CAR_GLB = Path(resources.files("rhalc_viz.assets") / "car.glb")
 """The car model written by assets/make_car.py."""
 
 LAYERS = {
@@ -34,6 +37,9 @@ LAYERS = {
 """Layer name -> label of its toggle."""
 LAYERS_OFF = ("constraints",)
 """Layers hidden until switched on."""
+
+CAR_BOX_HEIGHT = 0.08
+"""Height of the box drawn for the car when the mesh is missing (m)."""
 
 TRAIL_CHUNK = 200
 TRAIL_CHUNKS = 15
@@ -53,11 +59,10 @@ COLOUR_CRASH = (200, 0, 0)
 
 
 class SceneLayers:
-    """All scene nodes of the app; `update()` runs on the render thread only."""
+    """All scene nodes of the app, drawn from snapshots only; `update()` runs on the render thread only."""
 
-    def __init__(self, server: viser.ViserServer, sim: Simulation) -> None:
+    def __init__(self, server: viser.ViserServer, car: CarParams = CarParams()) -> None:
         self.server = server
-        self.sim = sim
         scene = server.scene
         # A flat, top-down scene: no shadows and no environment map, which also keeps software
         # WebGL (headless Chromium, machines without a GPU) at interactive frame rates.
@@ -68,6 +73,32 @@ class SceneLayers:
         self.grid = scene.add_grid("/grid", width=40.0, height=40.0, cell_size=0.5, section_size=2.0,
                                    cell_color=(225, 225, 225), section_color=(190, 190, 190),
                                    position=(0.0, 0.0, -0.002), shadow_opacity=0.0)
+        self._add_track_and_car(scene, car)
+        self._add_plan_and_data(scene)
+        self.track_key: str | None = None
+        self.track_points = np.zeros((4, 2))
+        """Points whose bounding box the camera should show (track borders or free area)."""
+        self.on_track_change = None
+        """Called with (position, look_at) of a camera over the new track, after it is drawn."""
+        self._run: int | None = None
+        """`Snapshot.run` of the run drawn."""
+        self._trail: list = []
+        """Trail chunks (line-segment handles), oldest first; the last one may still grow."""
+        self._trail_active = None
+        self._trail_pts: list[np.ndarray] = []
+        self._trail_cols: list[np.ndarray] = []
+        self._trail_prev: StepRecord | None = None
+        self._trail_seen = 0
+        self._trail_count = 0
+        self._row_track: list[str] = []
+        """Track of each data row, from the records."""
+        self._crash_track: list[str] = []
+        """Track of each crash, from the records."""
+        self._last_n_data = -1
+        self._last_crashes = -1
+        self._last_plan = None
+
+    def _add_track_and_car(self, scene: viser.SceneApi, car: CarParams) -> None:
         empty = np.zeros((1, 2, 3), dtype=np.float32)
         self.border_left = scene.add_line_segments("/track/left", empty, COLOUR_BORDER, thickness=0.03)
         self.border_right = scene.add_line_segments("/track/right", empty, COLOUR_BORDER, thickness=0.03)
@@ -75,9 +106,13 @@ class SceneLayers:
         self.start_line = scene.add_line_segments("/track/start", empty, (20, 20, 20), thickness=0.04)
         if CAR_GLB.exists():
             self.car = scene.add_glb("/car/body", CAR_GLB.read_bytes())
-        else:  # an installed (non-editable) copy without assets/: a plain box of the footprint
-            self.car = scene.add_box("/car/body", color=(30, 110, 220), dimensions=(0.40, 0.20, 0.08),
-                                     position=(0.0, 0.0, 0.04))
+        else:  # a copy without the mesh: a plain box of the footprint
+            self.car = scene.add_box("/car/body", color=(30, 110, 220),
+                                     dimensions=(car.length, car.width, CAR_BOX_HEIGHT),
+                                     position=(0.0, 0.0, CAR_BOX_HEIGHT / 2))
+
+    def _add_plan_and_data(self, scene: viser.SceneApi) -> None:
+        empty = np.zeros((1, 2, 3), dtype=np.float32)
         self.horizon_line = scene.add_line_segments("/horizon/line", empty, COLOUR_HORIZON, thickness=0.025,
                                                     visible=False)
         self.horizon_points = scene.add_point_cloud("/horizon/points", np.zeros((1, 3), np.float32),
@@ -96,27 +131,6 @@ class SceneLayers:
         self.crashes = scene.add_point_cloud("/crashes/points", np.zeros((1, 3), np.float32), COLOUR_CRASH,
                                              point_size=0.13, point_shape="sparkle", precision="float32",
                                              visible=False)
-        self.track_key: str | None = None
-        self.track_points = np.zeros((4, 2))
-        """Points whose bounding box the camera should show (track borders or free area)."""
-        self.on_track_change = None
-        """Called with (position, look_at) of a camera over the new track, after it is drawn."""
-        self._records: list | None = None
-        self._trail: list = []
-        """Trail chunks (line-segment handles), oldest first; the last one may still grow."""
-        self._trail_active = None
-        self._trail_pts: list[np.ndarray] = []
-        self._trail_cols: list[np.ndarray] = []
-        self._trail_prev: StepRecord | None = None
-        self._trail_seen = 0
-        self._trail_count = 0
-        self._row_track: list[str] = []
-        """Track of each data row, from the records."""
-        self._crash_track: list[str] = []
-        """Track of each crash, from the records."""
-        self._last_n_data = -1
-        self._last_crashes = -1
-        self._last_plan = None
 
     # ------------------------------------------------------------------ toggles
 
@@ -133,9 +147,8 @@ class SceneLayers:
 
     def update(self, snap: Snapshot) -> None:
         """Bring every layer up to `snap` (call inside server.atomic())."""
-        records = self.sim.records
-        if records is not self._records:  # a reset: start the trail and the data map again
-            self._records = records
+        if snap.run != self._run:  # a reset: start the trail and the data map again
+            self._run = snap.run
             self._clear_trail()
             self._trail_seen = 0
             self._last_plan = None
@@ -146,11 +159,10 @@ class SceneLayers:
         key = snap.track or "free-area"
         if key != self.track_key:
             self._draw_track(snap, key)
-        n_records = len(records)
-        new = records[self._trail_seen:n_records]
+        new = snap.records[self._trail_seen:]
         self._map_rows(new)
         self._extend_trail(new)
-        self._trail_seen = n_records
+        self._trail_seen = len(snap.records)
         self._draw_car(snap)
         if snap.plan is not self._last_plan:
             self._draw_plan(snap)
@@ -167,15 +179,14 @@ class SceneLayers:
         self._clear_trail()
         self._last_n_data = -1
         self._last_crashes = -1
-        if snap.track is None:
-            area = getattr(self.sim, "area", None) or (-4.0, 4.0, -4.0, 4.0)
-            x0, x1, y0, y1 = area
+        if snap.geometry is None:
+            x0, x1, y0, y1 = snap.area
             square = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
             self.border_left.points = geo.polyline_segments(square, Z_TRACK, closed=True)
             self.border_right.visible = self.centre.visible = self.start_line.visible = False
             self.track_points = square
         else:
-            track = self.sim.track_named(snap.track)
+            track = snap.geometry
             n = int(min(max(track.length / 0.05, 200), 2000))
             left, right = track.borders(n)
             self.border_left.points = geo.polyline_segments(left, Z_TRACK, closed=True)
@@ -243,7 +254,7 @@ class SceneLayers:
 
     def _draw_car(self, snap: Snapshot) -> None:
         x, y, theta, _ = (float(v) for v in snap.state)
-        self.car.position = (x, y, 0.0 if CAR_GLB.exists() else 0.04)
+        self.car.position = (x, y, 0.0 if CAR_GLB.exists() else CAR_BOX_HEIGHT / 2)
         self.car.wxyz = geo.yaw_wxyz(theta)
 
     def _draw_plan(self, snap: Snapshot) -> None:
@@ -291,7 +302,7 @@ class SceneLayers:
         if not keep.any():
             self.data.visible = False
             return
-        colours = np.where(snap.data_collected[keep, None], COLOUR_DATA_COLLECTED, COLOUR_DATA_INITIAL)
+        colours = np.where(snap.data.collected[keep, None], COLOUR_DATA_COLLECTED, COLOUR_DATA_INITIAL)
         self.data.points = geo.lift(xy[keep], Z_DATA).astype(np.float32)
         self.data.colors = colours.astype(np.uint8)
         self.data.visible = True

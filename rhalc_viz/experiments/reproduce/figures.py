@@ -1,0 +1,230 @@
+"""The figures of seed 0, laid out like the paper's Figs. 2 and 3 (fig_offline.png, fig_online.png),
+and the kappa ablation and calibration figures (fig_kappa.png, fig_calibration.png)."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from ...track import Track
+from ..run import draw_track, save_figure
+from .pool import load_metrics
+from .specs import GPS, MODEL_TYPES
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def read_trajectory(path: Path) -> list[dict] | None:
+    try:
+        with open(path, newline="") as f:
+            return list(csv.DictReader(f))
+    except OSError:
+        return None
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Path:
+    """A run's path on one track, broken (NaN) at every crash."""
+
+    x: np.ndarray
+    y: np.ndarray
+    phase: list[str]
+    crashes: list
+    """The crash points."""
+
+    @classmethod
+    def from_rows(cls, rows: list[dict], track) -> "_Path":
+        """The row of a crash holds the state after the car was put back on the centre line; the
+        crash point itself is c(s) + lateral * n(s) from the row's s and lateral."""
+        xs, ys, ph, crash_pts = [], [], [], []
+        for r in rows:
+            if r["crashed"] == "True":
+                p = track.lift(float(r["s"]), float(r["lateral"]))
+                crash_pts.append(p)
+                xs += [p[0], np.nan]
+                ys += [p[1], np.nan]
+                ph += [r["phase"], r["phase"]]
+            xs.append(float(r["x"]))
+            ys.append(float(r["y"]))
+            ph.append(r["phase"])
+        return cls(np.array(xs), np.array(ys), ph, crash_pts)
+
+
+def _plot_by_phase(ax, path: _Path) -> None:
+    from ...sim.scenarios import PHASE_COLOURS
+
+    for name in dict.fromkeys(path.phase):
+        # each phase's points plus the first point of the next phase, so the path stays joined
+        mask = np.array([p == name for p in path.phase])
+        ext = mask.copy()
+        ext[1:] |= mask[:-1]
+        px, py = np.where(ext, path.x, np.nan), np.where(ext, path.y, np.nan)
+        ax.plot(px, py, color=PHASE_COLOURS.get(name, "C0"), lw=1.3, label=name)
+
+
+def _panel(ax, rows: list[dict] | None, track_name: str, title: str, colour_by_phase: bool, phases=None,
+           stalled: bool = False) -> None:
+    track = Track.from_name(track_name)
+    draw_track(ax, track)
+    ax.set_title(title, fontsize=10)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    if rows is None:
+        ax.text(0.5, 0.5, "run missing", transform=ax.transAxes, ha="center", va="center", color="red")
+        return
+    rows = [r for r in rows if r["track"] == track_name and (phases is None or r["phase"] in phases)]
+    if not rows:
+        ax.text(0.5, 0.5, "no laps on this track", transform=ax.transAxes, ha="center", va="center", color="red")
+        return
+    path = _Path.from_rows(rows, track)
+    if colour_by_phase:
+        _plot_by_phase(ax, path)
+    else:
+        ax.plot(path.x, path.y, color="#1f77b4", lw=1.3, label="car")
+    if path.crashes:
+        c = np.array(path.crashes)
+        ax.plot(c[:, 0], c[:, 1], "x", color="black", ms=9, mew=2, label=f"crash ({len(c)})")
+    if stalled:
+        ax.plot(path.x[-1], path.y[-1], "s", color="#ff7f0e", ms=8, mfc="none", mew=2, label="end (lap not finished)")
+    ax.plot([], [], color="#bbbbbb", ls="--", lw=0.8, label="reference (centre line)")
+    ax.legend(loc="best", fontsize=7)
+
+
+def _unfinished(metrics: dict | None, track: str) -> bool:
+    r = (metrics or {}).get("races", {}).get(track)
+    return bool(r) and not r["completed"] and not r["crashed"]
+
+
+def _race_verdict(metrics: dict | None, track: str) -> str:
+    if metrics is None or track not in metrics.get("races", {}):
+        return ""
+    r = metrics["races"][track]
+    return "lap completed" if r["completed"] else ("crashed" if r["crashed"] else "lap not finished")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Seed0:
+    """A variant's seed-0 run: its trajectory rows and metrics (both None if the run is missing)."""
+
+    rows: list[dict] | None
+    metrics: dict | None
+
+    @classmethod
+    def load(cls, out: Path, name: str) -> "_Seed0":
+        d = Path(out) / "runs" / name / "seed0"
+        m = load_metrics(d)
+        return cls(read_trajectory(d / "trajectory.csv") if m is not None else None, m)
+
+
+def _offline_figure(out: Path) -> None:
+    plt = _pyplot()
+    runs = {"optimal experiment (OE)": _Seed0.load(out, "oed"), "randomised experiment (RE)": _Seed0.load(out, "random")}
+    fig, axes = plt.subplots(2, 2, figsize=(11, 10.5))
+    for i, track in enumerate(("upenn", "ucb")):
+        for j, (label, run) in enumerate(runs.items()):
+            m = run.metrics
+            _panel(axes[i, j], run.rows, track, f"Offline learning, {label}: race on {track}\n{_race_verdict(m, track)}",
+                   colour_by_phase=False, phases={"racing"}, stalled=_unfinished(m, track))
+    fig.suptitle("Offline learning (seed 0): race laps with the learned models (cf. paper Fig. 2)")
+    fig.tight_layout()
+    save_figure(fig, Path(out) / "fig_offline.png")
+
+
+def _online_figure(out: Path) -> None:
+    plt = _pyplot()
+    runs = {"with active learning (AL)": _Seed0.load(out, "online-al"),
+            "without active learning (non-AL)": _Seed0.load(out, "online-noal")}
+    fig, axes = plt.subplots(2, 2, figsize=(11, 10.5))
+    for j, (label, run) in enumerate(runs.items()):
+        rows, m = run.rows, run.metrics
+        lc = "" if m is None else f", {m.get('learning_crashes', 0)} crash(es) while learning"
+        _panel(axes[0, j], rows, "upenn", f"Online learning on upenn, {label}\n{_race_verdict(m, 'upenn')}{lc}",
+               colour_by_phase=True, stalled=_unfinished(m, "upenn"))
+        _panel(axes[1, j], rows, "ucb", f"Testing on ucb, {label}\n{_race_verdict(m, 'ucb')}", colour_by_phase=True,
+               stalled=_unfinished(m, "ucb"))
+    fig.suptitle("Simultaneous learning and control (seed 0) (cf. paper Fig. 3)")
+    fig.tight_layout()
+    save_figure(fig, Path(out) / "fig_online.png")
+
+
+def make_figures(out: Path) -> None:
+    """fig_offline.png (paper Fig. 2) and fig_online.png (paper Fig. 3) from the seed-0 runs."""
+    _offline_figure(out)
+    _online_figure(out)
+
+
+def _kappa_panels(top, bottom, by_kappa: dict) -> None:
+    kappas = [e["kappa"] for e in by_kappa.values()]
+    for arm, style in (("AL", dict(ls="-", marker="o")), ("non-AL", dict(ls="--", marker="s", mfc="none"))):
+        safety = [e[arm]["safety"] for e in by_kappa.values()]
+        share = [s["runs_with_crash"] / s["runs"] if s["runs"] else float("nan") for s in safety]
+        top.plot(kappas, share, color="black", label=f"{arm} (gamma {10 if arm == 'AL' else 0})", **style)
+        for gp, colour in zip(GPS, ("C0", "C1", "C2")):
+            rmse = [e[arm]["quality"][gp]["rmse"]["mean"] for e in by_kappa.values()]
+            bottom.plot(kappas, [float("nan") if r is None else r for r in rmse], color=colour,
+                        label=f"{arm} {gp}", **style)
+
+
+def make_kappa_figure(out: Path, table: dict) -> None:
+    """fig_kappa.png: per learning track, the share of runs that left the track while learning and
+    the mean RMSE of each GP, against kappa, for AL (gamma 10) and non-AL (gamma 0)."""
+    plt = _pyplot()
+    ablation = table["kappa_ablation"]
+    fig, axes = plt.subplots(2, len(ablation), figsize=(5.5 * len(ablation), 8), squeeze=False)
+    for j, (track, by_kappa) in enumerate(ablation.items()):
+        top, bottom = axes[0, j], axes[1, j]
+        _kappa_panels(top, bottom, by_kappa)
+        top.axvline(table["default_kappa"], color="grey", lw=0.8, ls=":", label="default kappa")
+        top.set_title(f"learning on {track}: runs that left the track while learning")
+        top.set_ylabel("share of runs")
+        top.set_ylim(-0.03, 1.03)
+        bottom.axvline(table["default_kappa"], color="grey", lw=0.8, ls=":")
+        bottom.set_title(f"learning on {track}: model RMSE (mean over seeds)")
+        bottom.set_ylabel("RMSE on the Table I grid")
+        for ax in (top, bottom):
+            ax.set_xlabel("kappa")
+            ax.legend(fontsize=7)
+    fig.suptitle(f"Uncertainty-aware track margins: the kappa ablation ({table['seeds']} seeds; kappa 0 = the paper)")
+    fig.tight_layout()
+    save_figure(fig, Path(out) / "fig_kappa.png")
+
+
+def make_calibration_figure(out: Path, table: dict) -> None:
+    """fig_calibration.png: reliability curves, the observed share of errors inside k sigma against
+    the share a calibrated Gaussian gives, per GP (one step) and for the horizon's last position,
+    for each Table I row without the paper's inputs; learning solid, racing and test dashed."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 4, figsize=(19, 5))
+    titles = [f"{gp}: one-step errors" for gp in GPS] + ["position at the horizon's end"]
+    for ax, title in zip(axes, titles):
+        ax.plot([0, 1], [0, 1], color="grey", lw=0.8, ls=":", label="calibrated")
+        ax.set_title(title)
+        ax.set_xlabel("expected share inside k sigma")
+        ax.set_ylabel("observed share")
+        ax.set_aspect("equal")
+    for i, label in enumerate(MODEL_TYPES):
+        for phase, c in table["calibration"].get(label, {}).items():
+            style = dict(color=f"C{i}", ls="-" if phase == "learning" else "--", marker="o", ms=3)
+            steps = list(c["horizon"])
+            blocks = [c["one_step"][gp] for gp in GPS] + [c["horizon"][steps[-1]] if steps else None]
+            for ax, b in zip(axes, blocks):
+                if b:
+                    keys = list(b["coverage"])
+                    ax.plot([b["expected"][k] for k in keys], [b["coverage"][k] for k in keys],
+                            label=f"{label}, {phase}", **style)
+    for ax in axes:
+        ax.legend(fontsize=7)
+    fig.suptitle(f"Calibration of the learned models ({table['seeds']} seeds, pooled)")
+    fig.tight_layout()
+    save_figure(fig, Path(out) / "fig_calibration.png")

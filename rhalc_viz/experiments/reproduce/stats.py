@@ -1,0 +1,181 @@
+"""Statistics over seeds: the t-interval of the mean, the blocks the tables are made of (model
+quality, safety while learning, SCP time, calibration, in-loop against fresh fits), and paired
+comparisons between two sets of runs."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from ...models.calibration import pooled
+from .specs import GPS, METRICS
+
+T_INTERVAL = "95 % t-interval of the mean over seeds: mean +- t(0.975, n-1) * sd / sqrt(n)"
+CALIBRATION_PHASES = ("learning", "racing", "test")
+
+
+def fmt(x, digits: int = 3) -> str:
+    """A number with `digits` decimals, '—' for a missing one."""
+    return "—" if x is None else f"{x:.{digits}f}"
+
+
+def t_interval(values) -> dict:
+    """{"mean", "lo", "hi"}: the 95 % t-interval of the mean of the non-missing values
+    (lo = hi = None with fewer than two values; all None with none)."""
+    from scipy import stats
+
+    xs = [float(x) for x in values if x is not None and math.isfinite(float(x))]
+    n = len(xs)
+    if n == 0:
+        return {"mean": None, "lo": None, "hi": None}
+    mean = sum(xs) / n
+    if n < 2:
+        return {"mean": mean, "lo": None, "hi": None}
+    sd = math.sqrt(sum((x - mean) ** 2 for x in xs) / (n - 1))
+    half = float(stats.t.ppf(0.975, n - 1)) * sd / math.sqrt(n)
+    return {"mean": mean, "lo": mean - half, "hi": mean + half}
+
+
+def percentile(xs: list[float], q: float) -> float | None:
+    import numpy as np
+
+    return float(np.percentile(xs, q)) if xs else None
+
+
+def quality_value(m: dict | None, gp: str, metric: str) -> float | None:
+    """A run's Table I error of one GP (None if the run or the number is missing)."""
+    if m is None:
+        return None
+    v = m.get("model_quality", {}).get(gp, {}).get(metric)
+    return None if v is None or not math.isfinite(float(v)) else float(v)
+
+
+def quality_block(metrics: list[dict | None]) -> dict:
+    """{gp: {rmse|mae: {mean, lo, hi, per_seed}}}; per_seed is aligned with the seeds (None = missing)."""
+    out = {}
+    for gp in GPS:
+        out[gp] = {}
+        for metric in METRICS:
+            per_seed = [quality_value(m, gp, metric) for m in metrics]
+            out[gp][metric] = {**t_interval(per_seed), "per_seed": per_seed}
+    return out
+
+
+def _learning_safety(m: dict | None, key: str):
+    if m is None:
+        return None
+    st = m.get("safety", {}).get("learning")
+    if st is None:  # a run without the learning phase's counts
+        return None
+    return st.get(key)
+
+
+def safety_block(ms: list) -> dict:
+    """The learning phase's safety over runs: crashes (the car's centre left the track; it is put
+    back on the centre line), steps with part of the body beyond a border, and the worst clearance
+    (distance of the centre from the nearer border; negative = outside)."""
+    per_seed = {key: [_learning_safety(m, key) for m in ms] for key in ("crashes", "steps_body_outside", "min_clearance")}
+    crashes = [c for c in per_seed["crashes"] if c is not None]
+    body = [b for b in per_seed["steps_body_outside"] if b is not None]
+    clearance = [c for c in per_seed["min_clearance"] if c is not None]
+    return {
+        "crashes": sum(crashes), "runs_with_crash": sum(c > 0 for c in crashes), "runs": len(crashes),
+        "steps_body_outside": sum(body), "runs_with_body_outside": sum(b > 0 for b in body),
+        "min_clearance_median": percentile(clearance, 50), "min_clearance_min": min(clearance) if clearance else None,
+        "per_seed": per_seed,
+    }
+
+
+def scp_median(ms: list, phase: str, key: str = "step_ms_median") -> float | None:
+    """Median across runs of each run's median SCP time (or iterations) in `phase`."""
+    xs = [float(st[key]) for m in ms if m is not None
+          for st in [m.get("scp", {}).get(phase)] if st and st.get(key) is not None]
+    return percentile(xs, 50)
+
+
+def race_counts(ms: list, tracks) -> dict:
+    """{track: {completed, crashed, runs}} of the race laps."""
+    out = {}
+    for track in tracks:
+        rs = [m["races"][track] for m in ms if m is not None and track in m.get("races", {})]
+        out[track] = {
+            "completed": sum(bool(r.get("completed")) for r in rs),
+            "crashed": sum(bool(r.get("crashed")) for r in rs),
+            "runs": len(rs),
+        }
+    return out
+
+
+def calibration_block(ms: list) -> dict:
+    """The runs' calibration counts pooled: {phase: {"one_step": {gp: coverage}, "horizon": {k: coverage}}}
+    (`rhalc_viz.models.calibration.pooled`), for the phases the runs have."""
+    out = {}
+    for phase in CALIBRATION_PHASES:
+        cals = [c for m in ms if m for c in [m.get("calibration", {}).get(phase)] if c]
+        if cals:
+            steps = sorted({k for c in cals for k in c["horizon"]}, key=int)
+            out[phase] = {"one_step": {gp: pooled([c["one_step"].get(gp) for c in cals]) for gp in GPS},
+                          "horizon": {k: pooled([c["horizon"].get(k) for c in cals]) for k in steps}}
+    return out
+
+
+def fresh_fit_block(ms: list, fresh: list) -> dict:
+    """Per GP: the in-loop final models' Table I RMSE against a fit from scratch to the same dataset
+    (`FRESH_FIT_RESTARTS` fresh restarts), and the seeds where the in-loop model is over 10 % worse."""
+    out = {}
+    for gp in GPS:
+        pairs = [(s, a, b) for s, (m, f) in enumerate(zip(ms, fresh))
+                 for a, b in [(quality_value(m, gp, "rmse"), quality_value(f, gp, "rmse"))]
+                 if a is not None and b is not None]
+        out[gp] = {
+            "datasets": len(pairs),
+            "in_loop_mean": t_interval([a for _, a, _ in pairs])["mean"],
+            "fresh_mean": t_interval([b for _, _, b in pairs])["mean"],
+            "within_10pct": sum(a <= 1.1 * b for _, a, b in pairs),
+            "worse_seeds": {s: a / b for s, a, b in pairs if a > 1.1 * b},
+        }
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Paired:
+    """Seeds where a < b, out of the seeds where both exist."""
+
+    wins: int
+    pairs: int
+
+
+def paired(a: list, b: list) -> Paired:
+    pairs = [(x, y) for x, y in zip(a, b) if x is not None and y is not None]
+    return Paired(sum(x < y for x, y in pairs), len(pairs))
+
+
+@dataclasses.dataclass(frozen=True)
+class Comparison:
+    """Whether one set of runs is more accurate than another (`compare`), and why."""
+
+    holds: bool
+    parts: tuple[str, ...]
+    """One line of evidence per GP."""
+    data: dict
+    """Per GP: mean_a, mean_b, wins, pairs, holds."""
+
+    @property
+    def evidence(self) -> str:
+        return "; ".join(self.parts)
+
+    def as_dict(self) -> dict:
+        return {"holds": self.holds, "evidence": self.evidence, "data": self.data}
+
+
+def compare(a: dict, b: dict, name_a: str, name_b: str) -> Comparison:
+    """Quality block a more accurate than b: lower mean RMSE on every GP and lower in most paired seeds."""
+    ok, parts, data = True, [], {}
+    for gp in GPS:
+        ma, mb = a[gp]["rmse"]["mean"], b[gp]["rmse"]["mean"]
+        p = paired(a[gp]["rmse"]["per_seed"], b[gp]["rmse"]["per_seed"])
+        good = ma is not None and mb is not None and ma < mb and p.pairs > 0 and p.wins > p.pairs / 2
+        ok &= good
+        parts.append(f"{gp}: mean RMSE {fmt(ma)} vs {fmt(mb)}, {name_a} lower in {p.wins}/{p.pairs} seeds")
+        data[gp] = {"mean_a": ma, "mean_b": mb, "wins": p.wins, "pairs": p.pairs, "holds": good}
+    return Comparison(ok, tuple(parts), data)

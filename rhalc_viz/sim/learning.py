@@ -1,0 +1,171 @@
+"""The learner: the dataset, the three GPs and how they learn while the car drives.
+
+Each observed step is first graded against the models (the calibration counts, which also drive
+the variance scale), then, while learning, added to the data: the GPs are conditioned on the new
+row, refitted every `refit_every` rows, and the data pruned past 110 % of `max_data`. Every value
+the learner holds (`data`, `data_xy`, `models`, `variance_scale`, `calibration`) is replaced, never
+changed in place, so a snapshot can share it.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from typing import Callable, Mapping
+
+import numpy as np
+
+from ..car import DT, X, Y, CarParams, step as car_step
+from ..control.controller import Plan
+from ..models.calibration import Coverage, VarianceScale, horizon_squared, one_step_squared
+from ..models.dynamics import GP_NAMES, Dataset, DynamicsModels, greedy_logdet_subset
+from .config import SimConfig
+from .drivers import admissible
+
+RESCALE_TOLERANCE = 0.05
+"""The models take new variance scales only when one moved by more than this fraction."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PhaseCalibration:
+    """One phase's calibration counts (`Coverage`); replaced, never changed, as errors come in."""
+
+    one_step: Mapping[str, Coverage]
+    """Per GP: the one-step errors of the observed increments."""
+    horizon: Mapping[int, Coverage]
+    """Per horizon step k: the true car's open-loop position after k steps against the plan's."""
+
+    @classmethod
+    def empty(cls) -> "PhaseCalibration":
+        return cls({name: Coverage(1) for name in GP_NAMES}, {})
+
+    def to_dict(self) -> dict:
+        """{"one_step": {gp: coverage}, "horizon": {k: coverage}} (`Coverage.to_dict`)."""
+        return {"one_step": {name: c.to_dict() for name, c in self.one_step.items()},
+                "horizon": {str(k): c.to_dict() for k, c in sorted(self.horizon.items())}}
+
+
+def _added(coverage: Coverage, squared: float) -> Coverage:
+    """A copy of `coverage` that has counted one more error (the original may be in a snapshot)."""
+    new = copy.deepcopy(coverage)
+    new.add(squared)
+    return new
+
+
+class Learner:
+    """The data and models of one run and the calibration of the models' predictions.
+
+    Faults it survives (a failed fit or update keeps the old models, the data stays) are passed to
+    `report(kind, message)`.
+    """
+
+    def __init__(self, config: SimConfig, car: CarParams, report: Callable[[str, str], None]) -> None:
+        self.config = config
+        self.car = car
+        self._report = report
+        self.data = Dataset.empty(config.gp_inputs)
+        self.data_xy = np.zeros((0, 2))
+        """(N, 2) where each row was collected (not a GP feature; NaN for loaded rows)."""
+        self.models: DynamicsModels | None = None
+        self.variance_scale = np.ones(3)
+        """The factor on each GP's variances that `models` carry (`VarianceScale`)."""
+        self._scale_estimates = [VarianceScale() for _ in GP_NAMES]
+        self.calibration: Mapping[str, PhaseCalibration] = {}
+        """Per phase name: the calibration counts."""
+        self.pruned_rows = 0
+        """Rows dropped by pruning so far."""
+        self._since_refit = 0
+        if config.dataset is not None:
+            self.data = Dataset.load(config.dataset)
+            self.data_xy = np.full((len(self.data), 2), math.nan)
+            if len(self.data) < 3:
+                raise ValueError(f"{config.dataset}: only {len(self.data)} rows; a model needs at least 3")
+            self.models = DynamicsModels.fit(self.data, seed=config.seed, car=car)
+
+    # ------------------------------------------------------------ grading the models
+
+    def grade(self, phase: str, x0: np.ndarray, xp: np.ndarray, observed: np.ndarray, plan: Plan | None) -> None:
+        """Count this step's one-step errors and, for a track plan, where the true car driven open loop
+        with the plan's inputs lands against the predicted position covariance (`models.calibration`);
+        then carry the new variance scales (when `recalibrate`)."""
+        if self.models is None:
+            return
+        cal = self.calibration.get(phase) or PhaseCalibration.empty()
+        squared = one_step_squared(self.models, xp, observed)
+        for (name, sq), scale, estimate in zip(squared.items(), self.variance_scale, self._scale_estimates):
+            estimate.add(sq * scale)
+        one_step = {name: _added(cal.one_step[name], sq) for name, sq in squared.items()}
+        if self.config.recalibrate:
+            self._rescale([e.value for e in self._scale_estimates])
+        horizon = cal.horizon
+        if plan is not None and plan.position_cov is not None and plan.status != "fallback":
+            horizon = dict(horizon)
+            for k, sq in enumerate(self._horizon_errors(x0, plan), 1):
+                horizon[k] = _added(horizon.get(k) or Coverage(2), float(sq))
+        self.calibration = {**self.calibration, phase: PhaseCalibration(one_step, horizon)}
+
+    def _horizon_errors(self, x0: np.ndarray, plan: Plan) -> np.ndarray:
+        """(H,) squared Mahalanobis distances of the true car's open-loop positions under the plan."""
+        state, positions = x0, []
+        for u in plan.inputs:
+            state = car_step(state, admissible(state, u, self.car), DT, self.car)
+            positions.append(state[[X, Y]])
+        return horizon_squared(np.array(positions), plan.states[1:, :2], plan.position_cov)
+
+    def _rescale(self, scales) -> None:
+        """Carry the variance scales `scales` on the models (when one moved by more than 5 %)."""
+        scales = np.asarray(scales, dtype=float)
+        if np.all(np.abs(scales / self.variance_scale - 1.0) <= RESCALE_TOLERANCE):
+            return
+        self.models = self.models.scaled(scales / self.variance_scale)
+        self.variance_scale = scales
+
+    # ------------------------------------------------------------ learning
+
+    def collect(self, phase: str, x0: np.ndarray, xp: np.ndarray, observed: np.ndarray) -> None:
+        """Add the observed increments at the features of this step; update the models."""
+        dx, dy, dth = observed
+        self.data = self.data.append(xp, dx, dy, dth, collected=phase != "initial")
+        self.data_xy = np.vstack([self.data_xy, [[float(x0[X]), float(x0[Y])]]])
+        if self.models is None:
+            return
+        if len(self.data) > 1.1 * self.config.max_data:
+            self._prune()
+            return
+        self._since_refit += 1
+        if self._since_refit >= self.config.refit_every:
+            self.refit()
+            return
+        try:
+            self.models = self.models.condition_on(xp, dx, dy, dth)
+        except Exception as exc:  # keep the old models; the data stays in the dataset
+            self._report("condition_failures", f"could not condition the GPs ({exc}); refitting")
+            self.refit()
+
+    def _prune(self) -> None:
+        """Keep the max_data most informative rows (greedy log det), then refit."""
+        keep = greedy_logdet_subset(self.data, self.models, self.config.max_data)
+        self.pruned_rows += len(self.data) - len(keep)
+        self.data = self.data.subset(keep)
+        self.data_xy = self.data_xy[keep]
+        self.refit()
+
+    def refit(self) -> None:
+        """Fit the hyperparameters afresh (warm-started from the current ones) and condition on all data."""
+        self._since_refit = 0
+        if len(self.data) < 3:
+            raise ValueError("not enough data to fit the models (need at least 3 rows)")
+        try:
+            fitted = DynamicsModels.fit(
+                self.data, init=self.models, seed=self.config.seed * 7919 + len(self.data), car=self.car
+            )
+            self.models = fitted.scaled(self.variance_scale)
+        except Exception as exc:
+            self._report("fit_failures", f"hyperparameter fit failed ({exc}); kept the previous models")
+            if self.models is not None:
+                try:
+                    self.models = DynamicsModels.with_params(self.data, self.models.params())
+                except Exception:  # the newest rows stay in the dataset for the next refit
+                    self._report("condition_failures", f"hyperparameter fit failed ({exc}) and the previous "
+                                 "hyperparameters do not take the new rows; kept the previous models")

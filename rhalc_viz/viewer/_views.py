@@ -1,0 +1,136 @@
+"""The panel's read-only views, each drawn from a snapshot: the status table, the live plots and the
+GP picture. The render thread updates them; nothing here posts commands."""
+
+from __future__ import annotations
+
+import collections
+import math
+
+import numpy as np
+import viser
+
+from ..car import DT
+from ..sim.records import StepRecord
+from ..sim.snapshot import Snapshot
+from . import _heatmap
+
+PLOT_POINTS = 500
+"""Points kept per live plot."""
+PLOT_CATCH_UP = 20 * PLOT_POINTS
+"""Records read after a long gap: model_rmse comes every quality_every steps, so the tail of this
+many holds enough of it."""
+PLOTS = {
+    "scp_ms": ("SCP time per step (ms)", "#1f77b4"),
+    "lateral": ("tracking error |lateral| (m)", "#d62728"),
+    "entropy": ("entropy sum of log det terms", "#9467bd"),
+    "model_rmse": ("model RMSE (mean of the 3 GPs)", "#2ca02c"),
+}
+"""Record field (or |lateral|) -> (title, colour) of its live plot."""
+
+
+def status_table(snap: Snapshot, paused: bool, rate: float | None) -> str:
+    """The status panel's markdown: a two-column table of the run, then the last message."""
+    plan = snap.plan
+    where = snap.track or "free area"
+    tightening = None if plan is None or plan.tightening is None or not np.any(plan.tightening) else plan.tightening
+    rows = [
+        ("step", f"{snap.step} (t = {snap.time:.1f} s)" + ("  **paused**" if paused else "")),
+        ("phase", f"{snap.phase} on {where}, lap {snap.lap}" + ("  (done)" if snap.done else "")),
+        ("gamma / learning", f"{snap.gamma:g} / {'on' if snap.learning else 'off'} ({snap.objective})"),
+        ("kappa", f"{snap.kappa:g}" + ("" if tightening is None
+                                       else f" (borders in by up to {np.max(tightening) * 100:.0f} cm)")),
+        ("N data", f"{snap.n_data} ({int(np.sum(snap.data.collected))} collected)"),
+    ]
+    if plan is not None:
+        e = plan.entropy
+        rows.append(("last SCP", f"{plan.time_total * 1e3:.0f} ms, {plan.iterations} it, {plan.status}"))
+        rows.append(("entropy x / y / theta", f"{e[0]:.1f} / {e[1]:.1f} / {e[2]:.1f}"))
+    else:
+        rows.append(("last SCP", "(pilot or random inputs)"))
+    rows.append(("crashes", str(len(snap.crashes))))
+    rows.append(("faults", ", ".join(f"{k} {v}" for k, v in snap.faults.items() if v) or "none"))
+    if rate is not None:
+        rows.append(("speed", f"{rate:.1f} steps/s = {rate * DT:.1f}x real time"))
+    text = "| | |\n|:--|:--|\n" + "\n".join(f"| {k} | {v} |" for k, v in rows)
+    return text + (f"\n\n_{snap.message}_" if snap.message else "")
+
+
+class _Series:
+    """The last PLOT_POINTS (x, y) points of one live plot."""
+
+    def __init__(self) -> None:
+        self.x: collections.deque = collections.deque(maxlen=PLOT_POINTS)
+        self.y: collections.deque = collections.deque(maxlen=PLOT_POINTS)
+
+    def add(self, x: float, y: float) -> None:
+        if math.isfinite(y):
+            self.x.append(x)
+            self.y.append(y)
+
+    def clear(self) -> None:
+        self.x.clear()
+        self.y.clear()
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        if not self.x:
+            return np.zeros(1), np.full(1, np.nan)
+        return np.array(self.x, dtype=float), np.array(self.y, dtype=float)
+
+
+class LivePlots:
+    """The PLOTS as uPlot handles, fed from the snapshots' step records."""
+
+    def __init__(self, gui: viser.GuiApi) -> None:
+        self.handles = {
+            key: gui.add_uplot(
+                data=(np.zeros(1), np.full(1, np.nan)),
+                series=({"label": "t (s)"}, {"label": title.split(" (")[0], "stroke": colour, "width": 1.5}),
+                title=title,
+                scales={"x": {"time": False, "auto": True}, "y": {"auto": True}},
+                legend={"show": False},
+                height=130,
+            )
+            for key, (title, colour) in PLOTS.items()
+        }
+        self._series = {key: _Series() for key in PLOTS}
+        self._run: int | None = None
+        self._seen = 0
+        """Records of `_run` plotted so far."""
+
+    def update(self, snap: Snapshot) -> None:
+        if snap.run != self._run:  # a reset: start the plots again
+            self._run = snap.run
+            self._seen = 0
+            for series in self._series.values():
+                series.clear()
+        n = len(snap.records)
+        new: list[StepRecord] = snap.records[max(self._seen, n - PLOT_CATCH_UP):n]
+        if not new and self._seen:
+            return
+        for rec in new:
+            self._series["scp_ms"].add(rec.time, rec.scp_ms)
+            if rec.track != "free-area":
+                self._series["lateral"].add(rec.time, abs(rec.lateral))
+            self._series["entropy"].add(rec.time, rec.entropy)
+            self._series["model_rmse"].add(rec.time, rec.model_rmse)
+        self._seen = n
+        for key, handle in self.handles.items():
+            handle.data = self._series[key].arrays()
+
+
+class ModelPicture:
+    """GP_theta's predictive std over (v, alpha) with the data on it (`_heatmap.render`)."""
+
+    def __init__(self, gui: viser.GuiApi) -> None:
+        self.image = gui.add_image(_heatmap.render(None, np.zeros((0, 2)), np.zeros(0, bool)),
+                                   label="std of dtheta over (v, alpha)", format="png")
+        self._drawn: tuple | None = None
+        """(models, rows) drawn last."""
+
+    def update(self, snap: Snapshot) -> None:
+        """Redraw when the models or the data changed."""
+        if self._drawn is not None and self._drawn[0] is snap.models and self._drawn[1] == snap.n_data:
+            return
+        self._drawn = (snap.models, snap.n_data)
+        gp = None if snap.models is None else snap.models.gp_theta
+        self.image.image = _heatmap.render(gp, snap.data.xa, snap.data.collected)
