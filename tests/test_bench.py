@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from rhalc_viz.experiments import bench as _bench
-from rhalc_viz.control.controller import DEFAULT_KAPPA, Controller
+from rhalc_viz.control import DEFAULT_KAPPA, Controller
 
 
 @pytest.fixture(scope="module")

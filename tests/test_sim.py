@@ -251,7 +251,7 @@ def test_a_snapshot_stays_as_it_was_while_the_run_goes_on():
 def test_names_come_from_one_literal_each():
     import typing
 
-    from rhalc_viz.control.controller import Objective
+    from rhalc_viz.control import Objective
     from rhalc_viz.sim.commands import OBJECTIVES
     from rhalc_viz.sim.scenarios import SCENARIO_NAMES, ScenarioName, make_scenario
 

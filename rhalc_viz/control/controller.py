@@ -21,15 +21,7 @@ import numpy as np
 
 from ..car import ACCEL, STEER, CarParams, feature_speed
 from ..models.dynamics import DynamicsModels
-from .config import (  # noqa: F401 (DEFAULT_*: re-exported for the callers)
-    DEFAULT_ALLOWANCE_SPEED,
-    DEFAULT_KAPPA,
-    Backend,
-    ControllerConfig,
-    Objective,
-    Plan,
-    SCPParams,
-)
+from .config import Backend, ControllerConfig, Objective, Plan, SCPParams
 from .margins import PenalisedRows, penalised_rows, position_covariance
 from .pilot import pursuit_inputs
 from .qp import BACKENDS, QPData, model_objective

@@ -15,7 +15,7 @@ from typing import Any, get_args
 
 import numpy as np
 
-from ..control.controller import Objective
+from ..control import Objective
 from .config import GAMMA_RANGE, HORIZON_RANGE, KAPPA_RANGE, V_REF_RANGE, SimConfig
 
 OBJECTIVES: tuple[str, ...] = get_args(Objective)

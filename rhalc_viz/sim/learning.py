@@ -17,7 +17,7 @@ from typing import Callable, Mapping
 import numpy as np
 
 from ..car import DT, X, Y, CarParams, step as car_step
-from ..control.controller import Plan
+from ..control import Plan
 from ..models.calibration import Coverage, VarianceScale, horizon_squared, one_step_squared
 from ..models.dynamics import GP_NAMES, Dataset, DynamicsModels, greedy_logdet_subset
 from .config import SimConfig

@@ -18,7 +18,7 @@ import dataclasses
 import numpy as np
 
 from ..car import DT, THETA, V, X, Y, CarParams, step as car_step
-from ..control.controller import Controller, ControllerConfig, Plan
+from ..control import Controller, ControllerConfig, Plan
 from ..models.dynamics import Dataset, DynamicsModels
 from ..models.quality import model_quality
 from ..track import Track

@@ -13,7 +13,7 @@ from typing import Mapping
 import numpy as np
 
 from ..car import CarParams
-from ..control.controller import Plan
+from ..control import Plan
 from ..models.dynamics import GP_NAMES, Dataset, DynamicsModels
 from ..models.quality import model_quality
 from ..track import Track

@@ -18,11 +18,12 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import viser
 
+from ..files import jsonable
 from ..sim.commands import OBJECTIVES
 from ..sim.config import GAMMA_RANGE, HORIZON_RANGE, KAPPA_RANGE, V_REF_RANGE, SimConfig
 from ..sim.loop import SPEED_RANGE, SPEEDS, speed_label
@@ -69,23 +70,6 @@ def clamp(x: float, lo: float, hi: float) -> float:
     if math.isnan(x):
         raise ValueError("not a number")
     return min(max(x, lo), hi)
-
-
-def _json_safe(obj: Any) -> Any:
-    """NaN and inf -> None, numpy scalars -> Python numbers, so json.dumps writes strict JSON."""
-    if isinstance(obj, dict):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _json_safe(obj.tolist())
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
 
 
 class ControlPanel:
@@ -332,7 +316,7 @@ class ControlPanel:
     def _on_download_metrics(self, event: viser.GuiEvent) -> None:
         if event.client is None:
             return
-        text = json.dumps(_json_safe(self.app.snapshot().metrics()), indent=2)
+        text = json.dumps(jsonable(self.app.snapshot().metrics()), indent=2)
         event.client.send_file_download("metrics.json", text.encode(), save_immediately=True)
 
     # ------------------------------------------------------------------ render-thread updates

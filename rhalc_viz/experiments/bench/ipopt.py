@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 
-from ...control.controller import Controller, ControllerConfig
+from ...control import Controller, ControllerConfig
 from ...models.dynamics import DynamicsModels
 from ...models.gp import se_kernel, sq_dist
 from .problems import Problem

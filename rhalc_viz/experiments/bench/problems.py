@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from ...control.controller import Controller, ControllerConfig, Plan
+from ...control import Controller, ControllerConfig, Plan
 from ...models.dynamics import Dataset, DynamicsModels
 from ...models.gp import GPParams
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...control.controller import DEFAULT_KAPPA
+from ...control import DEFAULT_KAPPA
 from .problems import MODES
 from .scp import KAPPA_SOLVER
 

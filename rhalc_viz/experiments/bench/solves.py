@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from ...control.controller import DEFAULT_KAPPA, Controller
+from ...control import DEFAULT_KAPPA, Controller
 from .ipopt import IpoptPeer, time_ipopt
 from .problems import H_CAPTURE, RACING_STEPS, ModelCache, Problem, MODES
 from .scp import KAPPA_SOLVER, SCP_BACKENDS, prepared_starts, time_scp

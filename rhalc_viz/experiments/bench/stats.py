@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from ...control.controller import DEFAULT_KAPPA
+from ...control import DEFAULT_KAPPA
 from .scp import KAPPA_SOLVER
 
 ROW_KEYS = (

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from ...control.controller import DEFAULT_KAPPA
+from ...control import DEFAULT_KAPPA
 from .stats import compare
 
 

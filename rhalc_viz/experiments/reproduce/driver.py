@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from ...control.controller import DEFAULT_KAPPA
+from ...control import DEFAULT_KAPPA
 from ...files import atomic_write, read_json, write_json
 from .figures import make_calibration_figure, make_figures, make_kappa_figure
 from .pool import RunFn, load_metrics, read_wall, run_pool

@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from ...control.controller import DEFAULT_KAPPA
+from ...control import DEFAULT_KAPPA
 from ...models.dynamics import GP_NAMES
 from ...sim.config import SimConfig
 

@@ -3,7 +3,7 @@ time, the objective and kappa ablations, wall time), the paper's numbers and the
 
 from __future__ import annotations
 
-from ...control.controller import DEFAULT_KAPPA
+from ...control import DEFAULT_KAPPA
 from .claims import claims
 from .specs import ABLATION, FRESH_FIT_RESTARTS, MODEL_TYPES, SAFETY_TRACKS, TABLE_I, TRACKS, kappa_list, safety_variant
 from .stats import (
