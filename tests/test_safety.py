@@ -212,3 +212,28 @@ def test_safety_counts_match_the_trajectory(ucb):
             k: st[k] for k in ("steps", "crashes", "steps_body_outside")}
         assert got["min_clearance"] == pytest.approx(st["min_clearance"], abs=1e-12)
     assert sim.metrics()["learning_crashes"] == counted["learning"]["crashes"]
+
+
+def test_the_margins_allow_the_uncertainty_of_a_slower_pilot(models, ucb, monkeypatch):
+    """With allowance_speed < 1 the excess rows spare only the uncertainty of a pure-pursuit rollout
+    at that fraction of v_ref; from speed 0.8 into a turn, beyond the slow, straight data, that rollout
+    meets less uncertainty than the one at v_ref, so less is allowed."""
+    from rhalc_viz.control import controller as controller_module
+    from rhalc_viz.control.margins import normal_std
+    from rhalc_viz.control.pilot import pursuit_inputs
+
+    seen = []
+    real = controller_module.penalised_rows
+    monkeypatch.setattr(controller_module, "penalised_rows",
+                        lambda config, car, planes, baseline=None: seen.append(baseline) or real(config, car, planes, baseline))
+    state = start_state(ucb, s=14.0)
+    allowed = {}
+    for fraction in (1.0, 0.5):
+        seen.clear()
+        cfg = ControllerConfig(mode="rhalc", kappa=4.0, allowance_speed=fraction, second_start="both")
+        Controller().plan(state, models, cfg, track=ucb, s_hint=14.0)
+        expected = pursuit_inputs(state, ucb, 14.0, fraction * cfg.v_ref, cfg.dt, cfg.horizon, CAR)
+        np.testing.assert_allclose(seen[0].U, np.clip(expected, CAR.u_min, CAR.u_max))
+        planes = ucb.half_planes(seen[0].pos[1:], cfg.margin, 14.0)
+        allowed[fraction] = normal_std(seen[0], planes.normal)[1]
+    assert np.all(allowed[0.5] <= allowed[1.0] + 1e-12) and np.any(allowed[0.5] < 0.9 * allowed[1.0])
