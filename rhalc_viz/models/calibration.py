@@ -74,7 +74,7 @@ class VarianceScale:
     (prior + sum z^2) / (prior + n) over the last `window` steps, with `prior` pseudo-observations at
     1, and never below 1: the variances are only ever widened."""
 
-    def __init__(self, window: int = 50, prior: float = 10.0) -> None:
+    def __init__(self, window: int = 50, prior: float = 3.0) -> None:
         self.prior = float(prior)
         self._squared: collections.deque = collections.deque(maxlen=window)
 
