@@ -12,17 +12,34 @@ from typing import Annotated, Union
 
 import tyro
 
+from .control import SCPParams
 from .sim.config import SimConfig
 
 @dataclasses.dataclass(frozen=True)
-class _SimFields(SimConfig):
-    """Everything that defines a run; the same seed gives the same run."""
+class _SCPFields(SCPParams):
+    """Algorithm 1's parameters; defaults are the paper's (Sec. IV-A)."""
 
     def __post_init__(self) -> None:
-        """Checked when `config` builds the SimConfig, so that a bad value is a one-line error."""
+        """Checked when `_SimFields.config` builds the SCPParams."""
+
+
+@dataclasses.dataclass(frozen=True)
+class _SimFields(SimConfig):
+    """Everything that defines a run; the same seed gives the same run.
+
+    The CLI parses into this copy of `SimConfig` whose checks wait for `config()`, where a bad value
+    becomes a ValueError that `main` prints as one line (tyro would draw a box around it)."""
+
+    scp: _SCPFields = _SCPFields()
+    """SCP parameters."""
+
+    def __post_init__(self) -> None:
+        """Checked in `config`."""
 
     def config(self) -> SimConfig:
-        return SimConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(SimConfig)})
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(SimConfig)}
+        fields["scp"] = SCPParams(**{f.name: getattr(self.scp, f.name) for f in dataclasses.fields(SCPParams)})
+        return SimConfig(**fields)
 
 
 SimOptions = Annotated[_SimFields, tyro.conf.OmitArgPrefixes]

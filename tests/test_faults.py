@@ -141,6 +141,8 @@ def cli(*args: str) -> subprocess.CompletedProcess:
         (["run", "--gamma", "-2"], "gamma (--gamma) must be >= 0"),
         (["run", "--steps", "-5"], "steps (--steps) must be >= 0"),
         (["run", "--scenario", "race"], "needs --dataset"),
+        (["run", "--r0", "0.5"], "(--r0, --r1, --r2)"),
+        (["run", "--scenario", "oed", "--dataset", "d.npz"], "--dataset only goes with --scenario race"),
         (["run", "--track", "nowhere"], "nowhere"),
         (["serve", "--port", "70000"], "--port must be in 1..65535"),
         (["serve", "--speed", "-1"], "--speed must be >= 0"),

@@ -61,7 +61,7 @@ class SCPParams:
 
     def __post_init__(self) -> None:
         if not 0 < self.r0 < self.r1 < self.r2 < 1:
-            raise ValueError(f"SCPParams: need 0 < r0 < r1 < r2 < 1, got {self.r0}, {self.r1}, {self.r2}")
+            raise ValueError(f"SCPParams: need 0 < r0 < r1 < r2 < 1 (--r0, --r1, --r2), got {self.r0}, {self.r1}, {self.r2}")
         if not (0 < self.beta_fail < 1 < self.beta_succ):
             raise ValueError("SCPParams: need 0 < beta_fail < 1 < beta_succ")
         if self.rho0 <= 0 or self.j_max < 1 or self.eps <= 0 or self.eps_rel < 0 or self.penalty <= 0:
