@@ -75,7 +75,8 @@ def plot_trajectory(sim: Simulation, path: Path) -> None:
     tracks = list(dict.fromkeys(r.track for r in records)) or ["free-area"]
     fig, axes = plt.subplots(1, len(tracks), figsize=(5.5 * len(tracks), 5.2), squeeze=False)
     for ax, name in zip(axes[0], tracks):
-        draw_track(ax, sim.track_named(name) if name != "free-area" else None)
+        track = sim.track_named(name) if name != "free-area" else None
+        draw_track(ax, track)
         rows = [r for r in records if r.track == name]
         for phase, colour in PHASE_COLOURS.items():
             pts = np.array([(r.x, r.y) if r.phase == phase else (np.nan, np.nan) for r in rows])
@@ -84,7 +85,8 @@ def plot_trajectory(sim: Simulation, path: Path) -> None:
         crashes = np.array([(r.x, r.y) for r in rows if r.crashed]).reshape(-1, 2)
         if len(crashes):
             ax.plot(crashes[:, 0], crashes[:, 1], "kx", ms=9, mew=2, label="crash")
-        ax.set_title(f"{sim.config.scenario}, seed {sim.config.seed}: {name}")
+        # a track file's name, not its path, so that the title fits
+        ax.set_title(f"{sim.config.scenario}, seed {sim.config.seed}: {name if track is None else track.name}")
         ax.set_aspect("equal")
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
