@@ -16,21 +16,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from rhalc_viz.car import CarParams, features_p, feature_speed, step  # noqa: E402
-from rhalc_viz.models.dynamics import FIT_RESTARTS, Dataset, DynamicsModels  # noqa: E402
-
-DT = 0.2
-
-
-def dataset(n: int, seed: int, car: CarParams = CarParams()) -> Dataset:
-    rng = np.random.default_rng(seed)
-    theta, v = rng.uniform(-np.pi, np.pi, n), rng.uniform(0.0, car.v_max, n)
-    a = np.clip(rng.uniform(car.a_min, car.a_max, n), (car.v_min - v) / DT, (car.v_max - v) / DT)
-    alpha = rng.uniform(car.steer_min, car.steer_max, n)
-    x0 = np.column_stack([np.zeros(n), np.zeros(n), theta, v])
-    d = step(x0, np.column_stack([a, alpha]), DT, car) - x0 + np.pad(1e-3 * rng.normal(size=(n, 3)), ((0, 0), (0, 1)))
-    return Dataset(features_p(theta, feature_speed(v, a, DT, "mid-speed"), alpha), d[:, 0], d[:, 1], d[:, 2],
-                   np.ones(n, bool))
+from rhalc_viz.models.dynamics import FIT_RESTARTS, DynamicsModels, random_dataset  # noqa: E402
 
 
 def main() -> None:
@@ -42,7 +28,7 @@ def main() -> None:
     for n in (75, 150, 300):
         times = []
         for r in range(args.repeats):
-            data = dataset(n, seed=r)
+            data = random_dataset(np.random.default_rng(r), n, noise_std=1e-3)
             warm = DynamicsModels.fit(data.subset(np.arange(n - 10)), seed=r)
             t0 = time.perf_counter()
             DynamicsModels.fit(data, init=warm, seed=r + 1)

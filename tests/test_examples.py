@@ -4,7 +4,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
@@ -18,15 +17,9 @@ def run_example(name: str, *args, cwd: Path) -> str:
 
 
 def test_fit_and_plan(tmp_path, rng):
-    from rhalc_viz import DT, CarParams, Dataset, feature_speed, features_p, step
+    from rhalc_viz.models import random_dataset
 
-    car, n = CarParams(), 60
-    theta, v, alpha = rng.uniform(-np.pi, np.pi, n), rng.uniform(0.0, 2.0, n), rng.uniform(-0.7, 0.7, n)
-    a = np.clip(rng.uniform(-2, 2, n), -v / DT, (car.v_max - v) / DT)
-    x0 = np.column_stack([np.zeros(n), np.zeros(n), theta, v])
-    d = step(x0, np.column_stack([a, alpha]), DT, car) - x0
-    Dataset(features_p(theta, feature_speed(v, a, DT, "mid-speed"), alpha), d[:, 0], d[:, 1], d[:, 2],
-            np.ones(n, bool)).save(tmp_path / "dataset.npz")
+    random_dataset(rng, 60).save(tmp_path / "dataset.npz")
     out = run_example("fit_and_plan.py", tmp_path / "dataset.npz", cwd=tmp_path)
     assert "60 rows (mid-speed inputs)" in out and "GP_theta: length scales" in out
     assert "plan: converged" in out or "plan: max-iterations" in out

@@ -3,7 +3,7 @@ car's increments and their training data (`dynamics`), model quality on the pape
 (`quality`) and calibration counts (`calibration`)."""
 
 from .calibration import Coverage, VarianceScale
-from .dynamics import FIT_RESTARTS, FIT_ROWS, GP_NAMES, Dataset, DynamicsModels, fit_bounds
+from .dynamics import FIT_RESTARTS, FIT_ROWS, GP_NAMES, Dataset, DynamicsModels, fit_bounds, random_dataset
 from .gp import GP, GPBounds, GPNumericalError, GPParams, Linearization
 from .quality import model_quality
 
@@ -22,4 +22,5 @@ __all__ = [
     "VarianceScale",
     "fit_bounds",
     "model_quality",
+    "random_dataset",
 ]

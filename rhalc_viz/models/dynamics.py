@@ -191,6 +191,21 @@ class DynamicsModels:
         return DynamicsModels(*(gp.scaled(c) for gp, c in zip(self, scales)), self.input_set)
 
 
+def random_dataset(rng: np.random.Generator, n: int, car: CarParams = CarParams(), noise_std: float = 0.0,
+                   input_set: GPInputs = "mid-speed") -> Dataset:
+    """n steps of the true car from random headings and speeds with random admissible inputs (the
+    speed stays within its bounds), observed with Gaussian noise of std `noise_std`."""
+    from ..car import DT, step
+
+    theta, v = rng.uniform(-np.pi, np.pi, n), rng.uniform(car.v_min, car.v_max, n)
+    a = np.clip(rng.uniform(car.a_min, car.a_max, n), (car.v_min - v) / DT, (car.v_max - v) / DT)
+    alpha = rng.uniform(car.steer_min, car.steer_max, n)
+    x0 = np.column_stack([np.zeros(n), np.zeros(n), theta, v])
+    d = (step(x0, np.column_stack([a, alpha]), DT, car) - x0)[:, :3] + noise_std * rng.normal(size=(n, 3))
+    xp = features_p(theta, feature_speed(v, a, DT, input_set), alpha)
+    return Dataset(xp, d[:, 0], d[:, 1], d[:, 2], np.ones(n, bool), input_set)
+
+
 def fit_bounds(name: str, car: CarParams = CarParams()) -> GPBounds:
     """Hyperparameter bounds of GP `name` from the physical range of each input: cos and sin of
     the heading span 2, the speed v_max - v_min, the steering steer_max - steer_min (see
