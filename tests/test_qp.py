@@ -165,7 +165,9 @@ def test_qp_matches_independent_slsqp(seed):
     x0 = np.concatenate([np.zeros(n), np.maximum(0.0, -d.h)])  # feasible start
     ref = optimize.minimize(fun, x0, jac=jac, bounds=bounds, constraints=cons, method="SLSQP",
                             options={"ftol": 1e-12, "maxiter": 1000})
-    assert ref.success, ref.message
+    # scipy >= 1.16's SLSQP can end with status 8 (no descent left for its line search) at the
+    # optimum itself; the comparison below checks the point either way.
+    assert ref.success or ref.status == 8, ref.message
     native, cvx = NativeQP(*shape_of(d)), CvxpyQP(*shape_of(d))
     for r in (native.solve(d), cvx.solve(d)):
         assert r.status == "Solved"
