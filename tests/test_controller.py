@@ -43,7 +43,8 @@ def test_linearised_rollout_matches_finite_differences(models, rng, ucb):
     ev = ctrl._evaluate(U, state, models, cfg, ref, None, timer)
     constraints = penalised_rows(cfg, ctrl.car, ucb.half_planes(ev.pos[1:], cfg.margin, 0.0))
     ev.set_constraints(constraints, cfg)
-    base, (Dv, Dth, Dp) = ctrl._linear_model(ev, cfg, ref, constraints, models, timer)
+    base, sens = ctrl._linear_model(ev, cfg, ref, constraints, models, timer)
+    Dv, Dth, Dp = sens.Dv, sens.Dth, sens.Dp
     h = 1e-3  # the fitted GPs are ill-conditioned (noise_var ~1e-6): smaller steps drown in roundoff
     for i in range(10):
         dU = np.zeros(10)

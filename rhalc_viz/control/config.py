@@ -9,6 +9,7 @@ from typing import Literal, get_args
 import numpy as np
 
 from ..car import DT
+from .curvature import Curvature
 
 Mode = Literal["rhalc", "tracking", "oed"]
 Objective = Literal["logdet", "marginal", "variance", "none"]
@@ -58,12 +59,19 @@ class SCPParams:
     iterations shrinking rho after the merit has settled (docs/modelling.md, "The controller"). 0 = the paper's rule."""
     penalty: float = 1e6
     """Exact-penalty weight tau for the speed, track and area constraints."""
+    curvature: Curvature = "hessian"
+    """Not in the paper: the subproblem's curvature model of the information term (`curvature`):
+    hessian, its Hessian in the GP inputs through the rollout's Jacobian, projected onto the PSD
+    cone; none, the paper's linear model."""
 
     def __post_init__(self) -> None:
         if not 0 < self.r0 < self.r1 < self.r2 < 1:
             raise ValueError(f"SCPParams: need 0 < r0 < r1 < r2 < 1 (--r0, --r1, --r2), got {self.r0}, {self.r1}, {self.r2}")
         if not (0 < self.beta_fail < 1 < self.beta_succ):
             raise ValueError("SCPParams: need 0 < beta_fail < 1 < beta_succ")
+        if self.curvature not in get_args(Curvature):
+            raise ValueError(f"SCPParams: curvature (--curvature) must be one of {', '.join(get_args(Curvature))}, "
+                             f"got {self.curvature!r}")
         if self.rho0 <= 0 or self.j_max < 1 or self.eps <= 0 or self.eps_rel < 0 or self.penalty <= 0:
             raise ValueError("SCPParams: rho0, eps, penalty must be positive, j_max >= 1, eps_rel >= 0")
 
@@ -105,6 +113,10 @@ class ControllerConfig:
     """OED free area (x_min, x_max, y_min, y_max) in m."""
     scp: SCPParams = SCPParams()
     """Algorithm 1's parameters."""
+    max_iterations: int | None = None
+    """Real-time mode (not in the paper): at most this many SCP iterations per step, from one start
+    (the shifted previous plan, or the pure-pursuit guess where that has the lower merit); None =
+    iterate until converged (at most `SCPParams.j_max`), from the starts `second_start` picks."""
     second_start: SecondStart = "auto"
     """On a track, a pure-pursuit guess is a second start besides the shifted previous plan:
     both = run the SCP from both and keep the lower final merit (twice the time; removes stalls,
@@ -122,6 +134,8 @@ class ControllerConfig:
             raise ValueError(f"kappa must be a finite number >= 0, got {self.kappa}")
         if not 0 < self.allowance_speed <= 1:
             raise ValueError(f"allowance_speed must be in (0, 1], got {self.allowance_speed}")
+        if self.max_iterations is not None and self.max_iterations < 1:
+            raise ValueError(f"max_iterations must be >= 1 (or None: until converged), got {self.max_iterations}")
         if self.second_start not in get_args(SecondStart):
             raise ValueError(f"second_start must be auto, best, both or never, got {self.second_start!r}")
         for name, names in (("mode", Mode), ("objective", Objective)):

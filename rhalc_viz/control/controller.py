@@ -14,6 +14,7 @@ means and the information terms around the nominal rollout and solves one QP (se
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from typing import NamedTuple
 
@@ -21,6 +22,7 @@ import numpy as np
 
 from ..car import ACCEL, STEER, CarParams, feature_speed
 from ..models.dynamics import DynamicsModels
+from .curvature import psd_factor
 from .config import Backend, ControllerConfig, Objective, Plan, SCPParams
 from .margins import PenalisedRows, penalised_rows, position_covariance
 from .pilot import pursuit_inputs
@@ -49,6 +51,20 @@ class _Eval:
         self.violation = constraints.value(self)
         penalty = config.scp.penalty * float(np.maximum(self.violation, 0.0).sum())
         self.merit = self.cost - config.info_weight * self.info + penalty
+
+
+class _Sensitivities(NamedTuple):
+    """Jacobians of the GP-mean rollout with respect to du (2H: a_0, alpha_0, a_1, ...)."""
+
+    Dv: np.ndarray
+    """(H+1, 2H) speeds."""
+    Dth: np.ndarray
+    """(H+1, 2H) headings."""
+    Dxp: np.ndarray
+    """(H, 4, 2H) the GP inputs (cos, sin, speed feature, steering) of GP_x and GP_y; its last
+    two components are GP_theta's."""
+    Dp: np.ndarray
+    """(H, 2, 2H) positions p_1..p_H."""
 
 
 class SCPResult(NamedTuple):
@@ -116,7 +132,7 @@ class Controller:
                                       config.horizon, self.car)
                 baseline = self._evaluate(slow, state, models, config, reference, None, timer)
             prepared = [self._prepare(ev, config, track, s_hint, baseline) for ev in rollouts]
-            policy = config.second_start
+            policy = "best" if config.max_iterations is not None else config.second_start
             if policy == "auto":
                 policy = "both" if state[3] < 0.5 * config.v_ref else "best"
             if policy == "best":
@@ -209,31 +225,37 @@ class Controller:
             ev.set_constraints(constraints, config)
         return ev
 
-    def _linear_model(self, ev: _Eval, config, reference, constraints, models, timer):
-        """Sensitivities of the rollout to du (paper eq. 6) and the QP data that do not depend on rho."""
-        H, dt = config.horizon, config.dt
+    def _sensitivities(self, ev: _Eval, config, models) -> _Sensitivities:
+        """Jacobians of the rollout with respect to du (paper eq. 6)."""
+        H = config.horizon
         nd = 2 * H
         lin_x, lin_y, lin_th = ev.lins
-        Dv = np.zeros((H + 1, nd))
-        for k in range(1, H + 1):
-            Dv[k, 0 : 2 * k : 2] = dt
-        Dal = np.zeros((H, nd))
-        Dal[np.arange(H), 2 * np.arange(H) + 1] = 1.0
-        # the GPs' speed input: v_k, or v_mid = (v_k + v_{k+1}) / 2 (`feature_speed`)
-        Dvf = Dv[:-1] if models.input_set == "paper" else 0.5 * (Dv[:-1] + Dv[1:])
+        Dv, Dal, Dvf = _input_maps(H, config.dt, models.input_set)
         inc_th = lin_th.mean_grad[:, :1] * Dvf + lin_th.mean_grad[:, 1:] * Dal
         Dth = np.vstack([np.zeros((1, nd)), np.cumsum(inc_th, axis=0)])
         c, s = np.cos(ev.theta[:-1])[:, None], np.sin(ev.theta[:-1])[:, None]
         Dxp = np.stack([-s * Dth[:-1], c * Dth[:-1], Dvf, Dal], axis=1)  # (H, 4, nd)
-        Dxa = Dxp[:, 2:]
         inc_x = np.einsum("kc,kcn->kn", lin_x.mean_grad, Dxp)
         inc_y = np.einsum("kc,kcn->kn", lin_y.mean_grad, Dxp)
         Dp = np.stack([np.cumsum(inc_x, axis=0), np.cumsum(inc_y, axis=0)], axis=1)  # (H, 2, nd)
-        Dp_flat = Dp.reshape(2 * H, nd)
+        return _Sensitivities(Dv, Dth, Dxp, Dp)
+
+    @staticmethod
+    def _info_gradient(ev: _Eval, sens: _Sensitivities, config) -> np.ndarray:
+        """Gradient of -gamma * info with respect to du."""
         g_x, g_y, g_th = ev.info_grads
-        c_info = (
-            np.einsum("kc,kcn->n", g_x, Dxp) + np.einsum("kc,kcn->n", g_y, Dxp) + np.einsum("kc,kcn->n", g_th, Dxa)
+        Dxp = sens.Dxp
+        grad = (
+            np.einsum("kc,kcn->n", g_x, Dxp) + np.einsum("kc,kcn->n", g_y, Dxp) + np.einsum("kc,kcn->n", g_th, Dxp[:, 2:])
         )
+        return -config.info_weight * grad
+
+    def _linear_model(self, ev: _Eval, config, reference, constraints, models, timer):
+        """The QP data at `ev` that do not depend on rho, and the rollout's sensitivities."""
+        H = config.horizon
+        nd = 2 * H
+        sens = self._sensitivities(ev, config, models)
+        Dp_flat = sens.Dp.reshape(2 * H, nd)
         if config.mode == "oed":
             W = np.zeros((4 * H, nd))
             w0 = np.zeros(4 * H)
@@ -242,12 +264,12 @@ class Controller:
             sr = np.sqrt(np.tile(config.r_weight, H))
             W = np.vstack([sq[:, None] * Dp_flat, np.diag(sr)])
             w0 = np.concatenate([sq * (ev.pos[1:] - reference).ravel(), sr * ev.U.ravel()])
-        T = Dxp[:, :3].reshape(3 * H, nd)
-        G = constraints.Mv @ Dv[1:] + constraints.Mp @ Dp_flat
+        T = sens.Dxp[:, :3].reshape(3 * H, nd)
+        G = constraints.Mv @ sens.Dv[1:] + constraints.Mp @ Dp_flat
         if constraints.tightens:
-            constraints.add_jacobian(G, ev, models, Dxp, Dxa, timer)
+            constraints.add_jacobian(G, ev, models, sens.Dxp, sens.Dxp[:, 2:], timer)
         h = -ev.violation
-        return dict(W=W, w0=w0, c=-config.info_weight * c_info, T=T, G=G, h=h), (Dv, Dth, Dp)
+        return dict(W=W, w0=w0, c=self._info_gradient(ev, sens, config), T=T, G=G, h=h), sens
 
     def _qp(self, shape):
         if shape not in self._qps:
@@ -273,14 +295,16 @@ class Controller:
         accepted = rejected = 0
         trace = [ev.merit]
         status = "max-iterations"
-        base, _ = self._linear_model(ev, config, reference, constraints, models, timer)
+        base, sens = self._linear_model(ev, config, reference, constraints, models, timer)
+        rows = self._curvature_rows(ev, sens, models, config, timer)
         u_star = ev.U.ravel()
         u_min, u_max = np.tile(car.u_min, H), np.tile(car.u_max, H)
         qp = None
         j = 0
-        for j in range(1, p.j_max + 1):
+        for j in range(1, min(p.j_max, config.max_iterations or p.j_max) + 1):
             data = QPData(
-                lb=np.maximum(-rho, u_min - u_star), ub=np.minimum(rho, u_max - u_star), rho=rho, tau=p.penalty, **base
+                lb=np.maximum(-rho, u_min - u_star), ub=np.minimum(rho, u_max - u_star), rho=rho, tau=p.penalty,
+                **_with_rows(base, rows),
             )
             if qp is None:
                 qp = self._qp((2 * H, data.W.shape[0], data.T.shape[0], data.G.shape[0]))
@@ -293,11 +317,11 @@ class Controller:
                 continue
             phi_model = model_objective(data, sol.du, sol.s) - config.info_weight * ev.info
             pred = ev.merit - phi_model
-            # The relative test only once the trust region is no larger than at the start (while
-            # steps keep succeeding the linear model is good and progress goes on), and relative to
-            # the smaller of the progress so far and |phi| (a start deep in the penalties makes the
-            # progress huge while the merit left is small).
-            rel_tol = p.eps_rel * min(trace[0] - ev.merit, abs(ev.merit)) if rho <= p.rho0 else 0.0
+            # The relative test, relative to the smaller of the progress so far and |phi| (a start
+            # deep in the penalties makes the progress huge while the merit left is small). Without
+            # curvature only once the trust region is no larger than at the start: while steps keep
+            # succeeding the linear model's predicted decrease is just the radius times the slope.
+            rel_tol = p.eps_rel * min(trace[0] - ev.merit, abs(ev.merit)) if rows is not None or rho <= p.rho0 else 0.0
             if abs(pred) <= max(p.eps, rel_tol):
                 status = "converged"
                 break
@@ -313,9 +337,21 @@ class Controller:
             ev = cand
             trace.append(ev.merit)
             u_star = ev.U.ravel()
-            base, _ = self._linear_model(ev, config, reference, constraints, models, timer)
+            base, sens = self._linear_model(ev, config, reference, constraints, models, timer)
+            rows = self._curvature_rows(ev, sens, models, config, timer)
             rho = trust_update(rho, ratio, p)
         return SCPResult(ev, j, accepted, rejected, rho, status, tuple(trace))
+
+    @staticmethod
+    def _curvature_rows(ev, sens, models, config, timer) -> np.ndarray | None:
+        """The rows L (L^T L = B / 2) that add the curvature model B of -gamma * info to the QP
+        (`curvature`), or None without one."""
+        if config.scp.curvature == "none" or config.info_weight == 0:
+            return None
+        t0 = time.perf_counter()
+        hessian = information_hessian(config.objective, models, ev.lins, sens.Dxp)
+        timer["gp"] += time.perf_counter() - t0
+        return psd_factor(-config.info_weight * hessian)
 
     def _make_plan(self, result: SCPResult, reference, planes, timer, t_start) -> Plan:
         ev = result.ev
@@ -356,6 +392,30 @@ class Controller:
         )
 
 
+@functools.lru_cache(maxsize=64)
+def _input_maps(H: int, dt: float, input_set: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The constant parts of the rollout's Jacobian (read-only): the speeds v_0..v_H (H+1, 2H), the
+    steering inputs (H, 2H) and the GPs' speed input (H, 2H): v_k, or v_mid = (v_k + v_{k+1}) / 2
+    (`feature_speed`)."""
+    nd = 2 * H
+    Dv = np.zeros((H + 1, nd))
+    for k in range(1, H + 1):
+        Dv[k, 0 : 2 * k : 2] = dt
+    Dal = np.zeros((H, nd))
+    Dal[np.arange(H), 2 * np.arange(H) + 1] = 1.0
+    Dvf = Dv[:-1].copy() if input_set == "paper" else 0.5 * (Dv[:-1] + Dv[1:])
+    for a in (Dv, Dal, Dvf):
+        a.setflags(write=False)
+    return Dv, Dal, Dvf
+
+
+def _with_rows(base: dict, rows: np.ndarray | None) -> dict:
+    """The QP data `base` with `rows` appended to the least-squares part (W, w0)."""
+    if rows is None:
+        return base
+    return dict(base, W=np.vstack([base["W"], rows]), w0=np.concatenate([base["w0"], np.zeros(len(rows))]))
+
+
 def trust_update(rho: float, ratio: float, p: SCPParams) -> float:
     """Algorithm 1, lines 13-24: the trust radius after a step with actual/predicted ratio r."""
     if ratio < p.r0 or ratio < p.r1:
@@ -376,3 +436,27 @@ def _information(objective: Objective, gp, lin) -> tuple[float, np.ndarray]:
     if objective == "variance":
         return float(np.sum(lin.var)), lin.var_grad
     return 0.0, np.zeros_like(lin.mean_grad)
+
+
+def information_hessian(objective: Objective, models, lins, Dxp: np.ndarray) -> np.ndarray:
+    """Hessian of the information term of the three GPs with respect to du, D^T (d^2 info / dX^2) D
+    through the rollout's first-order map D of each GP's inputs (`_Sensitivities.Dxp`; GP_theta
+    sees its last two components): the rollout's own second derivatives are left out."""
+    n = Dxp.shape[2]
+    total = np.zeros((n, n))
+    for gp, lin, D in zip(models, lins, (Dxp, Dxp, Dxp[:, 2:])):
+        if objective == "logdet":
+            m, d, _ = D.shape
+            Df = D.reshape(m * d, n)
+            total += Df.T @ gp.entropy_hessian(lin).reshape(m * d, m * d) @ Df
+            continue
+        if objective == "marginal":
+            denom = (lin.var + gp.params.noise_var)[:, None, None]
+            g = lin.var_grad
+            h = gp.var_hessian(lin) / denom - g[:, :, None] * g[:, None, :] / denom**2
+        elif objective == "variance":
+            h = gp.var_hessian(lin)
+        else:
+            continue
+        total += np.einsum("icn,ice,iem->nm", D, h, D)
+    return total

@@ -6,9 +6,11 @@ guess (`ControllerConfig.second_start`). They use only the car's geometry and th
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from ..car import CarParams, THETA, V, X, Y, step
+from ..car import CarParams, THETA, V, X, Y
 
 
 def speed_loop(v: float, v_ref: float, params: CarParams, gain: float = 2.0) -> float:
@@ -40,5 +42,29 @@ def pursuit_inputs(state, track, s_hint, v_ref, dt, horizon, params: CarParams) 
         hint = track.project(s[[X, Y]], hint).s
         target = track.point(hint + lookahead_distance(s[V]))
         inputs[k] = speed_loop(s[V], v_ref, params), pure_pursuit_steer(s, target, params)
-        s = step(s, inputs[k], dt, params, substeps=1)
+        s = _rk4_step(s, inputs[k], dt, params)
     return inputs
+
+
+def _rk4_step(state: np.ndarray, u: np.ndarray, dt: float, params: CarParams) -> np.ndarray:
+    """`car.step(state, u, dt, params, substeps=1)` in Python floats (a rollout of H steps is ~10x
+    faster than through numpy's small-array calls; tests/test_safety.py checks they agree)."""
+    x, y, theta, v = (float(c) for c in state)
+    a, alpha = float(u[0]), float(u[1])
+    beta = math.atan(params.l_r / (params.l_f + params.l_r) * math.tan(alpha))
+    turn = math.sin(beta) / params.l_r
+
+    def f(theta_, v_):
+        return v_ * math.cos(theta_ + beta), v_ * math.sin(theta_ + beta), v_ * turn
+
+    h = dt
+    k1 = f(theta, v)
+    k2 = f(theta + 0.5 * h * k1[2], v + 0.5 * h * a)
+    k3 = f(theta + 0.5 * h * k2[2], v + 0.5 * h * a)
+    k4 = f(theta + h * k3[2], v + h * a)
+    return np.array([
+        x + h / 6.0 * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0]),
+        y + h / 6.0 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1]),
+        theta + h / 6.0 * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2]),
+        v + h * a,
+    ])

@@ -58,7 +58,8 @@ class Linearization:
     entropy_grad: np.ndarray
     """d entropy / d X*_ic for every input coordinate, shape (M, d)."""
     kernels: tuple = dataclasses.field(default=(), repr=False)
-    """(X*, K(X*, X), K(X*, X*), K(X*, X) K^-1), reused by `GP.quadratic_form_grad`."""
+    """(X*, K(X*, X), K(X*, X*), K(X*, X) K^-1, (Sigma + sn2 I)^-1), reused by
+    `GP.quadratic_form_grad` and the Hessians."""
 
 
 
@@ -272,7 +273,7 @@ class GP:
         (dk(x_i, x_i)/dx_i = 0 for the stationary kernel).
         """
         if lin is not None and lin.kernels:
-            Xs, Ksx, Kss, Wt = lin.kernels
+            Xs, Ksx, Kss, Wt = lin.kernels[:4]
         else:
             Xs = self._inputs(Xs)
             Zs = Xs * self._inv_l
@@ -338,5 +339,60 @@ class GP:
             var_grad=-2.0 * G[1],
             entropy=logdet,
             entropy_grad=2.0 * (Gss - G[2]),
-            kernels=(Xs, Ksx, Kss, Wt),
+            kernels=(Xs, Ksx, Kss, Wt, B),
         )
+
+    def _second_derivatives(self, lin: Linearization):
+        """The pieces of the input Hessians at the linearisation's inputs X* (M, d):
+        Rs[i, j] = (x_i - x_j) / l^2; D[i, c] = d k(x_i, X) / d x_ic (N,); DKD = D K^-1 D^T (M, d, M, d);
+        and `weighted_d2k(w)` = sum_n w_in d^2 k(x_i, x_n) / dx_i^2, shape (M, d, d)."""
+        Xs, Ksx = lin.kernels[:2]
+        il2 = self._inv_l2
+        m, d = Xs.shape
+        R = (Xs[:, None, :] - self._X[None, :, :]) * il2  # (M, N, d)
+        KR = Ksx[:, :, None] * R
+        D = -np.transpose(KR, (0, 2, 1))  # (M, d, N)
+        E = D.reshape(m * d, -1) @ self._Linv.T
+        DKD = (E @ E.T).reshape(m, d, m, d)
+        Rt = np.transpose(R, (0, 2, 1))
+
+        def weighted_d2k(w):  # sum_n w_in k(x_i, x_n) (r r^T - diag(1/l^2))_cc',  r = (x_i - x_n) / l^2
+            return Rt @ (w[:, :, None] * KR) - (w * Ksx).sum(axis=1)[:, None, None] * np.diag(il2)
+
+        Rs = (Xs[:, None, :] - Xs[None, :, :]) * il2  # (M, M, d)
+        return Rs, D, DKD, weighted_d2k
+
+    def entropy_hessian(self, lin: Linearization) -> np.ndarray:
+        """d^2 log det(Sigma(X*) + sn2 I) / dX*^2 at the linearisation's inputs, shape (M, d, M, d).
+
+        With A = Sigma + sn2 I, B = A^-1 and dA/dx_ic = e_i a^T + a e_i^T (only row and column i
+        depend on x_i), d^2 log|A| = tr(B d^2 A) - tr(B dA_p B dA_q), where
+        tr(B dA_p B dA_q) = 2 [(B a_p)_j (B a_q)_i + B_ij a_p^T B a_q]  for p = (i, c), q = (j, c')."""
+        Xs, Ksx, Kss, Wt, B = lin.kernels
+        il2 = self._inv_l2
+        m, d = Xs.shape
+        idx = np.arange(m)
+        Rs, D, DKD, weighted_d2k = self._second_derivatives(lin)
+        # a_(ic)_j = d Kss_ij / d x_ic - D_ic^T K^-1 k_j
+        a = -np.transpose(Kss[:, :, None] * Rs, (0, 2, 1)) - (D.reshape(m * d, -1) @ Wt.T).reshape(m, d, m)
+        Ba = a @ B  # (M, d, M): (B a_(ic))_k
+        aBa = (a.reshape(m * d, m) @ Ba.reshape(m * d, m).T).reshape(m, d, m, d)
+        second = Ba[:, :, :, None] * np.transpose(Ba, (2, 0, 1))[:, None, :, :] + B[:, None, :, None] * aBa
+        # tr(B d^2 A): the cross terms d^2 A_ij / dx_ic dx_jc' (i != j), k(x_i, x_j) (1/l^2 - r r^T) ...
+        RR = Rs[:, :, :, None] * Rs[:, :, None, :]  # (M, M, d, d)
+        cross = Kss[:, :, None, None] * (np.diag(il2) - RR)
+        cross[idx, idx] = 0.0
+        first = 2.0 * B[:, None, :, None] * (np.transpose(cross, (0, 2, 1, 3)) - DKD)
+        # ... and the blocks d^2 A_il / dx_i^2 of each row i: k(x_i, x_l) (r r^T - 1/l^2) and the posterior part
+        BK = B * Kss
+        BK[idx, idx] = 0.0
+        kss_d2 = np.tensordot(BK, RR, axes=([1], [1]))[idx, idx] - BK.sum(axis=1)[:, None, None] * np.diag(il2)
+        first[idx, :, idx, :] += 2.0 * kss_d2 - 2.0 * weighted_d2k(B @ Wt)
+        return first - 2.0 * second
+
+    def var_hessian(self, lin: Linearization) -> np.ndarray:
+        """d^2 Sigma_ii / dx_i^2 at each linearisation input, shape (M, d, d):
+        -2 [sum_n (K^-1 k_i)_n d^2 k(x_i, x_n) / dx_i^2 + D_i^T K^-1 D_i]."""
+        m = lin.mean.shape[0]
+        _, _, DKD, weighted_d2k = self._second_derivatives(lin)
+        return -2.0 * (weighted_d2k(lin.kernels[3]) + DKD[np.arange(m), :, np.arange(m), :])

@@ -16,11 +16,11 @@ from typing import Any, get_args
 import numpy as np
 
 from ..control import Objective
-from .config import GAMMA_RANGE, HORIZON_RANGE, KAPPA_RANGE, V_REF_RANGE, SimConfig
+from .config import GAMMA_RANGE, HORIZON_RANGE, KAPPA_RANGE, MAX_ITERATIONS_RANGE, V_REF_RANGE, SimConfig
 
 OBJECTIVES: tuple[str, ...] = get_args(Objective)
 """The information terms the `objective` command takes."""
-SETTINGS = ("gamma", "learning", "objective", "kappa", "v_ref", "horizon")
+SETTINGS = ("gamma", "learning", "objective", "kappa", "v_ref", "horizon", "max_iterations")
 """Commands that change a `Settings` field of the same name."""
 COMMANDS = (*SETTINGS, "reset", "fault")
 """Every command `post` takes: the settings; `reset` (value: a SimConfig, or None for the current
@@ -83,6 +83,8 @@ class Settings:
     """Weight of the uncertainty-aware track margins."""
     horizon: int
     """Control horizon H."""
+    max_iterations: int | None = None
+    """Real-time mode's SCP iteration cap (None = until converged)."""
     gamma: float | None = None
     """Information weight instead of the phase's (None = the phase's)."""
     learning: bool | None = None
@@ -90,7 +92,7 @@ class Settings:
 
     @classmethod
     def from_config(cls, config: SimConfig) -> "Settings":
-        return cls(config.objective, config.v_ref, config.kappa, config.horizon)
+        return cls(config.objective, config.v_ref, config.kappa, config.horizon, config.max_iterations)
 
     def changed(self, name: str, value: Any) -> "Settings":
         """These settings with command `name` applied, its value clamped to the range of `sim.config`.
@@ -111,4 +113,7 @@ class Settings:
             return dataclasses.replace(self, v_ref=float(np.clip(float(value), *V_REF_RANGE)))
         if name == "horizon":
             return dataclasses.replace(self, horizon=int(np.clip(int(value), *HORIZON_RANGE)))
+        if name == "max_iterations":  # None or 0: until converged
+            k = 0 if value is None else int(np.clip(int(value), *MAX_ITERATIONS_RANGE))
+            return dataclasses.replace(self, max_iterations=k or None)
         raise ValueError(f"{name!r} is not a setting; expected one of {', '.join(SETTINGS)}")

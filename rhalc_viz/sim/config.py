@@ -19,6 +19,8 @@ V_REF_RANGE = (0.1, CarParams().v_max)
 """v_ref of the `v_ref` command (m/s)."""
 HORIZON_RANGE = (1, 30)
 """H of the `horizon` command."""
+MAX_ITERATIONS_RANGE = (0, 20)
+"""K of the `max_iterations` command (0 = until converged)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +52,9 @@ class SimConfig:
     penalised (`ControllerConfig.allowance_speed`)."""
     horizon: int = 5
     """Control horizon H."""
+    max_iterations: int | None = None
+    """Real-time mode: at most K SCP iterations per control step, from the shifted previous plan
+    (default: iterate until converged). Fewer iterations explore less and leave the track less."""
     backend: Backend = "native"
     """QP backend: native (Clarabel's API) or cvxpy."""
     recalibrate: bool = True
@@ -89,6 +94,8 @@ class SimConfig:
                 raise ValueError(f"{name} ({flag}) must be one of {', '.join(get_args(choices))}, got {getattr(self, name)!r}")
         if self.horizon < 1:
             raise ValueError(f"horizon (--horizon) must be >= 1, got {self.horizon}")
+        if self.max_iterations is not None and self.max_iterations < 1:
+            raise ValueError(f"max_iterations (--max-iterations) must be >= 1, got {self.max_iterations}")
         if self.gamma is not None and self.gamma < 0:
             raise ValueError(f"gamma (--gamma) must be >= 0, got {self.gamma}")
         if self.steps is not None and self.steps < 0:

@@ -105,6 +105,8 @@ class Snapshot:
     """Weight of the uncertainty-aware track margins."""
     horizon: int
     """Control horizon H."""
+    max_iterations: int | None
+    """Real-time mode's SCP iteration cap (None = until converged)."""
     done: bool
     """The scenario has ended."""
     crashes: tuple[tuple[float, float], ...]
