@@ -1,12 +1,14 @@
 """Smoke test of the benchmark (`app.py bench`): a few seconds on problems from short runs."""
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
 from rhalc_viz.experiments import bench as _bench
-from rhalc_viz.control import DEFAULT_KAPPA, Controller
+from rhalc_viz.control import DEFAULT_KAPPA, Controller, ControllerConfig
+from rhalc_viz.sim.config import SimConfig
 
 
 @pytest.fixture(scope="module")
@@ -16,6 +18,10 @@ def problems():
     out = {}
     run = _bench.capture_run("online-al", 0, steps=2, racing_steps=2)
     assert run.source == "online-al/seed0"
+    # 50 initial points + one row per learning step, none pruned: RUN_ROWS - 50 steps give RUN_ROWS rows
+    assert len(run.data) == 52
+    racing = [c for c in run.calls if c.phase == "racing"]
+    assert len(racing) == 2 and racing[0].previous is None  # a fresh lap from the start line
     out["rhalc"] = _bench.sample_problems(run, "rhalc", 1, rng)
     out["tracking"] = _bench.sample_problems(run, "tracking", 1, rng)
     run = _bench.capture_run("oed", 0, steps=2)
@@ -31,22 +37,51 @@ def test_problems_are_real_controller_calls(problems):
         assert (p.track is None) == (mode == "oed")
         rows = p.data_rows(25)
         assert rows.stop - rows.start == 25 and rows.stop <= len(p.data)
-        for H in (5, 10, 20):
+        for H in _bench.H_SIZES:
             U = p.warm_start(H)
             assert U is None or U.shape == (H, 2)
+
+
+def test_the_capture_reaches_the_max_data_bound():
+    assert _bench.RUN_ROWS == SimConfig().max_data == max(_bench.N_SIZES)
+    assert _bench.H_SIZES == (5, 10, 20, 30)
+    for name, steps in (("online-al", _bench.ONLINE_STEPS), ("oed", _bench.OED_STEPS)):
+        sc = _bench.capture_scenario(name, steps)
+        initial = sum(p.steps for p in sc.phases if p.name == "initial")
+        learning = [p for p in sc.phases if p.name == "learning"]
+        assert [p.steps for p in learning] == [steps] and initial + steps == _bench.RUN_ROWS
+        assert all(p.fresh_start for p in sc.phases if p.name == "racing")
+    # pruning starts past 110 % of max_data, so the run's rows stay in collection order
+    assert _bench.RUN_ROWS <= 1.1 * SimConfig().max_data
+
+
+def test_solvers_change_only_what_they_name():
+    base = ControllerConfig(mode="rhalc", kappa=0.0)
+    by_name = {s.name: s for s in _bench.SCP_SOLVERS}
+    assert set(by_name) >= {"native", "native-linear", "native-rt1", "native-rt3", "cvxpy"}
+    assert by_name["native"].config(base) == base and by_name["cvxpy"].backend == "cvxpy"
+    assert by_name["native-linear"].config(base) == dataclasses.replace(
+        base, scp=dataclasses.replace(base.scp, curvature="none"))
+    assert base.scp.curvature != "none"  # native is the new default, native-linear the old SCP
+    for k in (1, 3):
+        assert by_name[f"native-rt{k}"].config(base) == dataclasses.replace(base, max_iterations=k)
+    oed = {s.name for s in _bench.solvers_for("oed")}
+    assert _bench.KAPPA_SOLVER not in oed and (DEFAULT_KAPPA == 0 or _bench.KAPPA_SOLVER in
+                                               {s.name for s in _bench.solvers_for("rhalc")})
 
 
 def test_rows_have_the_documented_keys(problems):
     with_casadi = _bench.casadi_available()
     settings = _bench.BenchSettings(seeds=(0,), per_seed=1, configs=((5, 25),), ipopt_configs=((5, 25),))
     rows = _bench.bench_rows(problems, settings, with_casadi).rows
-    backends = {"native", "cvxpy"} | ({"ipopt"} if with_casadi else set())
-    margins = {(m, _bench.KAPPA_SOLVER) for m in ("rhalc", "tracking")} if DEFAULT_KAPPA > 0 else set()
-    assert {(r["mode"], r["backend"]) for r in rows} == {(m, b) for m in _bench.MODES for b in backends} | margins
+    expected = {(m, s) for m in _bench.MODES for s in _bench.solver_names(m, with_casadi)}
+    assert {(r["mode"], r["backend"]) for r in rows} == expected
     assert sum(r["problems"] for r in rows) == _bench.count_solves(problems, settings, with_casadi)
     for r in rows:
         if r["backend"] == _bench.KAPPA_SOLVER:
             assert r["kappa"] == DEFAULT_KAPPA and r["time_ratio_vs_native"] > 0
+        if r["backend"].startswith("native-rt"):  # real-time mode: at most K iterations
+            assert r["iterations_median"] <= int(r["backend"][len("native-rt"):])
     for r in rows:
         assert set(_bench.ROW_KEYS) <= set(r)
         assert r["H"] == 5 and r["N"] == 25 and r["problems"] == 1
@@ -54,16 +89,86 @@ def test_rows_have_the_documented_keys(problems):
         for key in ("step_ms_median", "step_ms_p90", "step_cpu_ms_median", "iterations_median"):
             assert isinstance(r[key], float) and math.isfinite(r[key]) and r[key] >= 0, (key, r)
         if r["backend"] == "ipopt":
-            assert r["qp_ms_median"] is None and r["gp_ms_median"] is None
-            assert isinstance(r["objective_gap_median"], float) and math.isfinite(r["objective_gap_median"])
+            assert r["qp_ms_median"] is None and r["gp_ms_median"] is None and r["other_ms_median"] is None
         else:
-            assert isinstance(r["qp_ms_median"], float) and isinstance(r["gp_ms_median"], float)
-            assert r["objective_gap_median"] is None
+            split = r["qp_ms_median"] + r["gp_ms_median"] + r["other_ms_median"]
+            # the plan's own split covers its time; the wall time adds only the call around it
+            assert 0 < split <= r["step_ms_median"] * (1 + 1e-9) + 1e-6
+            assert (r["objective_gap_median"] is None) == (not with_casadi)
+        if with_casadi and r["backend"] in ("ipopt", "native"):
+            assert isinstance(r["objective_gap_median"], float) and math.isfinite(r["objective_gap_median"])
         if r["backend"] == "cvxpy":  # the same QPs; accept/reject decisions may still part the paths a little
             assert r["merit_vs_native_max"] < 1e-2
+    if with_casadi:  # the ipopt row carries the native default's gap
+        for m in _bench.MODES:
+            gaps = {r["backend"]: r["objective_gap_median"] for r in rows if r["mode"] == m}
+            assert gaps["ipopt"] == pytest.approx(gaps["native"])
     table = _bench.format_table(rows)
     assert len(table.splitlines()) == len(rows) + 2
-    assert any(line.startswith("target native") for line in _bench.summarize(rows))
+    assert sum(line.startswith("target ") for line in _bench.summarize(rows)) == len(_bench.TARGETS)
+
+
+def test_growth_exponent_recovers_a_power_law():
+    rng = np.random.default_rng(3)
+    x = np.array([25, 50, 75, 150, 300])
+    assert _bench.growth_exponent(x, 3.0 * x**1.7) == pytest.approx(1.7, abs=1e-12)
+    noisy = 0.2 * x**0.5 * np.exp(rng.normal(0, 0.05, x.size))
+    assert abs(_bench.growth_exponent(x, noisy) - 0.5) < 0.1
+    with pytest.raises(ValueError):
+        _bench.growth_exponent([75, 75], [1.0, 2.0])
+
+
+def _row(mode, backend, H, N, ms, **extra):
+    return dict(mode=mode, backend=backend, H=H, N=N, step_ms_median=ms, step_ms_p90=extra.pop("p90", 1.5 * ms),
+                **extra)
+
+
+def test_growth_fits_use_each_axis_of_the_rows():
+    rows = [_row("rhalc", "native", 5, n, 0.1 * n**0.8) for n in (25, 50, 75, 150, 300)]
+    rows += [_row("rhalc", "native", h, 75, 0.1 * 75**0.8 * (h / 5) ** 2.0) for h in (10, 20, 30)]
+    rows += [_row("oed", "ipopt", 5, 25, 40.0)]  # one point: no fit
+    fits = {(f.mode, f.backend, f.axis): f for f in _bench.growth_fits(rows, H=5, N=75)}
+    assert set(fits) == {("rhalc", "native", "N"), ("rhalc", "native", "H")}
+    assert fits["rhalc", "native", "N"].exponent == pytest.approx(0.8)
+    assert fits["rhalc", "native", "H"].exponent == pytest.approx(2.0)
+    assert [x for x, _ in fits["rhalc", "native", "H"].points] == [5, 10, 20, 30]
+    text = _bench.format_growth(list(fits.values()))
+    assert "0.80" in text and "2.00" in text
+
+
+def test_targets_report_pass_miss_and_margin():
+    rows = [_row(m, "native", 5, n, 4.0) for m in ("oed", "rhalc") for n in (25, 150)]
+    rows[-1].update(step_ms_median=6.5, step_ms_p90=9.75)  # rhalc N=150: the median 1.5 ms over, p90 inside
+    rows.append(_row("rhalc", "native", 5, 300, 90.0))  # beyond N <= 150: not judged
+    rows += [_row("rhalc", "ipopt", 5, 25, 80.0, objective_gap_median=-0.002, time_ratio_vs_native=4.0),
+             _row("rhalc", "ipopt", 10, 75, 900.0, objective_gap_median=0.004, time_ratio_vs_native=30.0),
+             _row("rhalc", "ipopt", 30, 75, 9e4, objective_gap_median=0.5, time_ratio_vs_native=50.0)]
+    res = {r.target.label: r for r in _bench.evaluate_targets(rows)}
+    median5 = next(r for label, r in res.items() if label.startswith("native median <= 5"))
+    assert median5.passed is False and median5.where == "rhalc H=5 N=150"
+    assert median5.margin == pytest.approx(-1.5) and median5.missing_modes == ("tracking",)
+    p90 = next(r for label, r in res.items() if label.startswith("native p90"))
+    assert p90.passed is True and p90.margin == pytest.approx(10.0 - 9.75)
+    gap = next(r for label, r in res.items() if label.startswith("SCP (native) objective"))
+    assert gap.passed is True and gap.rows == 2 and gap.worst == pytest.approx(0.004)  # H = 30 not judged
+    faster = next(r for label, r in res.items() if label.startswith("native >= 5x"))
+    assert faster.passed is False and faster.margin == pytest.approx(-1.0) and faster.where == "rhalc H=5 N=25"
+    h20 = next(r for label, r in res.items() if "H=20" in label)
+    assert h20.passed is None and h20.rows == 0
+    lines = [_bench.report.format_target(r) for r in res.values()]
+    assert any("MISS" in l and "missed by 1.5 ms" in l for l in lines)
+    assert any("no rows" in l for l in lines)
+
+
+def test_quick_settings_skip_the_largest_ipopt_problems():
+    quick, full = _bench.BenchSettings.quick_settings(), _bench.BenchSettings()
+    assert set(quick.configs) == set(full.configs)
+    assert (5, 300) in full.configs and (30, 75) in full.configs and (5, 300) not in quick.ipopt_configs
+    assert all(H < 30 for H, _ in quick.ipopt_configs)
+    lines = _bench.ipopt_coverage(quick, True)
+    assert "H=5 N=300" in lines[0] and "H=30 N=75" in lines[0]
+    assert _bench.ipopt_coverage(full, True)[0].startswith("IPOPT: capped")
+    assert _bench.ipopt_coverage(full, False) == ["IPOPT: skipped everywhere (casadi not installed)"]
 
 
 @pytest.mark.parametrize("mode", ["rhalc", "oed"])

@@ -5,9 +5,10 @@ How the problems are made (everything seeded; `problems`):
 
 * Closed-loop runs of the package's own scenarios record the arguments of every
   `Controller.plan` call (state, ControllerConfig, track, s_hint, previous plan):
-  `online-al` on upenn gives the RHALC problems (learning phase, gamma 10) and the tracking
-  problems (the first racing steps after learning, gamma 0); `oed` with 125 learning steps gives
-  the OED problems (area box, gamma 10). A seeded random subset of those calls is benchmarked.
+  `online-al` on upenn with 250 learning steps gives the RHALC problems (learning phase, gamma 10)
+  and the tracking problems (the first racing steps after learning, gamma 0, on a fresh lap);
+  `oed` with 275 learning steps gives the OED problems (area box, gamma 10). Each run collects
+  300 rows, the `--max-data` bound. A seeded random subset of those calls is benchmarked.
 * Data size N: a problem's models are the run's models of that moment with their training set
   cut down or extended to N rows of the same run (`Problem.data_rows`), conditioned with the
   hyperparameters the run had fitted by then.
@@ -21,6 +22,13 @@ How the problems are made (everything seeded; `problems`):
   `Controller.plan` itself with a probe in place of its SCP loop (`scp`), and the lower merit is kept.
 * Objectives are compared through the controller's merit phi (`Controller._evaluate` +
   `set_constraints`): the SCP's `plan.merit`, and phi at IPOPT's inputs with its start's rows.
+
+Solvers (`scp.SCP_SOLVERS`): the native default (the controller's curvature, until converged),
+`native-linear` (curvature none: the paper's linear model, for the
+before/after ratio in one run), the real-time `native-rt1` / `native-rt3` (max_iterations 1 / 3),
+cvxpy, native-kappa, and IPOPT. Rows: H = 5 at N = 25 .. 300 and H = 5 .. 30 at N = 75, with the
+growth exponents time ~ N^a and ~ H^b fitted per mode and solver (`stats.growth_fits`) and the
+speed targets evaluated on them (`report.TARGETS`).
 
 The capture runs use kappa = 0 (the paper's formulation, which the IPOPT peer models); on the track
 modes a `native-kappa` row solves the same problems with the default uncertainty margins (kappa =
@@ -40,6 +48,7 @@ from .problems import (
     H_CAPTURE,
     MODES,
     OED_STEPS,
+    ONLINE_STEPS,
     RACING_STEPS,
     RUN_ROWS,
     CapturedRun,
@@ -49,56 +58,99 @@ from .problems import (
     Problem,
     capture_problems,
     capture_run,
+    capture_scenario,
     sample_problems,
 )
-from .report import format_table, summarize
-from .scp import KAPPA_SOLVER, SCP_BACKENDS, PreparedStarts, Start, TimedPlan, merit_at, prepared_starts, time_scp
-from .solves import H_SIZES, N_FOR_H, N_SIZES, BenchRows, BenchSettings, RowGroup, bench_rows, count_solves, run_config
-from .stats import ROW_KEYS, Record, rows_for
+from .report import TARGETS, Target, TargetResult, evaluate_target, evaluate_targets, format_growth, format_table, summarize
+from .scp import (
+    KAPPA_SOLVER,
+    SCP_BACKENDS,
+    SCP_SOLVERS,
+    SOLVER_NAMES,
+    PreparedStarts,
+    SCPSolver,
+    Start,
+    TimedPlan,
+    merit_at,
+    prepared_starts,
+    solvers_for,
+    time_scp,
+)
+from .solves import (
+    H_SIZES,
+    N_FOR_H,
+    N_SIZES,
+    BenchRows,
+    BenchSettings,
+    RowGroup,
+    bench_rows,
+    count_solves,
+    ipopt_coverage,
+    run_config,
+    solver_names,
+)
+from .stats import ROW_KEYS, GrowthFit, Record, growth_exponent, growth_fits, rows_for
 
 __all__ = [
+    "bench",
+    "bench_rows",
     "BenchRows",
     "BenchSettings",
     "BlasNote",
+    "capture_problems",
+    "capture_run",
+    "capture_scenario",
     "CapturedRun",
+    "casadi_available",
+    "count_solves",
+    "evaluate_target",
+    "evaluate_targets",
+    "format_growth",
+    "format_table",
+    "growth_exponent",
+    "growth_fits",
+    "GrowthFit",
     "H_CAPTURE",
     "H_SIZES",
+    "ipopt_coverage",
     "IPOPT_OPTIONS",
     "IpoptPeer",
     "IpoptResult",
     "IpoptSolve",
     "KAPPA_SOLVER",
-    "MODES",
+    "limit_and_describe_blas",
+    "merit_at",
     "ModelCache",
+    "MODES",
     "N_FOR_H",
     "N_SIZES",
     "OED_STEPS",
+    "ONLINE_STEPS",
     "PlanArgs",
     "PlanCall",
+    "prepared_starts",
     "PreparedStarts",
     "Problem",
     "RACING_STEPS",
-    "ROW_KEYS",
-    "RUN_ROWS",
     "Record",
+    "ROW_KEYS",
     "RowGroup",
-    "SCP_BACKENDS",
-    "Start",
-    "TimedPlan",
-    "bench",
-    "bench_rows",
-    "capture_problems",
-    "capture_run",
-    "casadi_available",
-    "count_solves",
-    "format_table",
-    "limit_and_describe_blas",
-    "merit_at",
-    "prepared_starts",
     "rows_for",
     "run_config",
+    "RUN_ROWS",
     "sample_problems",
+    "SCP_BACKENDS",
+    "SCP_SOLVERS",
+    "SCPSolver",
+    "SOLVER_NAMES",
+    "solver_names",
+    "solvers_for",
+    "Start",
     "summarize",
+    "Target",
+    "TargetResult",
+    "TARGETS",
     "time_ipopt",
     "time_scp",
+    "TimedPlan",
 ]

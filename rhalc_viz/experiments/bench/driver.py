@@ -12,9 +12,11 @@ from pathlib import Path
 
 from ...files import write_json
 from .ipopt import IPOPT_OPTIONS, casadi_available
-from .problems import OED_STEPS, Problem, capture_problems
-from .report import format_table, summarize
-from .solves import BenchRows, BenchSettings, bench_rows, count_solves
+from .problems import OED_STEPS, ONLINE_STEPS, RUN_ROWS, Problem, capture_problems
+from .report import evaluate_targets, format_growth, format_table, summarize
+from .scp import SCP_SOLVERS
+from .solves import H_CAPTURE, N_FOR_H, BenchRows, BenchSettings, bench_rows, count_solves, ipopt_coverage
+from .stats import growth_fits
 
 BLAS_THREADS = 1
 """BLAS threads per library during the benchmark (`rhalc_viz.threads.limit_blas_threads`)."""
@@ -24,11 +26,14 @@ _DESCRIPTIONS = dict(
     warm_start="the captured previous plan shifted by one step (truncated / padded with its last input for "
                "H != 5); the controller's own start when the run had none; IPOPT runs from the same starts "
                "as the SCP (read off Controller.plan with a probe SCP loop), with the same penalised rows",
-    objective_gap="(SCP native merit - IPOPT merit) / max(1, |IPOPT merit|), both the controller's merit phi "
-                  "(Controller._evaluate) with the rows of the start each came from; negative = the SCP "
-                  "found the better point",
+    objective_gap="(SCP merit - IPOPT merit) / max(1, |IPOPT merit|), both the controller's merit phi "
+                  "(Controller._evaluate) with the rows of the start each came from, over the problems IPOPT "
+                  "solved; negative = the SCP found the better point. Each SCP row has its own; the ipopt row "
+                  "has the native default's",
     timing="wall time per Controller.plan call (perf_counter); IPOPT: choosing the start, reference and rows "
            "with the controller's helpers + the solve; solvers interleaved per problem, order rotating",
+    growth="per mode and solver, the least-squares slope of log(median wall ms) on log N over the rows at "
+           f"H = {H_CAPTURE} (time ~ N^a) and on log H over the rows at N = {N_FOR_H} (time ~ H^b)",
 )
 """How the numbers of bench.json were made (written into its meta)."""
 
@@ -77,6 +82,8 @@ def _versions() -> dict:
 
 
 def _print_setup(settings: BenchSettings, note: BlasNote, have_casadi: bool, load_start) -> None:
+    print("bench: SCP solvers " + ", ".join(s.name for s in SCP_SOLVERS) + "; native = the controller's defaults "
+          "(curvature hessian, until converged), native-linear = curvature none, native-rtK = max_iterations K")
     print(f"bench: {note.text}")
     if not have_casadi:
         print("bench: casadi is not installed (optional extra `bench`: pip install 'rhalc_viz[bench]'); "
@@ -86,11 +93,18 @@ def _print_setup(settings: BenchSettings, note: BlasNote, have_casadi: bool, loa
           f"bench: {cores} cores available")
     print(f"bench: {settings.problems_per_row} problems per row from seeds {list(settings.seeds)}; times are "
           "wall (perf_counter) and CPU (process_time) per step; solvers interleaved per problem")
+    if settings.max_problems:
+        print("bench: rows capped at " + ", ".join(f"{c} problems at H={h}" for h, c in sorted(settings.max_problems.items())))
+    for line in ipopt_coverage(settings, have_casadi):
+        print(f"bench: {line}")
 
 
-def _print_results(rows: list[dict]) -> None:
+def _print_results(rows: list[dict], fits) -> None:
     print()
     print(format_table(rows))
+    print()
+    print("growth exponents (least squares on log median wall ms):")
+    print(format_growth(fits))
     print()
     for line in summarize(rows):
         print(line)
@@ -103,7 +117,7 @@ def _print_results(rows: list[dict]) -> None:
 def _capture(settings: BenchSettings) -> dict[str, list[Problem]]:
     from tqdm import tqdm
 
-    steps_per_seed = (50 + 100 + settings.racing_steps) + (25 + OED_STEPS)
+    steps_per_seed = (RUN_ROWS + settings.racing_steps) + RUN_ROWS
     with tqdm(total=steps_per_seed * len(settings.seeds), desc="capture runs", unit="step", file=sys.stderr,
               leave=False) as bar:
         return capture_problems(settings.seeds, settings.per_seed, progress=bar.update,
@@ -134,11 +148,14 @@ def _meta(settings: BenchSettings, note: BlasNote, have_casadi: bool, problems, 
         ipopt_max_problems={str(k): v for k, v in settings.ipopt_max_problems.items()},
         configs=[list(c) for c in settings.configs],
         ipopt_configs=[list(c) for c in settings.ipopt_configs] if have_casadi else [],
+        ipopt_coverage=ipopt_coverage(settings, have_casadi),
+        solvers=[dataclasses.asdict(s) for s in SCP_SOLVERS],
         casadi=have_casadi,
         ipopt_options=IPOPT_OPTIONS if have_casadi else None,
         sources={
-            "rhalc": "online-al on upenn, learning phase (gamma 10), H = 5, native backend",
-            "tracking": f"online-al on upenn, first {settings.racing_steps} racing steps after learning (gamma 0)",
+            "rhalc": f"online-al on upenn, learning phase of {ONLINE_STEPS} steps (gamma 10), H = 5, native backend",
+            "tracking": f"online-al on upenn, first {settings.racing_steps} racing steps after learning (gamma 0), "
+                        "on a fresh lap from the start line",
             "oed": f"oed, {OED_STEPS} learning steps in the 8 m x 8 m free area (gamma 10)",
         },
         problem_steps={m: [[p.source, p.step, p.n_data] for p in ps] for m, ps in problems.items()},
@@ -164,9 +181,14 @@ def bench(out: Path, quick: bool = False, settings: BenchSettings | None = None)
     capture_s = time.perf_counter() - t0
     result = _solve(problems, settings, have_casadi)
     total_s = time.perf_counter() - t_start
-    _print_results(result.rows)
+    fits = growth_fits(result.rows, H=H_CAPTURE, N=N_FOR_H)
+    _print_results(result.rows, fits)
     meta = _meta(settings, note, have_casadi, problems, result, load_start, capture_s, time.perf_counter() - t_start)
-    content = {"rows": result.rows, "meta": meta}
+    targets = [dict(target=r.target.label, backend=r.target.backend, key=r.target.key, limit=r.target.limit,
+                    upper=r.target.upper, passed=r.passed, worst=r.worst, where=r.where, margin=r.margin, rows=r.rows,
+                    missing_modes=list(r.missing_modes), worst_cpu_ms=r.cpu_ms)
+               for r in evaluate_targets(result.rows)]
+    content = {"rows": result.rows, "growth": [dataclasses.asdict(f) for f in fits], "targets": targets, "meta": meta}
     write_json(out / "bench.json", content)
     print(f"\nbench: {len(result.rows)} rows in {total_s:.0f} s ({'quick' if settings.quick else 'full'}, "
           f"{settings.problems_per_row} problems per row), written to {out / 'bench.json'}")

@@ -1,8 +1,9 @@
 """The benchmark's problems: the arguments of `Controller.plan` calls recorded in closed-loop runs.
 
-`online-al` on upenn gives the RHALC problems (learning phase, gamma 10) and the tracking problems
-(the first racing steps after learning, gamma 0); `oed` with `OED_STEPS` learning steps gives the
-OED problems (area box, gamma 10). A seeded random subset of the calls is benchmarked, and a
+`online-al` on upenn with `ONLINE_STEPS` learning steps gives the RHALC problems (learning phase,
+gamma 10) and the tracking problems (the first racing steps after learning, gamma 0, on a fresh
+lap); `oed` with `OED_STEPS` learning steps gives the OED problems (area box, gamma 10). Both runs
+collect `RUN_ROWS` = 300 rows, the `--max-data` bound. A seeded random subset of the calls is benchmarked, and a
 problem's models at data size N are made by `ModelCache` (see `Problem.data_rows`).
 """
 
@@ -16,15 +17,25 @@ import numpy as np
 from ...control import Controller, ControllerConfig, Plan
 from ...models.dynamics import Dataset, DynamicsModels
 from ...models.gp import GPParams
+from ...sim.config import SimConfig
+from ...sim.scenarios import Scenario, make_scenario
+
+
+def _initial_points(scenario: str) -> int:
+    """Rows a scenario collects before its learning phase."""
+    return sum(p.steps for p in make_scenario(scenario).phases if p.name == "initial")
 
 MODES = ("oed", "rhalc", "tracking")
 """The controller modes benchmarked, in the order of the rows."""
 H_CAPTURE = 5
 """Horizon of the capture runs (the other horizons start from their plans, `Problem.warm_start`)."""
-RUN_ROWS = 150
-"""Rows every capture run collects (the largest N)."""
-OED_STEPS = RUN_ROWS - 25
-"""Learning steps of the oed capture run (after its 25 initial points)."""
+RUN_ROWS = SimConfig().max_data
+"""Rows every capture run collects: the largest N, the `--max-data` bound (below 110 % of it no
+row is pruned, so the run's rows stay in the order they were collected)."""
+ONLINE_STEPS = RUN_ROWS - _initial_points("online-al")
+"""Learning steps of the online-al capture run (after its initial points; the scenario's default is 100)."""
+OED_STEPS = RUN_ROWS - _initial_points("oed")
+"""Learning steps of the oed capture run (after its initial points; the scenario's default is 50)."""
 RACING_STEPS = 60
 """Racing steps recorded after the learning phase of online-al (source of the tracking problems)."""
 
@@ -147,17 +158,27 @@ class _Recorder:
         return getattr(self._inner, name)
 
 
+def capture_scenario(scenario: str, steps: int | None = None) -> Scenario:
+    """The package's scenario with `steps` learning steps, its racing phases starting a fresh lap at
+    the start line: online-al's 250 learning steps end near the end of upenn's lap, which would
+    leave its racing phase ("the rest of the lap") no steps to record."""
+    base = make_scenario(scenario, steps=steps)
+    phases = tuple(dataclasses.replace(p, fresh_start=True) if p.name == "racing" else p for p in base.phases)
+    return dataclasses.replace(base, phases=phases)
+
+
 def capture_run(scenario: str, seed: int, *, steps: int | None = None, racing_steps: int = RACING_STEPS,
                 progress=None) -> CapturedRun:
     """Run a scenario closed loop (native backend, H = 5, kappa = 0: the paper's formulation, which
-    the IPOPT peer models) and record its controller calls.
+    the IPOPT peer models; the controller's default curvature) and record its controller calls.
 
-    online-al stops after `racing_steps` steps of the racing phase; oed after its learning phase.
+    online-al stops after `racing_steps` steps of the racing phase (`capture_scenario`: a fresh
+    lap); oed after its learning phase.
     """
-    from ...sim.config import SimConfig
     from ...sim.simulation import Simulation
 
-    sim = Simulation(SimConfig(scenario=scenario, seed=seed, steps=steps, horizon=H_CAPTURE, kappa=0.0))
+    config = SimConfig(scenario=scenario, seed=seed, steps=steps, horizon=H_CAPTURE, kappa=0.0)
+    sim = Simulation(config, scenario=capture_scenario(scenario, steps))
     calls: list[PlanCall] = []
     sim.controller = _Recorder(sim.controller, sim, calls)
     while not sim.done:
@@ -181,11 +202,12 @@ def sample_problems(run: CapturedRun, mode: str, count: int, rng: np.random.Gene
 
 
 def capture_problems(seeds, per_seed: int, *, progress=None, racing_steps: int = RACING_STEPS) -> dict[str, list[Problem]]:
-    """Problems of every mode: `per_seed` from each seed's runs."""
+    """Problems of every mode: `per_seed` from each seed's runs, which collect `RUN_ROWS` rows each
+    (online-al `ONLINE_STEPS`, oed `OED_STEPS` learning steps)."""
     out: dict[str, list[Problem]] = {m: [] for m in MODES}
     for seed in seeds:
         rng = np.random.default_rng([20211, seed])
-        run = capture_run("online-al", seed, racing_steps=racing_steps, progress=progress)
+        run = capture_run("online-al", seed, steps=ONLINE_STEPS, racing_steps=racing_steps, progress=progress)
         out["rhalc"] += sample_problems(run, "rhalc", per_seed, rng)
         out["tracking"] += sample_problems(run, "tracking", per_seed, rng)
         run = capture_run("oed", seed, steps=OED_STEPS, progress=progress)

@@ -1,5 +1,6 @@
-"""The SCP side of the benchmark: one timed `Controller.plan` call, the starts its SCP loop runs
-from (read off `plan` itself with a probe in place of the loop), and its merit phi at any inputs."""
+"""The SCP side of the benchmark: the SCP solvers compared (a backend and a change of the captured
+config each), one timed `Controller.plan` call, the starts its SCP loop runs from (read off `plan`
+itself with a probe in place of the loop), and its merit phi at any inputs."""
 
 from __future__ import annotations
 
@@ -10,8 +11,10 @@ from typing import get_args
 
 import numpy as np
 
+from ...control import DEFAULT_KAPPA
 from ...control.config import Backend
 from ...control.controller import Controller, ControllerConfig, Plan, SCPResult
+from ...control.curvature import Curvature
 from ...control.margins import PenalisedRows
 from ...models.dynamics import DynamicsModels
 from .problems import Problem
@@ -20,6 +23,53 @@ SCP_BACKENDS: tuple[str, ...] = get_args(Backend)
 """The controller's QP backends, each timed on every problem."""
 KAPPA_SOLVER = "native-kappa"
 """The native backend with the default uncertainty margins (track modes only)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SCPSolver:
+    """One SCP row of the benchmark: a QP backend and what it changes in the captured config."""
+
+    name: str
+    backend: Backend
+    curvature: Curvature | None = None
+    """`SCPParams.curvature` instead of the config's default (None = keep it)."""
+    max_iterations: int | None = None
+    """Real-time mode: `ControllerConfig.max_iterations` (None = until converged)."""
+    kappa: float | None = None
+    """Uncertainty margins instead of the capture's kappa = 0 (None = keep it)."""
+    track_only: bool = False
+    """Only on the track modes (rhalc, tracking)."""
+
+    def config(self, config: ControllerConfig) -> ControllerConfig:
+        """The captured config with this solver's changes."""
+        changes = {}
+        if self.curvature is not None:
+            changes["scp"] = dataclasses.replace(config.scp, curvature=self.curvature)
+        if self.max_iterations is not None:
+            changes["max_iterations"] = self.max_iterations
+        if self.kappa is not None:
+            changes["kappa"] = self.kappa
+        return dataclasses.replace(config, **changes) if changes else config
+
+
+SCP_SOLVERS: tuple[SCPSolver, ...] = (
+    SCPSolver("native", "native"),
+    SCPSolver("native-linear", "native", curvature="none"),
+    SCPSolver("native-rt1", "native", max_iterations=1),
+    SCPSolver("native-rt3", "native", max_iterations=3),
+    *(SCPSolver(b, b) for b in SCP_BACKENDS if b != "native"),
+    *((SCPSolver(KAPPA_SOLVER, "native", kappa=DEFAULT_KAPPA, track_only=True),) if DEFAULT_KAPPA > 0 else ()),
+)
+"""Every SCP row, in the order of the table: the native default (the config's curvature, until
+converged), native-linear (curvature none: the paper's linear model of the information term), native-rt1 / -rt3 (real-time mode, at most 1 / 3 iterations from one start),
+the other backends, and native-kappa (the default margins; track modes only)."""
+SOLVER_NAMES: tuple[str, ...] = tuple(s.name for s in SCP_SOLVERS) + ("ipopt",)
+"""Every solver name of the rows, IPOPT last."""
+
+
+def solvers_for(mode: str) -> tuple[SCPSolver, ...]:
+    """The SCP solvers timed in `mode`."""
+    return tuple(s for s in SCP_SOLVERS if mode != "oed" or not s.track_only)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -90,10 +140,10 @@ def merit_at(ctrl: Controller, U, problem: Problem, models: DynamicsModels, conf
 
 
 def time_scp(ctrl: Controller, problem: Problem, models: DynamicsModels, horizon: int,
-             kappa: float | None = None) -> TimedPlan:
-    """One `Controller.plan` call on the problem (with `kappa` instead of the captured one)."""
+             solver: SCPSolver | None = None) -> TimedPlan:
+    """One `Controller.plan` call on the problem (with `solver`'s changes to the captured config)."""
     args = problem.plan_args(horizon)
-    config = args.config if kappa is None else dataclasses.replace(args.config, kappa=kappa)
+    config = args.config if solver is None else solver.config(args.config)
     c0, t0 = time.process_time(), time.perf_counter()
     plan = ctrl.plan(problem.state, models, config, **args.kwargs)
     return TimedPlan(plan, time.perf_counter() - t0, time.process_time() - c0)

@@ -10,15 +10,15 @@ import math
 
 import numpy as np
 
-from ...control import DEFAULT_KAPPA, Controller
+from ...control import Controller
 from .ipopt import IpoptPeer, time_ipopt
-from .problems import H_CAPTURE, RACING_STEPS, ModelCache, Problem, MODES
-from .scp import KAPPA_SOLVER, SCP_BACKENDS, prepared_starts, time_scp
+from .problems import H_CAPTURE, RACING_STEPS, RUN_ROWS, ModelCache, Problem, MODES
+from .scp import SCP_BACKENDS, SCPSolver, prepared_starts, solvers_for, time_scp
 from .stats import Record, rows_for
 
-N_SIZES = (25, 75, 150)
-"""Data sizes timed at H = 5."""
-H_SIZES = (5, 10, 20)
+N_SIZES = (25, 50, 75, 150, RUN_ROWS)
+"""Data sizes timed at H = `H_CAPTURE` (up to the `--max-data` bound)."""
+H_SIZES = (5, 10, 20, 30)
 """Horizons timed at N = `N_FOR_H`."""
 N_FOR_H = 75
 _CONFIGS = tuple((H_CAPTURE, n) for n in N_SIZES) + tuple((h, N_FOR_H) for h in H_SIZES if h != H_CAPTURE)
@@ -36,11 +36,11 @@ class BenchSettings:
     """(H, N) combinations timed for every mode and SCP backend: H = 5 at every N, every H at N = 75."""
     ipopt_configs: tuple[tuple[int, int], ...] = _CONFIGS
     """(H, N) combinations that also get IPOPT rows."""
-    max_problems: dict = dataclasses.field(default_factory=lambda: {20: 8})
-    """Cap on the problems of a row by H (an SCP step at H = 20 takes seconds)."""
-    ipopt_max_problems: dict = dataclasses.field(default_factory=lambda: {20: 4})
+    max_problems: dict = dataclasses.field(default_factory=lambda: {20: 8, 30: 6})
+    """Cap on the problems of a row by H (an SCP step at H = 20-30 takes up to a second or more)."""
+    ipopt_max_problems: dict = dataclasses.field(default_factory=lambda: {20: 4, 30: 1})
     """Cap on IPOPT problems by H (through CasADi's MX virtual machine an exact-Hessian IPOPT
-    solve at H = 20 with the entropy terms takes ~10 s)."""
+    solve at H = 20 with the entropy terms takes 10-40 s, at H = 30 one to three minutes)."""
     racing_steps: int = RACING_STEPS
     """Racing steps recorded after online-al's learning phase (source of the tracking problems)."""
     quick: bool = False
@@ -48,8 +48,9 @@ class BenchSettings:
 
     @classmethod
     def quick_settings(cls) -> "BenchSettings":
-        return cls(seeds=(0,), per_seed=5, ipopt_configs=((5, 25), (5, 75), (5, 150), (10, 75)),
-                   max_problems={20: 2}, ipopt_max_problems={10: 3}, racing_steps=30, quick=True)
+        return cls(seeds=(0,), per_seed=5,
+                   ipopt_configs=tuple(c for c in _CONFIGS if c[0] <= 20 and c[1] < RUN_ROWS),
+                   max_problems={20: 2, 30: 2}, ipopt_max_problems={10: 2, 20: 1}, racing_steps=30, quick=True)
 
     @property
     def problems_per_row(self) -> int:
@@ -100,27 +101,41 @@ def row_groups(problems: dict[str, list[Problem]], settings: BenchSettings, with
             yield RowGroup(mode, H, N, probs, with_ipopt, settings.ipopt_max_problems.get(H) if with_ipopt else None)
 
 
-def _solvers(mode: str, backends, with_ipopt: bool) -> list[str]:
-    margins = [KAPPA_SOLVER] if mode != "oed" and DEFAULT_KAPPA > 0 else []
-    return list(backends) + margins + (["ipopt"] if with_ipopt else [])
+def solver_names(mode: str, with_ipopt: bool) -> list[str]:
+    """The solvers of a row group, in the order of the table."""
+    return [s.name for s in solvers_for(mode)] + (["ipopt"] if with_ipopt else [])
+
+
+def ipopt_coverage(settings: BenchSettings, with_casadi: bool) -> list[str]:
+    """Lines on where IPOPT runs: skipped (H, N), and the caps on its problems by H."""
+    if not with_casadi:
+        return ["IPOPT: skipped everywhere (casadi not installed)"]
+    skipped = [c for c in settings.configs if c not in settings.ipopt_configs]
+    caps = {h: c for h, c in settings.ipopt_max_problems.items() if any(H == h for H, _ in settings.ipopt_configs)}
+    out = []
+    if skipped:
+        out.append("IPOPT: skipped at " + ", ".join(f"H={H} N={N}" for H, N in skipped))
+    if caps:
+        out.append("IPOPT: capped at " + ", ".join(f"{c} problem(s) per row at H={h}" for h, c in sorted(caps.items()))
+                   + " (spread over the row's problems; its time ratios and gaps are over those)")
+    return out
 
 
 def count_solves(problems: dict[str, list[Problem]], settings: BenchSettings, with_casadi: bool) -> int:
     n = 0
     for group in row_groups(problems, settings, with_casadi):
         k = len(group.problems)
-        n += k * len(_solvers(group.mode, SCP_BACKENDS, False))
+        n += k * len(solvers_for(group.mode))
         n += (k if group.ipopt_cap is None else min(group.ipopt_cap, k)) if group.with_ipopt else 0
     return n
 
 
-def _solve_scp(name: str, ctrls: dict, i: int, problem: Problem, models, H: int) -> Record:
-    kappa = DEFAULT_KAPPA if name == KAPPA_SOLVER else None
-    t = time_scp(ctrls["native" if kappa else name], problem, models, H, kappa)
+def _solve_scp(solver: SCPSolver, ctrls: dict, i: int, problem: Problem, models, H: int) -> Record:
+    t = time_scp(ctrls[solver.backend], problem, models, H, solver)
     plan = t.plan
     return Record(problem=i, where=f"{problem.source}/step{problem.step}", ms=t.wall_s * 1e3, cpu_ms=t.cpu_s * 1e3,
                   iterations=plan.iterations, status=plan.status, qp_ms=plan.time_qp * 1e3, gp_ms=plan.time_gp * 1e3,
-                  phi=plan.merit)  # phi with the rows of the plan's start
+                  other_ms=plan.time_other * 1e3, phi=plan.merit)  # phi with the rows of the plan's start
 
 
 def _solve_ipopt(peer_for, car, i: int, problem: Problem, models, H: int) -> Record:
@@ -136,9 +151,10 @@ def _solve_ipopt(peer_for, car, i: int, problem: Problem, models, H: int) -> Rec
 
 def run_config(mode: str, H: int, N: int, problems: list[Problem], models_for, ctrls: dict, peer_for=None,
                ipopt_problems: int | None = None, progress=None) -> dict[str, list[Record]]:
-    """Solve every problem with each backend (and IPOPT when `peer_for` is given), interleaved,
-    and return per-solver lists of per-problem records."""
-    solvers = _solvers(mode, ctrls, peer_for is not None)
+    """Solve every problem with each SCP solver of the mode (and IPOPT when `peer_for` is given),
+    interleaved, and return per-solver lists of per-problem records."""
+    scp = {s.name: s for s in solvers_for(mode)}
+    solvers = solver_names(mode, peer_for is not None)
     records: dict[str, list[Record]] = {s: [] for s in solvers}
     with_ipopt = set(_spread(len(problems), ipopt_problems))
     gc.collect()
@@ -147,7 +163,7 @@ def run_config(mode: str, H: int, N: int, problems: list[Problem], models_for, c
         order = solvers[i % len(solvers):] + solvers[: i % len(solvers)]
         for name in order:
             if name != "ipopt":
-                records[name].append(_solve_scp(name, ctrls, i, problem, models, H))
+                records[name].append(_solve_scp(scp[name], ctrls, i, problem, models, H))
             elif i in with_ipopt:
                 records[name].append(_solve_ipopt(peer_for, ctrls["native"].car, i, problem, models, H))
             else:
@@ -193,8 +209,8 @@ def _warm_up(group: RowGroup, cache: ModelCache, ctrls: dict, warm: set, peer_fo
     models = cache.get(first, group.N)
     if (group.mode, group.H) not in warm:
         warm.add((group.mode, group.H))
-        for ctrl in ctrls.values():
-            time_scp(ctrl, first, models, group.H)
+        for solver in solvers_for(group.mode):  # each QP shape (curvature rows, tightening) once
+            time_scp(ctrls[solver.backend], first, models, group.H, solver)
     if not group.with_ipopt:
         return None
     prep = prepared_starts(ctrls["native"].car, first, models, group.H)

@@ -1,4 +1,5 @@
-"""The benchmark's statistics: per-solve records summarised into one row per (mode, solver, H, N)."""
+"""The benchmark's statistics: per-solve records summarised into one row per (mode, solver, H, N),
+and the growth exponents of the median time in N and in H fitted over the rows."""
 
 from __future__ import annotations
 
@@ -22,9 +23,10 @@ ROW_KEYS = (
     "iterations_median",
     "qp_ms_median",
     "gp_ms_median",
+    "other_ms_median",
     "objective_gap_median",
 )
-"""Keys every row has (ipopt rows and cvxpy rows add a few more; see `rows_for`)."""
+"""Keys every row has (ipopt rows and the other SCP rows add a few more; see `rows_for`)."""
 GAP_TIE = 1e-4
 """A relative objective gap within this counts as a tie (neither solver better)."""
 
@@ -48,7 +50,9 @@ class Record:
     qp_ms: float | None = None
     """SCP only: time in the QP solver."""
     gp_ms: float | None = None
-    """SCP only: time in the GP queries."""
+    """SCP only: time in the GP queries (linearisations and curvature)."""
+    other_ms: float | None = None
+    """SCP only: the rest of the step (`Plan.time_other`: building the QP data, glue)."""
 
 
 def _num(v) -> float | None:
@@ -82,6 +86,7 @@ def _base_row(mode: str, name: str, H: int, N: int, recs: list[Record]) -> dict:
         iterations_median=_median([r.iterations for r in recs]),
         qp_ms_median=_median([r.qp_ms for r in recs]) if scp else None,
         gp_ms_median=_median([r.gp_ms for r in recs]) if scp else None,
+        other_ms_median=_median([r.other_ms for r in recs]) if scp else None,
         objective_gap_median=None,
         merit_median=_median([r.phi for r in recs]),
         statuses={s: sum(r.status == s for r in recs) for s in sorted({r.status for r in recs})},
@@ -90,9 +95,14 @@ def _base_row(mode: str, name: str, H: int, N: int, recs: list[Record]) -> dict:
     )
 
 
+def _gap(scp_phi: float, ipopt_phi: float) -> float:
+    """The objective gap (SCP phi - IPOPT phi) / max(1, |IPOPT phi|): negative = the SCP is better."""
+    return (scp_phi - ipopt_phi) / max(1.0, abs(ipopt_phi))
+
+
 def _ipopt_fields(recs: list[Record], native_phi: dict[int, float]) -> dict:
-    """The objective gap (native phi - IPOPT phi) / max(1, |IPOPT phi|): negative = the SCP is better."""
-    gaps = _relative_to_native(recs, native_phi, lambda phi, native: (native - phi) / max(1.0, abs(phi)))
+    """The native SCP's objective gap to IPOPT (`_gap`) over the problems IPOPT solved."""
+    gaps = _relative_to_native(recs, native_phi, lambda phi, native: _gap(native, phi))
     return dict(
         objective_gap_median=_median(gaps),
         objective_gap_min=float(min(gaps)) if gaps else None,
@@ -106,10 +116,13 @@ def _ipopt_fields(recs: list[Record], native_phi: dict[int, float]) -> dict:
 
 def rows_for(mode: str, H: int, N: int, records: dict[str, list[Record]], build_s: float | None) -> list[dict]:
     """One row per solver with records: medians, the 90th percentile of the wall time, statuses,
-    the per-problem records; ratios to the native backend; cvxpy's largest relative merit
-    difference from native; IPOPT's objective gap and its build time."""
+    the per-problem records; ratios to the native default; every other SCP row's merit relative
+    to native's (median, and cvxpy's largest difference); each SCP row's objective gap to IPOPT
+    (`objective_gap_median`; on the ipopt row: the native default's, with its spread and counts)
+    and IPOPT's build time."""
     native = records.get("native", [])
     native_phi = {r.problem: r.phi for r in native}
+    ipopt_phi = {r.problem: r.phi for r in records.get("ipopt", [])}
     native_ms = _median([r.ms for r in native])
     native_cpu = _median([r.cpu_ms for r in native])
     rows = []
@@ -123,6 +136,11 @@ def rows_for(mode: str, H: int, N: int, records: dict[str, list[Record]], build_
                                           if row["step_cpu_ms_median"] and native_cpu else None)
         if name == KAPPA_SOLVER:
             row["kappa"] = DEFAULT_KAPPA
+        if name not in ("native", "ipopt"):
+            row["merit_vs_native_median"] = _median(_relative_to_native(
+                recs, native_phi, lambda phi, native: (phi - native) / max(1.0, abs(native))))
+        if name != "ipopt" and ipopt_phi:
+            row["objective_gap_median"] = _median(_relative_to_native(recs, ipopt_phi, _gap))
         if name == "cvxpy":
             diffs = _relative_to_native(recs, native_phi, lambda phi, native: abs(phi - native) / max(1.0, abs(native)))
             row["merit_vs_native_max"] = float(max(diffs)) if diffs else None
@@ -130,3 +148,43 @@ def rows_for(mode: str, H: int, N: int, records: dict[str, list[Record]], build_
             row.update(_ipopt_fields(recs, native_phi), build_s=build_s)
         rows.append(row)
     return rows
+
+
+@dataclasses.dataclass(frozen=True)
+class GrowthFit:
+    """time ~ c * x^exponent fitted to one solver's median times along one axis."""
+
+    mode: str
+    backend: str
+    axis: str
+    """'N' (at H = `H`) or 'H' (at N = `N`)."""
+    at: int
+    """The other axis' fixed value."""
+    exponent: float
+    """The least-squares slope of log(median ms) on log(x)."""
+    points: tuple[tuple[int, float], ...]
+    """(x, median ms) the fit used."""
+
+
+def growth_exponent(x, y) -> float:
+    """Slope a of the least-squares line log y = log c + a log x (needs two distinct x, y > 0)."""
+    lx, ly = np.log(np.asarray(x, float)), np.log(np.asarray(y, float))
+    if lx.size < 2 or np.ptp(lx) == 0:
+        raise ValueError("growth_exponent needs at least two distinct x")
+    return float(np.polyfit(lx, ly, 1)[0])
+
+
+def growth_fits(rows: list[dict], H: int, N: int) -> list[GrowthFit]:
+    """Per mode and solver: time ~ N^a over the rows at horizon H, and time ~ H^b over the rows at
+    data size N, from each row's median wall time (axes with fewer than two rows are left out)."""
+    fits = []
+    keys = dict.fromkeys((r["mode"], r["backend"]) for r in rows)
+    for mode, backend in keys:
+        for axis, fixed, at in (("N", "H", H), ("H", "N", N)):
+            pts = sorted((r[axis], r["step_ms_median"]) for r in rows
+                         if r["mode"] == mode and r["backend"] == backend and r[fixed] == at
+                         and r["step_ms_median"] is not None and r["step_ms_median"] > 0)
+            if len({x for x, _ in pts}) < 2:
+                continue
+            fits.append(GrowthFit(mode, backend, axis, at, growth_exponent(*zip(*pts)), tuple(pts)))
+    return fits
