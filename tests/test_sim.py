@@ -279,3 +279,18 @@ def test_a_scenario_of_your_own_runs_and_a_plain_reset_keeps_it():
         Phase("learning", "robot", "ucb", 5, True)
     with pytest.raises(TypeError, match="must be a Scenario"):
         Simulation(SimConfig(), scenario="online-al")
+
+
+@pytest.mark.parametrize("scenario", ["oed", "online-al"])
+def test_learning_only_ends_after_the_learning_phase_with_the_same_steps(scenario):
+    """The run stops after learning, and up to there it is the full run's, step for step."""
+    full = Simulation(SimConfig(scenario=scenario, seed=2, **SHORT))
+    short = Simulation(SimConfig(scenario=scenario, seed=2, learning_only=True, **SHORT))
+    short.run()
+    assert [p.name for p in short.scenario.phases] == ["initial", "learning"]
+    assert {r.phase for r in short.records} == {"initial", "learning"}
+    full.run(max_steps=len(short.records))
+    np.testing.assert_array_equal([(r.x, r.y, r.a, r.alpha) for r in short.records],
+                                  [(r.x, r.y, r.a, r.alpha) for r in full.records])
+    metrics = short.metrics()
+    assert metrics["races"] == {} and set(metrics["safety"]) <= {"initial", "learning"}

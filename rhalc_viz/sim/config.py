@@ -9,7 +9,7 @@ from typing import get_args
 
 from ..car import CarParams, GPInputs
 from ..control import DEFAULT_ALLOWANCE_SPEED, DEFAULT_KAPPA, Backend, Objective, SCPParams
-from .scenarios import ScenarioName
+from .scenarios import Scenario, ScenarioName, make_scenario
 
 GAMMA_RANGE = (0.0, 100.0)
 """gamma of the `gamma` command (and the app's slider)."""
@@ -40,6 +40,9 @@ class SimConfig:
     """Information weight while learning (default: the scenario's, 10 or 0)."""
     steps: int | None = None
     """Learning steps (default: the scenario's, 50 or 100)."""
+    learning_only: bool = False
+    """End the run after the learning phase, without the races: Table I and the learning phase's
+    safety and timing in about half the time (studies of the learning itself)."""
     objective: Objective = "logdet"
     """Information term: logdet (the paper's exact entropy), marginal, variance or none."""
     v_ref: float = 1.0
@@ -85,6 +88,11 @@ class SimConfig:
     entropy (greedy log det), so the per-step time stays bounded in long runs."""
     scp: SCPParams = SCPParams()
     """SCP parameters."""
+
+    def make_scenario(self) -> Scenario:
+        """The run's phases: the scenario with this config's track, gamma, steps and learning_only."""
+        return make_scenario(self.scenario, track=self.track, gamma=self.gamma, steps=self.steps,
+                             learning_only=self.learning_only)
 
     def __post_init__(self) -> None:
         for name, choices in (("scenario", ScenarioName), ("objective", Objective), ("backend", Backend),

@@ -71,8 +71,19 @@ def make_scenario(
     track: str | None = None,
     gamma: float | None = None,
     steps: int | None = None,
+    learning_only: bool = False,
 ) -> Scenario:
-    """The scenario `name`, with optional overrides of its learning track, gamma and learning steps."""
+    """The scenario `name`, with optional overrides of its learning track, gamma and learning steps;
+    `learning_only` ends it after the learning phase."""
+    scenario = _scenario(name, track, gamma, steps)
+    if not learning_only or name == "race":
+        return scenario
+    names = [p.name for p in scenario.phases]
+    return dataclasses.replace(scenario, description=scenario.description + "; here it ends after the learning phase",
+                               phases=scenario.phases[: names.index("learning") + 1])
+
+
+def _scenario(name, track, gamma, steps) -> Scenario:
     if name in ("oed", "random"):
         learn = Phase(
             "learning",

@@ -96,8 +96,7 @@ class Simulation:
         if scenario is not None and not isinstance(scenario, Scenario):
             raise TypeError(f"scenario must be a Scenario (or None for config.scenario), got {type(scenario).__name__}")
         self.config = config
-        self.scenario: Scenario = scenario if scenario is not None else make_scenario(
-            config.scenario, track=config.track, gamma=config.gamma, steps=config.steps)
+        self.scenario: Scenario = scenario if scenario is not None else config.make_scenario()
         for phase in self.scenario.phases:
             if phase.track is not None:
                 self.track_named(phase.track)
