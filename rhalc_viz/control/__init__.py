@@ -1,6 +1,7 @@
 """The controller: RHALC by sequential convex programming (`controller`), what it optimises and
 returns (`config`), the uncertainty-aware track margins (`margins`), the convex subproblem and its
-two QP backends (`qp`), and the pure-pursuit pilot (`pilot`)."""
+two QP backends (`qp`), the information term's curvature in it (`curvature`), and the pure-pursuit
+pilot (`pilot`)."""
 
 from .config import (
     DEFAULT_ALLOWANCE_SPEED,
@@ -14,6 +15,7 @@ from .config import (
     SCPParams,
 )
 from .controller import Controller, trust_update
+from .curvature import Curvature
 from .margins import position_covariance
 
 __all__ = [
@@ -23,6 +25,7 @@ __all__ = [
     "Backend",
     "Controller",
     "ControllerConfig",
+    "Curvature",
     "Mode",
     "Objective",
     "Plan",

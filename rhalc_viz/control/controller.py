@@ -8,7 +8,9 @@ over the inputs u_k of the horizon, with the GP-mean dynamics
 x_{k+1} = x_k + mu_x(x_p,k), y_{k+1} = y_k + mu_y(x_p,k), theta_{k+1} = theta_k + mu_theta(x_a,k),
 v_{k+1} = v_k + dt a_k, the input bounds as hard constraints and the speed bounds and the track
 half-planes (or, in OED, the area box) as exact penalties. Each SCP iteration linearises the GP
-means and the information terms around the nominal rollout and solves one QP (see `_qp`).
+means and the information terms around the nominal rollout, adds the information term's
+PSD-projected Hessian (`curvature`), and solves one QP (see `qp`). `ControllerConfig.max_iterations`
+caps the iterations per step (real-time mode).
 """
 
 from __future__ import annotations
@@ -22,8 +24,8 @@ import numpy as np
 
 from ..car import ACCEL, STEER, CarParams, feature_speed
 from ..models.dynamics import DynamicsModels
-from .curvature import psd_factor
 from .config import Backend, ControllerConfig, Objective, Plan, SCPParams
+from .curvature import psd_factor
 from .margins import PenalisedRows, penalised_rows, position_covariance
 from .pilot import pursuit_inputs
 from .qp import BACKENDS, QPData, model_objective
