@@ -67,6 +67,8 @@ class Run:
 
     out: Path = Path("out/run")
     """Folder for the four result files."""
+    record: bool = True
+    """Also write replay.npz, what `replay` shows of every step (--no-record for huge sweeps)."""
     sim: SimOptions = _SimFields()
     """The run."""
 
@@ -83,6 +85,34 @@ class Reproduce:
     """Folder for the runs, table.md, table.json and the figures; finished runs are not redone."""
     kappas: tuple[float, ...] = ()
     """More kappa values for the safety ablation (0 and the default are always run)."""
+    scheduler: str | None = None
+    """Run on the Dask cluster of this scheduler (tcp://HOST:PORT) instead of --jobs local processes."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Sweep:
+    """A grid of run settings x seeds, then every metric per cell against a baseline (sweep.md,
+    sweep.json) and a figure per axis; in local processes or on a Dask cluster."""
+
+    grid: tuple[str, ...] = ()
+    """Axes NAME=V1,V2,...: any run option (gamma=0,1,10 kappa=0,4 objective=logdet,marginal
+    scp.rho0=0.1,0.2); added to --grid-file's."""
+    grid_file: Path | None = None
+    """A TOML study: seeds = N, [fixed], [grid] (a list of values per axis), [baseline]; e.g.
+    studies/objective_horizon.toml."""
+    fixed: tuple[str, ...] = ()
+    """Settings NAME=VALUE of every run (scenario=online-al steps=50)."""
+    baseline: tuple[str, ...] = ()
+    """NAME=VALUE on some axes: each cell is compared with the cell of these values (default: the
+    first value of every axis)."""
+    seeds: int | None = None
+    """Seeds per cell (default: the file's, else 10)."""
+    jobs: int = 2
+    """Parallel local processes."""
+    scheduler: str | None = None
+    """Run on the Dask cluster of this scheduler (tcp://HOST:PORT) instead of --jobs local processes."""
+    out: Path = Path("out/sweep")
+    """Folder for the runs, sweep.json, sweep.md and the figures; finished runs are not redone."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,16 +122,35 @@ class Bench:
     out: Path = Path("out/bench")
     """Folder for bench.json."""
     quick: bool = False
-    """Fewer problems per configuration (a minute instead of several)."""
+    """Fewer problems per configuration (about 5 minutes on 2 cores instead of 10-25)."""
     soak: bool = False
     """Instead: 5000 steps of online learning, per-step time at the start and end, memory."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Replay:
+    """Look back at finished runs in the web app: one run folder to replay, two to compare."""
+
+    folders: tyro.conf.Positional[tuple[Path, ...]]
+    """Run folders written by `run` (with its replay.npz): one, or two on the same tracks."""
+    export: Path | None = None
+    """Instead of serving: write a static folder (viser's client, recording.viser, README.md) that
+    plays in a browser from any static file server."""
+    host: str = "127.0.0.1"
+    """Interface to bind; the default is reachable from this machine only."""
+    port: int = 8080
+    """Port of the web app."""
+    speed: float = 1.0
+    """Playback speed: simulated seconds per wall-clock second (also of the exported recording)."""
 
 
 Command = Union[
     Annotated[Serve, tyro.conf.subcommand("serve")],
     Annotated[Run, tyro.conf.subcommand("run")],
     Annotated[Reproduce, tyro.conf.subcommand("reproduce")],
+    Annotated[Sweep, tyro.conf.subcommand("sweep")],
     Annotated[Bench, tyro.conf.subcommand("bench")],
+    Annotated[Replay, tyro.conf.subcommand("replay")],
 ]
 
 
@@ -118,7 +167,7 @@ def _check_track(name: str | None) -> None:
     Track.from_name(name)  # raises a TrackFileError / ValueError that names the problem
 
 
-SUBCOMMANDS = ("serve", "run", "reproduce", "bench")
+SUBCOMMANDS = ("serve", "run", "reproduce", "sweep", "bench", "replay")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -152,14 +201,19 @@ def _dispatch(cmd) -> None:
         _check_track(config.track)
         from .experiments.run import run_scenario
 
-        metrics = run_scenario(config, cmd.out, progress=True)
+        metrics = run_scenario(config, cmd.out, progress=True, record=cmd.record)
         _print_summary(metrics, cmd.out)
     elif isinstance(cmd, Reproduce):
         if cmd.seeds < 1 or cmd.jobs < 1:
             raise ValueError("--seeds and --jobs must be >= 1")
         from .experiments.reproduce import reproduce
 
-        reproduce(cmd.seeds, cmd.jobs, cmd.out, kappas=cmd.kappas)
+        reproduce(cmd.seeds, cmd.jobs, cmd.out, kappas=cmd.kappas, scheduler=cmd.scheduler)
+    elif isinstance(cmd, Sweep):
+        from .experiments.sweep import Study, sweep
+
+        study = Study.from_options(cmd.grid, cmd.fixed, cmd.baseline, cmd.seeds, cmd.grid_file)
+        sweep(study, cmd.out, jobs=cmd.jobs, scheduler=cmd.scheduler)
     elif isinstance(cmd, Bench):
         if cmd.soak:
             from .experiments.soak import soak
@@ -169,6 +223,26 @@ def _dispatch(cmd) -> None:
         from .experiments.bench import bench
 
         bench(cmd.out, quick=cmd.quick)
+    elif isinstance(cmd, Replay):
+        _replay(cmd)
+
+
+def _replay(cmd: Replay) -> None:
+    if not 1 <= len(cmd.folders) <= 2:
+        raise ValueError(f"replay takes one run folder, or two to compare; got {len(cmd.folders)}")
+    if not 0 < cmd.port < 65536:
+        raise ValueError(f"--port must be in 1..65535, got {cmd.port}")
+    if not cmd.speed > 0:
+        raise ValueError(f"--speed must be > 0, got {cmd.speed}")
+    from .sim.replay import Replay as RecordedRun
+
+    runs = [RecordedRun.load(folder) for folder in cmd.folders]  # a ValueError names the file
+    from .viewer import export_replay, serve_replay
+
+    if cmd.export is not None:
+        print(f"wrote {export_replay(runs, cmd.export, speed=cmd.speed)}")
+        return
+    serve_replay(runs, host=cmd.host, port=cmd.port, speed=cmd.speed)
 
 
 def _print_summary(metrics: dict, out: Path) -> None:

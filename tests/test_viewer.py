@@ -283,3 +283,36 @@ def test_a_non_loopback_host_warns(capsys):
     quiet = ViewerApp(SimConfig(scenario="online-noal", track="ucb"), port=0).start()
     quiet.stop()
     assert "warning" not in capsys.readouterr().err
+
+
+def test_max_iterations_from_gui_caps_the_scp(app):
+    app.panel.max_iterations.value = 2
+    step_once(app)
+    assert app.snapshot().max_iterations == 2 == app.sim.controller_config().max_iterations
+    app.panel.max_iterations.value = 0  # until converged
+    step_once(app)
+    assert app.snapshot().max_iterations is None and app.sim.controller_config().max_iterations is None
+
+
+def test_an_uploaded_track_is_read_as_the_cli_reads_it(tmp_path, capsys):
+    """The panel's error is the CLI's line for the same file, naming the file as uploaded."""
+    from rhalc_viz.cli import main
+    from rhalc_viz.track import TrackFileError
+    from rhalc_viz.viewer._gui import save_uploaded_track
+
+    bad = tmp_path / "bad.csv"
+    bad.write_text("x_m,y_m\n1,2\n")
+    with pytest.raises(SystemExit):
+        main(["run", "--track", str(bad), "--out", str(tmp_path / "out")])
+    cli = capsys.readouterr().err.strip().removeprefix("rhalc-viz: error: ")
+    uploads = tmp_path / "uploads"
+    uploads.mkdir()
+    with pytest.raises(TrackFileError) as err:
+        save_uploaded_track("bad.csv", bad.read_bytes(), uploads)
+    assert str(err.value) == cli.replace(str(bad), "bad.csv")
+    assert list(uploads.iterdir()) == []  # nothing left behind
+    with pytest.raises(ValueError, match=r"^\.\./notes\.txt: unknown track file suffix"):  # the name as sent
+        save_uploaded_track("../notes.txt", b"hello", uploads)
+    ucb = Path(__file__).resolve().parents[1] / "tracks" / "ucb.toml"
+    path = save_uploaded_track("../my ucb.toml", ucb.read_bytes(), uploads)
+    assert path.parent.parent == uploads and path.name == "my_ucb.toml"

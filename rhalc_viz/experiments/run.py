@@ -1,4 +1,4 @@
-"""One headless run: a scenario in, four files out (pure: config in, files out)."""
+"""One headless run: a scenario in, four files (and the replay) out (pure: config in, files out)."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import numpy as np
 
 from ..files import atomic_write, jsonable, write_json
 from ..sim.config import SimConfig
+from ..sim.replay import REPLAY_FILE, ReplayRecorder
 from ..sim.scenarios import PHASE_COLOURS
 from ..sim.simulation import Simulation, StepRecord
 
@@ -20,14 +21,18 @@ TRAJECTORY_COLUMNS = (
 )
 
 
-def run_scenario(config: SimConfig, out: str | Path, progress: bool = False) -> dict:
-    """Run `config` to the end and write metrics.json, dataset.npz, trajectory.csv, trajectory.png.
+def run_scenario(config: SimConfig, out: str | Path, progress: bool = False, *, record: bool = True) -> dict:
+    """Run `config` to the end and write metrics.json, dataset.npz, trajectory.csv, trajectory.png,
+    and with `record` replay.npz (`sim.replay`: what `python app.py replay` shows of every step).
 
     metrics.json is written last, so its presence marks a finished run.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     sim = Simulation(config)
+    recorder = ReplayRecorder(sim.snapshot()) if record else None
+    if not record:
+        (out / REPLAY_FILE).unlink(missing_ok=True)  # a replay of an earlier run would not match
     bar = None
     if progress:
         from tqdm import tqdm
@@ -35,6 +40,8 @@ def run_scenario(config: SimConfig, out: str | Path, progress: bool = False) -> 
         bar = tqdm(total=None, desc=f"{config.scenario} seed {config.seed}", unit="step", leave=False)
 
     def tick(s: Simulation) -> None:
+        if recorder is not None:
+            recorder.add(s.snapshot())
         if bar is not None:
             bar.update(1)
             bar.set_postfix(phase=s.phase.name, data=len(s.data), crashes=len(s.crashes), refresh=False)
@@ -49,6 +56,8 @@ def run_scenario(config: SimConfig, out: str | Path, progress: bool = False) -> 
     sim.data.save(out / "dataset.npz")
     write_trajectory_csv(sim.records, out / "trajectory.csv")
     plot_trajectory(sim, out / "trajectory.png")
+    if recorder is not None:
+        recorder.save(out / REPLAY_FILE)
     write_json(out / "metrics.json", metrics)
     return metrics
 

@@ -120,9 +120,10 @@ class ViewerApp:
                 raise OSError(f"port {self._port} on {self.host} is in use; choose another with --port")
             self.server.scene.set_up_direction("+z")
             self.scene = SceneLayers(self.server, self.snapshot().car)
-            self.scene.on_track_change = self._aim_cameras
+            self.cameras = Cameras(self.server, lambda: self.scene.track_points, self.report_error)
+            self.scene.on_track_change = self.cameras.aim_all
             self.panel = ControlPanel(self)
-            self.server.on_client_connect(self._on_connect)
+            self.server.on_client_connect(self.cameras.on_connect)
             with self.server.atomic():
                 self.scene.update(self.snapshot())
             self._render_thread = threading.Thread(target=self._render_loop, name="rhalc-render", daemon=True)
@@ -164,42 +165,6 @@ class ViewerApp:
         self.stop()
 
     # ------------------------------------------------------------------ clients and errors
-
-    def _on_connect(self, client: viser.ClientHandle) -> None:
-        """Aim a new tab's camera at the track once its canvas size is known."""
-        aimed = threading.Event()
-
-        def first_camera_message(camera) -> None:
-            if aimed.is_set():
-                return
-            aimed.set()
-            try:
-                self._aim(client)
-            except Exception as exc:
-                self.report_error(f"aiming the camera: {exc}", client=client, count="callback_errors")
-
-        client.camera.on_update(first_camera_message)
-
-    def _aim(self, client: viser.ClientHandle) -> None:
-        camera = client.camera
-        try:
-            width, height = camera.image_width, camera.image_height
-        except AssertionError:  # no camera message from this client yet
-            width, height = 1400, 900
-        position, look_at = geo.bounds_camera(
-            self.scene.track_points, aspect=width / max(height, 1),
-            panel_fraction=min(0.5, PANEL_PX / max(width, 1)),
-        )
-        camera.position = position  # moves look_at along with it, so set look_at second
-        camera.look_at = look_at
-
-    def _aim_cameras(self, position: np.ndarray, look_at: np.ndarray) -> None:
-        """Point the initial camera, and every connected client's, at a newly drawn track."""
-        cam = self.server.initial_camera
-        cam.look_at = look_at
-        cam.position = position
-        for client in self.server.get_clients().values():
-            self._aim(client)
 
     def report_error(self, message: str, client: viser.ClientHandle | None = None,
                      count: str | None = "callback_errors") -> None:
@@ -258,6 +223,53 @@ class ViewerApp:
                 if self.render_errors <= 5 or self.render_errors % 100 == 0:
                     self.report_error(f"render: {type(exc).__name__}: {exc}", count="render_errors")
                 time.sleep(0.5)
+
+
+class Cameras:
+    """Aims each new tab's camera, and every tab's when a new track is drawn, at the box around
+    `points()` (the scene's track), keeping the control panel's width clear."""
+
+    def __init__(self, server: viser.ViserServer, points, report_error) -> None:
+        self.server = server
+        self.points = points
+        self.report_error = report_error
+        """`ViewerApp.report_error`-like: (message, client=..., count=...)."""
+
+    def on_connect(self, client: viser.ClientHandle) -> None:
+        """Aim a new tab's camera at the track once its canvas size is known."""
+        aimed = threading.Event()
+
+        def first_camera_message(camera) -> None:
+            if aimed.is_set():
+                return
+            aimed.set()
+            try:
+                self.aim(client)
+            except Exception as exc:
+                self.report_error(f"aiming the camera: {exc}", client=client, count="callback_errors")
+
+        client.camera.on_update(first_camera_message)
+
+    def aim(self, client: viser.ClientHandle) -> None:
+        camera = client.camera
+        try:
+            width, height = camera.image_width, camera.image_height
+        except AssertionError:  # no camera message from this client yet
+            width, height = 1400, 900
+        position, look_at = geo.bounds_camera(
+            self.points(), aspect=width / max(height, 1),
+            panel_fraction=min(0.5, PANEL_PX / max(width, 1)),
+        )
+        camera.position = position  # moves look_at along with it, so set look_at second
+        camera.look_at = look_at
+
+    def aim_all(self, position: np.ndarray, look_at: np.ndarray) -> None:
+        """Point the initial camera, and every connected client's, at a newly drawn track."""
+        cam = self.server.initial_camera
+        cam.look_at = look_at
+        cam.position = position
+        for client in self.server.get_clients().values():
+            self.aim(client)
 
 
 def _check_port_free(host: str, port: int) -> None:

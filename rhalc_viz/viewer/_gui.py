@@ -14,6 +14,8 @@ import dataclasses
 import functools
 import json
 import math
+import re
+import sys
 import tempfile
 import threading
 import time
@@ -25,12 +27,12 @@ import viser
 
 from ..files import jsonable
 from ..sim.commands import OBJECTIVES
-from ..sim.config import GAMMA_RANGE, HORIZON_RANGE, KAPPA_RANGE, V_REF_RANGE, SimConfig
+from ..sim.config import GAMMA_RANGE, HORIZON_RANGE, KAPPA_RANGE, MAX_ITERATIONS_RANGE, V_REF_RANGE, SimConfig
 from ..sim.loop import SPEED_RANGE, SPEEDS, speed_label
 from ..sim.scenarios import SCENARIO_NAMES
 from ..sim.snapshot import Snapshot
-from ..track import available_tracks
-from ._scene import LAYERS, LAYERS_OFF
+from ..track import Track, TrackFileError, available_tracks
+from ._scene import layer_toggles
 from ._views import LivePlots, ModelPicture, status_table
 
 if TYPE_CHECKING:
@@ -63,6 +65,38 @@ def round_sig(x: float, digits: int = 3) -> float:
     if x == 0 or not math.isfinite(x):
         return x
     return round(x, digits - 1 - int(math.floor(math.log10(abs(x)))))
+
+
+def save_uploaded_track(name: str, content: bytes, folder: Path) -> Path:
+    """Write an uploaded track file into a new subfolder of `folder` and read it as the CLI does
+    (`Track.from_file`). Its errors (a `TrackFileError`, or the ValueError the CLI prints) have the
+    CLI's text, naming the file as the browser sent it, not where it lies."""
+    safe = re.sub(r"[^A-Za-z0-9._-]", "_", Path(name).name).lstrip(".") or "track"
+    slot = Path(tempfile.mkdtemp(prefix="upload-", dir=folder))
+    path = slot / safe
+    path.write_bytes(content)
+    shown = name or safe
+    try:
+        Track.from_file(path)
+    except TrackFileError as exc:
+        _discard(path)
+        raise _renamed(exc, path, shown) from None
+    except (ValueError, UnicodeDecodeError) as exc:  # what the CLI would print as its one line
+        _discard(path)
+        raise ValueError(str(exc).replace(str(path), shown)) from None
+    return path
+
+
+def _discard(path: Path) -> None:
+    path.unlink(missing_ok=True)
+    path.parent.rmdir()
+
+
+def _renamed(exc: TrackFileError, path: Path, name: str) -> TrackFileError:
+    """The same error, with the uploaded file's own name where it names the file."""
+    return TrackFileError(exc.what.replace(str(path), name), exc.expected.replace(str(path), name),
+                          file=None if exc.file is None else exc.file.replace(str(path), name),
+                          line=exc.line, field=exc.field)
 
 
 def clamp(x: float, lo: float, hi: float) -> float:
@@ -113,6 +147,11 @@ class ControlPanel:
         self.track = gui.add_dropdown("Track", self.track_options,
                                       initial_value=config.track or self.track_options[0],
                                       hint="Changing it restarts the run.")
+        self.track_upload = gui.add_upload_button(
+            "Upload a track (.csv / .toml)", icon=viser.Icon.UPLOAD, mime_type=".csv,.toml",
+            hint="An F1TENTH / TUM centre-line CSV or a TOML segment list, checked as --track FILE is; "
+                 "the run restarts on it.")
+        self.track_note = gui.add_markdown("")
 
     def _add_controller_inputs(self, gui: viser.GuiApi, snap: Snapshot) -> None:
         self.gamma = gui.add_number("gamma", round_sig(snap.gamma), min=GAMMA_RANGE[0], max=GAMMA_MAX, step=0.0001,
@@ -132,6 +171,10 @@ class ControlPanel:
         )
         self.v_ref = gui.add_slider("v_ref (m/s)", *V_REF_RANGE, 0.05, float(snap.v_ref))
         self.horizon = gui.add_slider("horizon H", *HORIZON_RANGE, 1, int(np.clip(snap.horizon, *HORIZON_RANGE)))
+        self.max_iterations = gui.add_slider(
+            "max SCP iterations", *MAX_ITERATIONS_RANGE, 1, snap.max_iterations or 0,
+            hint="Real-time mode: at most this many SCP iterations per step (0 = until converged).",
+        )
 
     def _add_tabs(self, gui: viser.GuiApi) -> None:
         tabs = gui.add_tab_group()
@@ -141,7 +184,7 @@ class ControlPanel:
             self.model_picture = ModelPicture(gui)
             gui.add_markdown("Redrawn every 2 s. White: initial data; pink: collected while learning.")
         with tabs.add_tab("Layers", viser.Icon.STACK_2):
-            self.layers = {name: gui.add_checkbox(label, name not in LAYERS_OFF) for name, label in LAYERS.items()}
+            self.layers = layer_toggles(gui)
         with tabs.add_tab("Data", viser.Icon.DOWNLOAD):
             self.download_data = gui.add_button("Download dataset (.npz)", icon=viser.Icon.DOWNLOAD)
             self.download_metrics = gui.add_button("Download metrics (.json)", icon=viser.Icon.DOWNLOAD)
@@ -181,6 +224,7 @@ class ControlPanel:
         self.speed.on_update(g(self._on_speed))
         self.scenario.on_update(g(self._on_restart))
         self.track.on_update(g(self._on_restart))
+        self.track_upload.on_upload(g(self._on_track_upload))
         self.gamma.on_update(g(self._on_gamma))
         self.gamma_scale.on_update(g(self._on_gamma_scale))
         self.learning.on_update(g(self._on_learning))
@@ -188,6 +232,7 @@ class ControlPanel:
         self.kappa.on_update(g(self._on_kappa))
         self.v_ref.on_update(g(self._on_v_ref))
         self.horizon.on_update(g(self._on_horizon))
+        self.max_iterations.on_update(g(self._on_max_iterations))
         for name, box in self.layers.items():
             box.on_update(g(functools.partial(self._on_layer, name)))
         self.download_data.on_click(g(self._on_download_data))
@@ -231,6 +276,21 @@ class ControlPanel:
             raise
         self._restart(config)
 
+    def _on_track_upload(self, event: viser.GuiEvent) -> None:
+        """Read the uploaded track as the CLI reads --track FILE; a bad file is one line in the panel."""
+        upload = self.track_upload.value
+        try:
+            path = save_uploaded_track(upload.name, upload.content, Path(self._tmp.name))
+        except ValueError as exc:  # TrackFileError too
+            self.track_note.content = f"**Not loaded:** `{exc}`"
+            print(f"rhalc viewer: track upload: {exc}", file=sys.stderr)
+            return
+        self.track_note.content = f"Loaded **{upload.name}**."
+        self.track_options = (*self.track_options, str(path))
+        self.track.options = self.track_options
+        self._set(self.track, str(path))
+        self._restart(self.config_for(self.scenario.value, str(path)))
+
     def config_for(self, scenario: str, track: str) -> SimConfig:
         """The configuration of a restart from the panel: the current settings, a new scenario and track.
 
@@ -251,6 +311,7 @@ class ControlPanel:
             v_ref=float(clamp(self.v_ref.value, *V_REF_RANGE)),
             kappa=float(clamp(self.kappa.value, *KAPPA_RANGE)),
             horizon=int(clamp(self.horizon.value, *HORIZON_RANGE)),
+            max_iterations=int(clamp(self.max_iterations.value, *MAX_ITERATIONS_RANGE)) or None,
         )
 
     def _restart(self, config: SimConfig | None) -> None:
@@ -299,6 +360,12 @@ class ControlPanel:
         if h != self.horizon.value:
             self._set(self.horizon, h)
         self._post("horizon", h)
+
+    def _on_max_iterations(self, event: viser.GuiEvent) -> None:
+        k = int(round(clamp(self.max_iterations.value, *MAX_ITERATIONS_RANGE)))
+        if k != self.max_iterations.value:
+            self._set(self.max_iterations, k)
+        self._post("max_iterations", k)
 
     def _on_layer(self, name: str, event: viser.GuiEvent) -> None:
         self.app.scene.set_layer_visible(name, bool(self.layers[name].value))
@@ -351,6 +418,8 @@ class ControlPanel:
             self._set(self.v_ref, float(snap.v_ref))
         if idle("horizon", self.horizon) and self.horizon.value != snap.horizon:
             self._set(self.horizon, int(np.clip(snap.horizon, *HORIZON_RANGE)))
+        if idle("max_iterations", self.max_iterations) and self.max_iterations.value != (snap.max_iterations or 0):
+            self._set(self.max_iterations, snap.max_iterations or 0)
         config = snap.config
         if idle("reset", self.scenario, self.track):
             if self.scenario.value != config.scenario:

@@ -38,6 +38,12 @@ LAYERS = {
 LAYERS_OFF = ("constraints",)
 """Layers hidden until switched on."""
 
+
+def layer_toggles(gui: viser.GuiApi) -> dict:
+    """One checkbox per layer (LAYERS), ticked when the layer starts visible: the live and replay panels'."""
+    return {name: gui.add_checkbox(label, name not in LAYERS_OFF) for name, label in LAYERS.items()}
+
+
 CAR_BOX_HEIGHT = 0.08
 """Height of the box drawn for the car when the mesh is missing (m)."""
 
@@ -56,21 +62,35 @@ COLOUR_CONSTRAINT = (255, 90, 0)
 COLOUR_DATA_INITIAL = (60, 190, 230)
 COLOUR_DATA_COLLECTED = (240, 40, 150)
 COLOUR_CRASH = (200, 0, 0)
+COLOUR_CAR = (30, 110, 220)
+"""The car's box when the mesh is missing."""
 
 
 class SceneLayers:
-    """All scene nodes of the app, drawn from snapshots only; `update()` runs on the render thread only."""
+    """All scene nodes of the app, drawn from snapshots only; `update()` runs on the render thread only.
 
-    def __init__(self, server: viser.ViserServer, car: CarParams = CarParams()) -> None:
+    A second run in the same scene (the replay's comparison) takes a `prefix` for its node names and
+    a `colour` for its trail and car (a box of that colour); by default the trail is coloured by
+    phase and the car is the mesh.
+    """
+
+    def __init__(self, server: viser.ViserServer, car: CarParams = CarParams(), *, prefix: str = "",
+                 colour: tuple[int, int, int] | None = None) -> None:
+        if prefix and not prefix.startswith("/"):
+            raise ValueError(f"prefix must be a scene path like '/b', got {prefix!r}")
         self.server = server
+        self.prefix = prefix
+        self.colour = colour
         scene = server.scene
         # A flat, top-down scene: no shadows and no environment map, which also keeps software
         # WebGL (headless Chromium, machines without a GPU) at interactive frame rates.
         scene.configure_default_lights(enabled=True, cast_shadow=False)
         scene.configure_environment_map(hdri=None)
-        self.layers = {name: scene.add_frame(f"/{name}", show_axes=False, visible=name not in LAYERS_OFF)
+        if prefix:
+            scene.add_frame(prefix, show_axes=False)
+        self.layers = {name: scene.add_frame(f"{prefix}/{name}", show_axes=False, visible=name not in LAYERS_OFF)
                        for name in LAYERS}
-        self.grid = scene.add_grid("/grid", width=40.0, height=40.0, cell_size=0.5, section_size=2.0,
+        self.grid = scene.add_grid(f"{prefix}/grid", width=40.0, height=40.0, cell_size=0.5, section_size=2.0,
                                    cell_color=(225, 225, 225), section_color=(190, 190, 190),
                                    position=(0.0, 0.0, -0.002), shadow_opacity=0.0)
         self._add_track_and_car(scene, car)
@@ -100,35 +120,39 @@ class SceneLayers:
 
     def _add_track_and_car(self, scene: viser.SceneApi, car: CarParams) -> None:
         empty = np.zeros((1, 2, 3), dtype=np.float32)
-        self.border_left = scene.add_line_segments("/track/left", empty, COLOUR_BORDER, thickness=0.03)
-        self.border_right = scene.add_line_segments("/track/right", empty, COLOUR_BORDER, thickness=0.03)
-        self.centre = scene.add_line_segments("/track/centre", empty, COLOUR_CENTRE, thickness=0.015)
-        self.start_line = scene.add_line_segments("/track/start", empty, (20, 20, 20), thickness=0.04)
-        if CAR_GLB.exists():
-            self.car = scene.add_glb("/car/body", CAR_GLB.read_bytes())
-        else:  # a copy without the mesh: a plain box of the footprint
-            self.car = scene.add_box("/car/body", color=(30, 110, 220),
+        p = self.prefix
+        self.border_left = scene.add_line_segments(f"{p}/track/left", empty, COLOUR_BORDER, thickness=0.03)
+        self.border_right = scene.add_line_segments(f"{p}/track/right", empty, COLOUR_BORDER, thickness=0.03)
+        self.centre = scene.add_line_segments(f"{p}/track/centre", empty, COLOUR_CENTRE, thickness=0.015)
+        self.start_line = scene.add_line_segments(f"{p}/track/start", empty, (20, 20, 20), thickness=0.04)
+        self.car_is_mesh = CAR_GLB.exists() and self.colour is None
+        if self.car_is_mesh:
+            self.car = scene.add_glb(f"{p}/car/body", CAR_GLB.read_bytes())
+        else:  # a copy without the mesh, or a run of its own colour: a plain box of the footprint
+            self.car = scene.add_box(f"{p}/car/body", color=self.colour or COLOUR_CAR,
                                      dimensions=(car.length, car.width, CAR_BOX_HEIGHT),
                                      position=(0.0, 0.0, CAR_BOX_HEIGHT / 2))
 
     def _add_plan_and_data(self, scene: viser.SceneApi) -> None:
         empty = np.zeros((1, 2, 3), dtype=np.float32)
-        self.horizon_line = scene.add_line_segments("/horizon/line", empty, COLOUR_HORIZON, thickness=0.025,
+        p = self.prefix
+        horizon = self.colour or COLOUR_HORIZON
+        self.horizon_line = scene.add_line_segments(f"{p}/horizon/line", empty, horizon, thickness=0.025,
                                                     visible=False)
-        self.horizon_points = scene.add_point_cloud("/horizon/points", np.zeros((1, 3), np.float32),
-                                                    COLOUR_HORIZON, point_size=0.045, point_shape="circle",
+        self.horizon_points = scene.add_point_cloud(f"{p}/horizon/points", np.zeros((1, 3), np.float32),
+                                                    horizon, point_size=0.045, point_shape="circle",
                                                     precision="float32", visible=False)
-        self.sigma = scene.add_line_segments("/uncertainty/ellipses", empty, COLOUR_SIGMA, thickness=0.012,
+        self.sigma = scene.add_line_segments(f"{p}/uncertainty/ellipses", empty, COLOUR_SIGMA, thickness=0.012,
                                              visible=False)
-        self.reference = scene.add_point_cloud("/reference/points", np.zeros((1, 3), np.float32),
+        self.reference = scene.add_point_cloud(f"{p}/reference/points", np.zeros((1, 3), np.float32),
                                                COLOUR_REFERENCE, point_size=0.05, point_shape="diamond",
                                                precision="float32", visible=False)
-        self.constraints = scene.add_line_segments("/constraints/lines", empty, COLOUR_CONSTRAINT,
+        self.constraints = scene.add_line_segments(f"{p}/constraints/lines", empty, COLOUR_CONSTRAINT,
                                                    thickness=0.015, visible=False)
-        self.data = scene.add_point_cloud("/data/points", np.zeros((1, 3), np.float32), COLOUR_DATA_INITIAL,
+        self.data = scene.add_point_cloud(f"{p}/data/points", np.zeros((1, 3), np.float32), COLOUR_DATA_INITIAL,
                                           point_size=0.035, point_shape="circle", precision="float32",
                                           visible=False)
-        self.crashes = scene.add_point_cloud("/crashes/points", np.zeros((1, 3), np.float32), COLOUR_CRASH,
+        self.crashes = scene.add_point_cloud(f"{p}/crashes/points", np.zeros((1, 3), np.float32), COLOUR_CRASH,
                                              point_size=0.13, point_shape="sparkle", precision="float32",
                                              visible=False)
 
@@ -175,7 +199,6 @@ class SceneLayers:
             self._last_crashes = len(snap.crashes)
 
     def _draw_track(self, snap: Snapshot, key: str) -> None:
-        self.track_key = key
         self._clear_trail()
         self._last_n_data = -1
         self._last_crashes = -1
@@ -198,6 +221,7 @@ class SceneLayers:
             self.track_points = np.vstack([left, right])
         centre_xy = (self.track_points.min(axis=0) + self.track_points.max(axis=0)) / 2
         self.grid.position = (float(centre_xy[0]), float(centre_xy[1]), -0.002)
+        self.track_key = key  # last: a reader that sees the new key sees the new track drawn
         if self.on_track_change is not None:
             self.on_track_change(*geo.bounds_camera(self.track_points))
 
@@ -219,11 +243,11 @@ class SceneLayers:
         for rec in new:
             prev = self._trail_prev
             self._trail_prev = rec
-            if prev is None or rec.track != prev.track or rec.crashed:
-                continue
+            if prev is None or rec.track != prev.track or rec.crashed or rec.track != self.track_key:
+                continue  # (records of another track come in when a replay jumps ahead)
             if math.hypot(rec.x - prev.x, rec.y - prev.y) > JUMP:
                 continue
-            colour = geo.phase_colour(rec.phase)
+            colour = geo.phase_colour(rec.phase) if self.colour is None else self.colour
             self._trail_pts.append(np.array([[prev.x, prev.y, Z_TRAIL], [rec.x, rec.y, Z_TRAIL]]))
             self._trail_cols.append(np.array([colour, colour], dtype=np.uint8))
             changed = True
@@ -241,7 +265,7 @@ class SceneLayers:
         if self._trail_active is None:
             self._trail_count += 1
             self._trail_active = self.server.scene.add_line_segments(
-                f"/trail/chunk_{self._trail_count:06d}", points, colours, thickness=0.025
+                f"{self.prefix}/trail/chunk_{self._trail_count:06d}", points, colours, thickness=0.025
             )
             self._trail.append(self._trail_active)
             while len(self._trail) > TRAIL_CHUNKS:
@@ -254,7 +278,7 @@ class SceneLayers:
 
     def _draw_car(self, snap: Snapshot) -> None:
         x, y, theta, _ = (float(v) for v in snap.state)
-        self.car.position = (x, y, 0.0 if CAR_GLB.exists() else CAR_BOX_HEIGHT / 2)
+        self.car.position = (x, y, 0.0 if self.car_is_mesh else CAR_BOX_HEIGHT / 2)
         self.car.wxyz = geo.yaw_wxyz(theta)
 
     def _draw_plan(self, snap: Snapshot) -> None:

@@ -121,8 +121,11 @@ class LivePlots:
 class ModelPicture:
     """GP_theta's predictive std over (v, alpha) with the data on it (`_heatmap.render`)."""
 
-    def __init__(self, gui: viser.GuiApi) -> None:
-        self.image = gui.add_image(_heatmap.render(None, np.zeros((0, 2)), np.zeros(0, bool)),
+    def __init__(self, gui: viser.GuiApi, drawn_later: bool = False) -> None:
+        """`drawn_later`: start with a blank picture (the first `update` draws it), so that building
+        the panel does not wait for matplotlib."""
+        blank = np.full((300, 420, 3), 255, np.uint8) if drawn_later else None
+        self.image = gui.add_image(blank if drawn_later else _heatmap.render(None, np.zeros((0, 2)), np.zeros(0, bool)),
                                    label="std of dtheta over (v, alpha)", format="png")
         self._drawn: tuple | None = None
         """(models, rows) drawn last."""
@@ -134,3 +137,71 @@ class ModelPicture:
         self._drawn = (snap.models, snap.n_data)
         gp = None if snap.models is None else snap.models.gp_theta
         self.image.image = _heatmap.render(gp, snap.data.xa, snap.data.collected)
+
+
+def record_series(records, key: str) -> np.ndarray:
+    """(N,) the values of PLOTS[key] over `records` (|lateral|, NaN in the free area)."""
+    if key == "lateral":
+        return np.array([abs(r.lateral) if r.track != "free-area" else np.nan for r in records], dtype=float)
+    return np.array([getattr(r, key) for r in records], dtype=float)
+
+
+class ReplayPlots:
+    """The PLOTS of whole recorded runs, one series per run (in its colour), with a cursor at a step.
+
+    uPlot cannot draw NaN (it spoils the axis range), so each plot's x samples are the times where
+    some run has a value, a run's gaps among them are bridged linearly, a run without any value is
+    left out (a plot without any, e.g. the model RMSE of a run with --quality-every 0, is a note),
+    and the cursor is a series that lies along the bottom of the plot and rises to the top at the
+    cursor's time (a doubled x sample).
+    """
+
+    def __init__(self, gui: viser.GuiApi, runs: list[list[StepRecord]], names: list[str],
+                 colours: list[str]) -> None:
+        n = max(len(r) for r in runs)
+        t = DT * np.arange(1, n + 1, dtype=float)
+        self.t = t
+        self.series: dict[str, tuple[np.ndarray, list[np.ndarray], float, float]] = {}
+        self.handles = {}
+        for key, (title, colour) in PLOTS.items():
+            ys, kept = [], []
+            for k, records in enumerate(runs):
+                y = np.full(n, np.nan)
+                y[: len(records)] = record_series(records, key)
+                if np.isfinite(y).any():
+                    ys.append(y)
+                    kept.append(k)
+            if not ys:
+                gui.add_markdown(f"_{title}: not recorded in {'this run' if len(runs) == 1 else 'these runs'}_")
+                continue
+            x = t[np.any([np.isfinite(y) for y in ys], axis=0)]
+            filled = [np.interp(x, t[np.isfinite(y)], y[np.isfinite(y)]) for y in ys]
+            values = np.concatenate(filled)
+            lo, hi = float(values.min()), float(values.max())
+            pad = 0.05 * (hi - lo) if hi > lo else 0.5
+            self.series[key] = (x, filled, lo - pad, hi + pad)
+            strokes = [colour] if len(runs) == 1 else [colours[k] for k in kept]
+            series = [{"label": "t (s)"}]
+            series += [{"label": names[k], "stroke": stroke, "width": 1.5} for k, stroke in zip(kept, strokes)]
+            series.append({"label": "step", "stroke": "#555555", "width": 1.0, "points": {"show": False}})
+            self.handles[key] = gui.add_uplot(
+                data=self._data(key, 0), series=tuple(series), title=title,
+                scales={"x": {"time": False, "auto": True}, "y": {"auto": True}},
+                legend={"show": len(runs) > 1}, height=130,
+            )
+        self.cursor = 0
+
+    def _data(self, key: str, i: int) -> tuple[np.ndarray, ...]:
+        x, ys, lo, hi = self.series[key]
+        at = int(np.searchsorted(x, self.t[i]))  # where the cursor's time goes, keeping x ascending
+        xs = np.insert(x, [at, at, at], self.t[i])
+        cursor = np.full(len(xs), lo)
+        cursor[at + 1] = hi
+        return (xs, *(np.insert(y, [at, at, at], np.interp(self.t[i], x, y)) for y in ys), cursor)
+
+    def update(self, i: int) -> None:
+        """Move the cursor to step index i (0-based)."""
+        i = int(np.clip(i, 0, len(self.t) - 1))
+        self.cursor = i
+        for key, handle in self.handles.items():
+            handle.data = self._data(key, i)

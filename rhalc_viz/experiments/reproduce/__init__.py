@@ -12,15 +12,29 @@ Layout of the output folder:
 
 A run whose metrics.json exists and parses is not redone; any other run folder is wiped and redone.
 
-Modules: `specs` (what is run), `pool` (the process pool and its worker), `stats` (t-intervals,
-blocks, comparisons), `table` (table.json), `claims` (the paper's claims), `report` (table.md),
-`figures`, `driver` (the command).
+`reproduce` is one fixed sweep: its runs go through the sweep engine (`experiments/sweep/engine.py`:
+local processes or a Dask cluster, resume, failures) and its statistics are the sweep's
+(`experiments/sweep/stats.py`: t-intervals, blocks, comparisons). Modules: `specs` (what is run),
+`table` (table.json), `claims` (the paper's claims), `report` (table.md), `figures`, `driver` (the
+command).
 """
 
+from ..sweep.engine import load_metrics, read_wall
+from ..sweep.stats import (
+    T_INTERVAL,
+    Comparison,
+    Paired,
+    calibration_block,
+    compare,
+    fresh_fit_block,
+    paired,
+    quality_block,
+    safety_block,
+    t_interval,
+)
 from .claims import claims
 from .driver import reproduce
 from .figures import make_calibration_figure, make_figures, make_kappa_figure, read_trajectory
-from .pool import load_metrics, read_wall, run_pool
 from .report import render_markdown
 from .specs import (
     ABLATION,
@@ -39,18 +53,6 @@ from .specs import (
     kappa_list,
     safety_variant,
     variants,
-)
-from .stats import (
-    T_INTERVAL,
-    Comparison,
-    Paired,
-    calibration_block,
-    compare,
-    fresh_fit_block,
-    paired,
-    quality_block,
-    safety_block,
-    t_interval,
 )
 from .table import PAPER_TABLE_I, SCP_PHASES, build_table, kappa_ablation
 
@@ -90,7 +92,6 @@ __all__ = [
     "read_wall",
     "render_markdown",
     "reproduce",
-    "run_pool",
     "safety_block",
     "safety_variant",
     "t_interval",

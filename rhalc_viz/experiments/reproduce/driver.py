@@ -1,17 +1,17 @@
-"""`app.py reproduce`: run every variant over the seeds in a process pool (resuming finished runs),
-then write table.json, table.md and the figures."""
+"""`app.py reproduce`: one fixed sweep. Every variant over the seeds runs on the sweep engine
+(local processes or a Dask cluster, resuming finished runs: `experiments/sweep/engine.py`), then
+table.json, table.md and the figures are written."""
 
 from __future__ import annotations
 
 import math
 import sys
-import time
 from pathlib import Path
 
 from ...control import DEFAULT_KAPPA
 from ...files import atomic_write, read_json, write_json
+from ..sweep.engine import RunFn, engine_for, load_metrics, read_wall, run_tasks
 from .figures import make_calibration_figure, make_figures, make_kappa_figure
-from .pool import RunFn, load_metrics, read_wall, run_pool
 from .report import render_markdown
 from .specs import TABLE_I, RunSpec, Variant, variants
 from .table import build_table
@@ -51,28 +51,27 @@ def reproduce(
     mp_context: str = "spawn",
     figures: bool = True,
     kappas=(0.0, DEFAULT_KAPPA),
+    scheduler: str | None = None,
 ) -> dict:
-    """Run every scenario x `seeds` seeds with `jobs` processes into `out`, then write the tables
-    and figures; returns the content of table.json. `kappas`: the kappa ablation's values (the
-    default kappa is always among them).
+    """Run every scenario x `seeds` seeds with `jobs` processes (or on the Dask cluster at
+    `scheduler`) into `out`, then write the tables and figures; returns the content of table.json.
+    `kappas`: the kappa ablation's values (the default kappa is always among them).
 
     `run_fn(config, run_dir)` replaces `run_scenario` (tests); it must be a picklable top-level
     function. Finished runs (a readable metrics.json) are not redone.
     """
-    from tqdm import tqdm
-
     _check(seeds, jobs, kappas)
     out = Path(out)
     all_variants = variants(kappas)
-    specs = [RunSpec(v, s) for v in all_variants for s in range(seeds)]
-    todo = [sp for sp in specs if load_metrics(sp.path(out), sp.config()) is None]
-    t_start = time.perf_counter()
-    with tqdm(total=len(specs), initial=len(specs) - len(todo), desc="reproduce", unit="run", file=sys.stderr) as bar:
-        failures = run_pool(todo, jobs, out, run_fn, mp_context, bar)
-    elapsed = time.perf_counter() - t_start
+    specs = {RunSpec(v, s).task(): RunSpec(v, s) for v in all_variants for s in range(seeds)}
+    executed = run_tasks(list(specs), out, engine_for(jobs, scheduler, mp_context), run_fn, desc="reproduce")
+    failures = {specs[task]: error for task, error in executed.failures.items()}
 
     table = _table(out, all_variants, seeds, jobs, kappas, failures)
-    table["this_call"] = {"runs_done": len(todo), "runs_failed": len(failures), "wall_s": elapsed, "jobs": jobs}
+    table["this_call"] = {"runs_done": executed.runs_done, "runs_failed": len(failures), "wall_s": executed.wall_s,
+                          "jobs": jobs}
+    if scheduler is not None:
+        table["this_call"]["scheduler"] = scheduler
     write_json(out / "table.json", table)
     with atomic_write(out / "table.md") as f:
         f.write(render_markdown(table))
@@ -81,6 +80,6 @@ def reproduce(
         make_kappa_figure(out, table)
         make_calibration_figure(out, table)
     if failures:
-        print(f"reproduce: {len(failures)} of {len(todo)} runs failed; see {out / 'table.md'} (missing runs)", file=sys.stderr)
+        print(f"reproduce: {len(failures)} of {executed.runs_done} runs failed; see {out / 'table.md'} (missing runs)", file=sys.stderr)
     print(f"reproduce: tables in {out / 'table.md'} and {out / 'table.json'}", file=sys.stderr)
     return table

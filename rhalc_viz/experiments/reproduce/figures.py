@@ -11,7 +11,7 @@ import numpy as np
 
 from ...track import Track
 from ..run import draw_track, save_figure
-from .pool import load_metrics
+from ..sweep.engine import load_metrics
 from .specs import GPS, MODEL_TYPES
 
 

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from ..sweep.stats import fmt
 from .specs import GPS, METRICS
-from .stats import fmt
 from .table import PAPER_TABLE_I, SCP_PHASES
 
 

@@ -7,12 +7,10 @@ import dataclasses
 from pathlib import Path
 
 from ...control import DEFAULT_KAPPA
-from ...models.dynamics import GP_NAMES
 from ...sim.config import SimConfig
+from ..sweep.engine import Task
+from ..sweep.stats import GPS, METRICS  # noqa: F401  (re-exported: the tables' GPs and errors)
 
-GPS = GP_NAMES
-"""The three GPs, in the order of the tables' columns."""
-METRICS = ("rmse", "mae")
 MODEL_TYPES = {"OE": "oed", "RE": "random", "AL": "online-al", "non-AL": "online-noal"}
 """Paper Table I label -> scenario (objective logdet)."""
 PAPER_INPUTS = " (paper inputs)"
@@ -108,7 +106,7 @@ VARIANTS = variants()
 
 @dataclasses.dataclass(frozen=True)
 class RunSpec:
-    """One run: a variant and a seed."""
+    """One run: a variant and a seed (a `Task` of the sweep engine)."""
 
     variant: Variant
     seed: int
@@ -120,7 +118,10 @@ class RunSpec:
 
     def path(self, out: Path) -> Path:
         """The run's folder: out/runs/<variant name>/seed<s>."""
-        return Path(out) / "runs" / self.variant.name / f"seed{self.seed}"
+        return self.task().path(out)
+
+    def task(self) -> Task:
+        return Task(self.config(), f"runs/{self.variant.name}/seed{self.seed}", self.describe(), self.fresh_restarts)
 
     def describe(self) -> str:
         return f"{self.variant.describe()} seed {self.seed}"

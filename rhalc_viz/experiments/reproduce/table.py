@@ -4,9 +4,7 @@ time, the objective and kappa ablations, wall time), the paper's numbers and the
 from __future__ import annotations
 
 from ...control import DEFAULT_KAPPA
-from .claims import claims
-from .specs import ABLATION, FRESH_FIT_RESTARTS, MODEL_TYPES, SAFETY_TRACKS, TABLE_I, TRACKS, kappa_list, safety_variant
-from .stats import (
+from ..sweep.stats import (
     T_INTERVAL,
     calibration_block,
     compare,
@@ -17,6 +15,8 @@ from .stats import (
     safety_block,
     scp_median,
 )
+from .claims import claims
+from .specs import ABLATION, FRESH_FIT_RESTARTS, MODEL_TYPES, SAFETY_TRACKS, TABLE_I, TRACKS, kappa_list, safety_variant
 
 PAPER_TABLE_I = {
     "OE": (0.050, 0.151, 0.058, 0.189, 0.006, 0.017),

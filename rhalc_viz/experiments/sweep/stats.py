@@ -1,6 +1,6 @@
 """Statistics over seeds: the t-interval of the mean, the blocks the tables are made of (model
 quality, safety while learning, SCP time, calibration, in-loop against fresh fits), and paired
-comparisons between two sets of runs."""
+comparisons between two sets of runs. Shared by `sweep` (sweep.json) and `reproduce` (table.json)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,12 @@ import dataclasses
 import math
 
 from ...models.calibration import pooled
-from .specs import GPS, METRICS
+from ...models.dynamics import GP_NAMES
+
+GPS = GP_NAMES
+"""The three GPs, in the order of the tables' columns."""
+METRICS = ("rmse", "mae")
+"""The Table I errors of each GP: root mean square and maximum absolute error on the grid."""
 
 T_INTERVAL = "95 % t-interval of the mean over seeds: mean +- t(0.975, n-1) * sd / sqrt(n)"
 CALIBRATION_PHASES = ("learning", "racing", "test")

@@ -1,0 +1,101 @@
+"""sweep.md: the headline numbers of every cell (Table I RMSE, safety while learning, SCP time,
+race laps) against its baseline, then every metric of sweep.json except the calibration's."""
+
+from __future__ import annotations
+
+from .grid import value_text
+from .stats import GPS, fmt
+
+HEADLINE_SCP = ("scp.learning.step_ms_median", "scp.learning.iterations_median")
+
+
+def cell_text(s: dict | None, digits: int = 3) -> str:
+    """mean [lo, hi], or the mean alone with one seed, or '—'."""
+    if s is None or s["mean"] is None:
+        return "—"
+    if s["lo"] is None:
+        return fmt(s["mean"], digits)
+    return f"{fmt(s['mean'], digits)} [{fmt(s['lo'], digits)}, {fmt(s['hi'], digits)}]"
+
+
+def _settings(t: dict, cell: dict) -> str:
+    return " | ".join(value_text(cell["settings"][a]) for a in t["axes"])
+
+
+def _lower(cell: dict, metric: str) -> str:
+    v = (cell["vs_baseline"] or {}).get(metric)
+    return "" if v is None else f" ({v['lower']}/{v['pairs']} lower)"
+
+
+def _quality_section(t: dict) -> list[str]:
+    axes = list(t["axes"])
+    rows = ["## Model quality: Table I RMSE\n",
+            "Mean over seeds [95 % interval]; (k/n lower): seeds where the cell's RMSE is below its baseline "
+            "cell's, of the seeds both have.\n",
+            "| " + " | ".join(axes) + " | runs | baseline | " + " | ".join(f"{gp} RMSE" for gp in GPS) + " |",
+            "|" + "---|" * (len(axes) + 2 + len(GPS))]
+    for c in t["cells"]:
+        cells = [cell_text(c["metrics"].get(f"model_quality.{gp}.rmse"), 4) + _lower(c, f"model_quality.{gp}.rmse")
+                 for gp in GPS]
+        rows.append(f"| {_settings(t, c)} | {c['runs']} | {c['baseline'] or 'itself'} | " + " | ".join(cells) + " |")
+    rows.append("")
+    return rows
+
+
+def _safety_section(t: dict) -> list[str]:
+    axes = list(t["axes"])
+    rows = ["## Safety while learning, SCP time, race laps\n",
+            "Runs with a crash while learning; the worst clearance of the car's centre from a border (median over "
+            "runs; negative = outside); each run's median SCP time and iterations per learning step (mean over "
+            "seeds); race laps completed per track.\n",
+            "| " + " | ".join(axes) + " | runs with a learning crash | worst clearance (m) | SCP ms / step | "
+            "SCP iterations | laps completed |",
+            "|" + "---|" * (len(axes) + 5)]
+    for c in t["cells"]:
+        s = c["learning_safety"]
+        crash = f"{s['runs_with_crash']}/{s['runs']}" if s["runs"] else "—"
+        ms, its = (cell_text(c["metrics"].get(k), 1) + _lower(c, k) for k in HEADLINE_SCP)
+        tracks = sorted({k.split(".")[1] for k in c["metrics"] if k.startswith("races.") and k.endswith(".completed")})
+        laps = ", ".join(f"{tr} {round(sum(x for x in c['metrics'][f'races.{tr}.completed']['per_seed'] if x is not None))}"
+                         f"/{sum(x is not None for x in c['metrics'][f'races.{tr}.completed']['per_seed'])}"
+                         for tr in tracks) or "—"
+        rows.append(f"| {_settings(t, c)} | {crash} | {fmt(s['min_clearance_median'])} | {ms} | {its} | {laps} |")
+    rows.append("")
+    return rows
+
+
+def _all_metrics_section(t: dict) -> list[str]:
+    rows = ["## Every metric\n",
+            "Per cell: mean [95 % interval] over seeds, and against the baseline cell the paired difference "
+            "(cell - baseline) [95 % interval] and the seeds where the cell is lower / higher. The calibration "
+            "coverages are in sweep.json.\n"]
+    for c in t["cells"]:
+        rows += [f"### {c['name']} ({c['runs']} runs; baseline {c['baseline'] or 'itself'})\n",
+                 "| metric | mean [95 %] | minus baseline [95 %] | lower / higher / pairs |", "|---|---|---|---|"]
+        for name, s in c["metrics"].items():
+            if name.startswith("calibration."):
+                continue
+            v = (c["vs_baseline"] or {}).get(name)
+            vs = "" if v is None else f"{cell_text(v['diff'], 4)} | {v['lower']} / {v['higher']} / {v['pairs']}"
+            rows.append(f"| {name} | {cell_text(s, 4)} | {vs or ' | '} |")
+        rows.append("")
+    return rows
+
+
+def _missing_section(t: dict) -> list[str]:
+    if not t["missing"]:
+        return []
+    rows = ["## Missing runs\n", "| cell | seed | reason |", "|---|---|---|"]
+    rows += [f"| {m['cell']} | {m['seed']} | {m['reason']} |" for m in t["missing"]]
+    return rows + [""]
+
+
+def render_sweep_markdown(t: dict) -> str:
+    """sweep.md from the content of sweep.json."""
+    fixed = ", ".join(f"{k} = {value_text(v)}" for k, v in t["fixed"].items()) or "none (the run defaults)"
+    base = ", ".join(f"{k} = {value_text(v)}" for k, v in t["baseline"].items())
+    intro = [f"# Sweep: {' x '.join(f'{a} ({len(v)})' for a, v in t['axes'].items())}, {t['seeds']} seeds\n",
+             f"Fixed settings: {fixed}. Baseline: {base} (each cell is compared with the cell of these values and "
+             f"its own on the other axes). Interval: {t['interval']}.\n"]
+    sections = (intro, _quality_section(t), _safety_section(t), _missing_section(t), _all_metrics_section(t))
+    return "\n".join(line for section in sections for line in section)
