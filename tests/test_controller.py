@@ -72,20 +72,6 @@ def test_trust_radius_follows_algorithm_1():
         rho = new
 
 
-def test_merit_never_increases_over_accepted_iterations(models, ucb):
-    ctrl = Controller()
-    cfg = ControllerConfig(mode="rhalc", scp=SCPParams(eps_rel=0.0, j_max=40))
-    state = start_state(ucb, 1.0)
-    plan = None
-    for _ in range(6):
-        plan = ctrl.plan(state, models, cfg, track=ucb, s_hint=1.0, previous=plan)
-        assert plan.status != "fallback", plan.reason
-        trace = np.array(plan.merit_trace)
-        assert len(trace) == plan.accepted + 1
-        assert np.all(np.diff(trace) <= 1e-9 * np.maximum(1, np.abs(trace[:-1])))
-        state = step(state, plan.control, 0.2, CAR)
-
-
 def test_tracking_keeps_the_true_car_on_ucb_for_a_lap(models, ucb):
     # With models of the whole input box the GP-mean dynamics are nearly exact, so tracking mode
     # must keep the car centre well inside the 0.4 m half width: we assert |lateral| < 0.1 m

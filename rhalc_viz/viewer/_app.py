@@ -41,6 +41,17 @@ PANEL_PX = 400
 """Width of viser's control panel (control_width="large"), kept clear when aiming the camera."""
 
 
+def show_error(server: viser.ViserServer | None, message: str, client: viser.ClientHandle | None = None) -> None:
+    """A red notification with `message` to `client`, or to every client of `server`; never raises."""
+    if server is None:
+        return
+    for c in [client] if client is not None else list(server.get_clients().values()):
+        try:
+            c.add_notification("Error", message, color="red", auto_close_seconds=8.0)
+        except Exception:
+            pass
+
+
 def is_loopback(host: str) -> bool:
     """True for 127.0.0.0/8, ::1 and localhost: reachable from this machine only."""
     if host == "localhost":
@@ -174,14 +185,7 @@ class ViewerApp:
             self.post("fault", count)
         print(f"rhalc viewer: {message}", file=sys.stderr)
         traceback.print_exc()
-        if self.server is None:
-            return
-        clients = [client] if client is not None else list(self.server.get_clients().values())
-        for c in clients:
-            try:
-                c.add_notification("Error", message, color="red", auto_close_seconds=8.0)
-            except Exception:
-                pass
+        show_error(self.server, message, client)
 
     def _on_loop_error(self, message: str) -> None:
         self.report_error(f"the simulation paused: {message}", count=None)  # SimLoop counts it

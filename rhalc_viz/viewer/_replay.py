@@ -21,7 +21,7 @@ from ..car import DT
 from ..sim.loop import SPEEDS
 from ..sim.replay import JUMPS, Replay
 from ..sim.snapshot import Snapshot
-from ._app import Cameras, _check_port_free, is_loopback
+from ._app import Cameras, _check_port_free, is_loopback, show_error
 from ._scene import SceneLayers, layer_toggles
 from ._views import ModelPicture, ReplayPlots, status_table
 
@@ -203,13 +203,7 @@ class ReplayApp:
     def report_error(self, message: str, client: viser.ClientHandle | None = None, count: str | None = None) -> None:
         """Print an error and show it to `client` (or every client); a replay has no faults to count."""
         print(f"rhalc replay: {message}", file=sys.stderr)
-        if self.server is None:
-            return
-        for c in [client] if client is not None else list(self.server.get_clients().values()):
-            try:
-                c.add_notification("Error", message, color="red", auto_close_seconds=8.0)
-            except Exception:
-                pass
+        show_error(self.server, message, client)
 
     # ------------------------------------------------------------------ drawing
 
