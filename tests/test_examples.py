@@ -40,3 +40,12 @@ def test_own_track(tmp_path):
     bad.write_text("half_width = -1\n")
     result = subprocess.run([sys.executable, str(EXAMPLES / "own_track.py"), str(bad)], capture_output=True, text=True)
     assert result.returncode == 1 and str(bad) in result.stderr
+
+
+def test_the_example_run_replays():
+    """examples/online-al-seed0 (the README's replay example) loads with this version's reader."""
+    from rhalc_viz.sim.replay import Replay
+
+    run = Replay.load(EXAMPLES / "online-al-seed0")
+    rows = (EXAMPLES / "online-al-seed0" / "trajectory.csv").read_text().strip().splitlines()
+    assert run.n == len(rows) - 1 and run.config.scenario == "online-al" and run.config.seed == 0
