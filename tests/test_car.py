@@ -70,3 +70,13 @@ def test_features_and_true_increments_agree_with_step(rng):
 def test_bad_params_rejected():
     with pytest.raises(ValueError, match="v_min"):
         CarParams(v_min=3.0)
+
+
+def test_the_pilots_float_rk4_step_is_the_cars_step(rng):
+    from rhalc_viz.control.pilot import _rk4_step
+
+    for _ in range(200):
+        s = np.array([*rng.normal(size=2), rng.uniform(-3, 3), rng.uniform(0, 2)])
+        u = np.array([rng.uniform(-2, 2), rng.uniform(-0.78, 0.78)])
+        np.testing.assert_allclose(_rk4_step(s, u, 0.2, CarParams()), step(s, u, 0.2, CarParams(), substeps=1),
+                                   rtol=0, atol=1e-12)

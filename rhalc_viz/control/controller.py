@@ -299,6 +299,7 @@ class Controller:
         status = "max-iterations"
         base, sens = self._linear_model(ev, config, reference, constraints, models, timer)
         rows = self._curvature_rows(ev, sens, models, config, timer)
+        quad = _with_rows(base, rows)  # rebuilt only when the linearisation point moves
         u_star = ev.U.ravel()
         u_min, u_max = np.tile(car.u_min, H), np.tile(car.u_max, H)
         qp = None
@@ -306,7 +307,7 @@ class Controller:
         for j in range(1, min(p.j_max, config.max_iterations or p.j_max) + 1):
             data = QPData(
                 lb=np.maximum(-rho, u_min - u_star), ub=np.minimum(rho, u_max - u_star), rho=rho, tau=p.penalty,
-                **_with_rows(base, rows),
+                **quad,
             )
             if qp is None:
                 qp = self._qp((2 * H, data.W.shape[0], data.T.shape[0], data.G.shape[0]))
@@ -341,6 +342,7 @@ class Controller:
             u_star = ev.U.ravel()
             base, sens = self._linear_model(ev, config, reference, constraints, models, timer)
             rows = self._curvature_rows(ev, sens, models, config, timer)
+            quad = _with_rows(base, rows)
             rho = trust_update(rho, ratio, p)
         return SCPResult(ev, j, accepted, rejected, rho, status, tuple(trace))
 

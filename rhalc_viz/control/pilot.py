@@ -48,7 +48,7 @@ def pursuit_inputs(state, track, s_hint, v_ref, dt, horizon, params: CarParams) 
 
 def _rk4_step(state: np.ndarray, u: np.ndarray, dt: float, params: CarParams) -> np.ndarray:
     """`car.step(state, u, dt, params, substeps=1)` in Python floats (a rollout of H steps is ~10x
-    faster than through numpy's small-array calls; tests/test_safety.py checks they agree)."""
+    faster than through numpy's small-array calls; tests/test_car.py checks they agree)."""
     x, y, theta, v = (float(c) for c in state)
     a, alpha = float(u[0]), float(u[1])
     beta = math.atan(params.l_r / (params.l_f + params.l_r) * math.tan(alpha))

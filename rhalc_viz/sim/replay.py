@@ -45,7 +45,6 @@ Jump = Literal["crash", "phase", "lap"]
 """What `Replay.next_event` looks for."""
 JUMPS: tuple[str, ...] = get_args(Jump)
 
-_SNAPSHOT_FIELDS = {f.name for f in dataclasses.fields(Snapshot)}
 _PLAN_FLOATS = ("info", "merit", "trust_radius", "time_gp", "time_qp", "time_other")
 _PLAN_INTS = ("iterations", "accepted", "rejected")
 _STEP_FLOATS = ("time", "x", "y", "theta", "v", "a", "alpha", "s", "lateral", "scp_ms", "entropy", "model_rmse")
@@ -132,7 +131,7 @@ class ReplayRecorder:
             s[name].append(getattr(snap, name))
         for name in ("lap", "horizon", "learning", "done"):
             s[name].append(getattr(snap, name))
-        s["max_iterations"].append(getattr(snap, "max_iterations", None) or 0)
+        s["max_iterations"].append(snap.max_iterations or 0)
         s["objective"].append(st(snap.objective))
         s["crashes"].append(len(snap.crashes))
         s["message"].append(st(snap.message))
@@ -311,7 +310,7 @@ class Replay:
     """A finished run read back from its folder: `frame(i)` is the snapshot after step i + 1."""
 
     REQUIRED = ("format", "time", "state", "control", "phase", "track", "record_phase", "record_track", "strings",
-                "config", "log", "epoch_ids", "epoch_sizes", "epoch_start", "rows", "epoch", "model",
+                "config", "max_iterations", "log", "epoch_ids", "epoch_sizes", "epoch_start", "rows", "epoch", "model",
                 "model_params", "gp_dims", "has_plan", "plan_states")
 
     def __init__(self, folder: Path, arrays: dict[str, np.ndarray], metrics: dict) -> None:
@@ -477,11 +476,8 @@ class Replay:
         area = a["area"][i]
         data, data_xy = self.data_at(i)
         faults = {k: int(v) for k, v in zip(self.fault_kinds, a["faults"][i]) if k}
-        settings = {}
-        if "max_iterations" in _SNAPSHOT_FIELDS:  # the SCP iteration cap (0 = none)
-            settings["max_iterations"] = int(a["max_iterations"][i]) or None if "max_iterations" in a else None
         return Snapshot(
-            **settings,
+            max_iterations=int(a["max_iterations"][i]) or None,  # recorded as 0 for none
             step=i + 1,
             time=float(a["time"][i]),
             phase=self._string("phase", i),
