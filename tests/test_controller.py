@@ -192,7 +192,7 @@ def test_solver_failure_and_nan_give_fallback(models, ucb, monkeypatch):
     monkeypatch.undo()
 
     # NaN out of the GP: fallback with braking when there is no previous plan.
-    monkeypatch.setattr(type(models.gp_x), "linearize", lambda self, X: (_ for _ in ()).throw(FloatingPointError("nan")))
+    monkeypatch.setattr(type(models.stack), "linearize", lambda self, X: (_ for _ in ()).throw(FloatingPointError("nan")))
     plan = Controller().plan(state, models, cfg, track=ucb, s_hint=1.0)
     assert plan.status == "fallback"
     np.testing.assert_array_equal(plan.control, [CAR.a_min, 0.0])

@@ -67,9 +67,8 @@ def sparse_models():
 
 @pytest.mark.parametrize("objective", ["logdet", "marginal", "variance"])
 def test_information_hessian_is_the_gauss_newton_map_of_the_input_hessian(sparse_models, rng, objective):
-    """D^T (d^2 info / dX^2) D: the derivative of du -> D^T grad_X info(X0 + D du), D held fixed."""
-    from rhalc_viz.control.controller import _information
-
+    """D^T (d^2 info / dX^2) D: the derivative of du -> D^T grad_X info(X0 + D du), D held fixed, with
+    the gradient taken GP by GP (GP_theta on its own two inputs), not through the stack."""
     models = sparse_models
     ctrl = Controller()
     cfg = ControllerConfig(mode="oed", objective=objective)
@@ -85,11 +84,13 @@ def test_information_hessian_is_the_gauss_newton_map_of_the_input_hessian(sparse
         total = np.zeros(du.size)
         for gp, X0, D in zip(models, (xp, xp, xa), maps):
             X = X0 + np.einsum("kcn,n->kc", D, du)
-            _, g = _information(objective, gp, gp.linearize(X))
+            lin = gp.linearize(X)
+            g = {"logdet": lin.entropy_grad, "variance": lin.var_grad,
+                 "marginal": lin.var_grad / (lin.var + gp.params.noise_var)[:, None]}[objective]
             total += np.einsum("kc,kcn->n", g, D)
         return total
 
-    H = information_hessian(objective, models, ev.lins, sens.Dxp)
+    H = information_hessian(objective, models.stack, ev.lin, sens.Dxp)
     # a step of 1e-4: GP_theta's noise variance is ~1e-7 of its signal variance, so the gradient's
     # round-off swamps smaller steps; the truncation error is then ~1e-5 relative
     H_fd = central_jacobian(gradient, np.zeros(10), h=1e-4)

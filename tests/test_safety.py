@@ -82,11 +82,11 @@ def test_position_covariance_matches_a_finite_difference_jacobian(models, rng):
         e[i] = h
         J[:, i] = (rollout(e.reshape(3, H)) - rollout(-e.reshape(3, H))) / (2 * h)
     S = np.zeros((3 * H, 3 * H))
-    for g, lin in enumerate(ev.lins):
+    for g, lin in enumerate(ev.lin.lins):
         S[g * H:(g + 1) * H, g * H:(g + 1) * H] = lin.cov
     full = J @ S @ J.T
     expected = np.array([full[2 * k:2 * k + 2, 2 * k:2 * k + 2] for k in range(H)])
-    np.testing.assert_allclose(position_covariance(ev.lins, ev.theta), expected, rtol=1e-5, atol=1e-12)
+    np.testing.assert_allclose(position_covariance(ev.lin, ev.theta), expected, rtol=1e-5, atol=1e-12)
 
 
 def test_tightened_half_planes_lie_inside_the_untightened(models, ucb):
@@ -102,7 +102,7 @@ def test_tightened_half_planes_lie_inside_the_untightened(models, ucb):
         np.testing.assert_allclose(tight.lower - plain.lower, by, atol=1e-12)
         np.testing.assert_allclose(plain.upper - tight.upper, by, atol=1e-12)
         # sigma from the error weights = sqrt(n^T P n) from the (finite-difference checked) covariance
-        cov = position_covariance(ev.lins, ev.theta)
+        cov = position_covariance(ev.lin, ev.theta)
         std = np.sqrt(np.einsum("ki,kij,kj->k", plain.normal, cov, plain.normal))
         room = 0.5 * (plain.upper - plain.lower)
         np.testing.assert_allclose(by, np.minimum(kappa * std, MAX_TIGHTENING * room), rtol=1e-9)
@@ -174,7 +174,7 @@ def test_kappa_zero_is_the_untightened_plan_exactly(models, ucb, monkeypatch):
     assert np.any(planned.tightening > 0)
     width = planned.half_planes.upper - planned.half_planes.lower
     assert np.all(width < plan0.half_planes.upper - plan0.half_planes.lower)
-    monkeypatch.setattr(margins_module, "normal_error_weights", lambda Q, normal: (np.zeros((5, 5)),) * 3)
+    monkeypatch.setattr(margins_module, "normal_error_weights", lambda Q, normal: np.zeros((3, 5, 5)))
     blind = Controller().plan(state, models, ControllerConfig(mode="rhalc", kappa=2.0), track=ucb, s_hint=1.0)
     assert np.all(blind.tightening == 0)
     np.testing.assert_allclose(blind.inputs, plan0.inputs, atol=1e-7)

@@ -24,6 +24,7 @@ import numpy as np
 
 from ..car import ACCEL, STEER, CarParams, feature_speed
 from ..models.dynamics import DynamicsModels
+from ..models.stack import GPStack, StackLinearization
 from .config import Backend, ControllerConfig, Objective, Plan, SCPParams
 from .curvature import psd_factor
 from .margins import PenalisedRows, penalised_rows, position_covariance
@@ -38,9 +39,8 @@ class _Eval:
     v: np.ndarray  # (H+1,)
     theta: np.ndarray  # (H+1,)
     pos: np.ndarray  # (H+1, 2)
-    lins: tuple  # Linearization of gp_x, gp_y, gp_theta
+    lin: StackLinearization  # of gp_x, gp_y, gp_theta at the GP inputs x_p (`DynamicsModels.stack`)
     info: float
-    info_grads: tuple  # (H,4), (H,4), (H,2)
     cost: float  # J
     violation: np.ndarray  # penalised rows g(U)
     merit: float
@@ -202,27 +202,20 @@ class Controller:
         v = state[3] + dt * np.concatenate([[0.0], np.cumsum(a)])
         t0 = time.perf_counter()
         xa = np.column_stack([feature_speed(v[:-1], a, dt, models.input_set), alpha])
-        lin_th = models.gp_theta.linearize(xa)
-        theta = state[2] + np.concatenate([[0.0], np.cumsum(lin_th.mean)])
+        # GP_theta's means first: the headings they give are inputs of all three GPs.
+        theta = state[2] + np.concatenate([[0.0], np.cumsum(models.gp_theta.mean(xa))])
         xp = np.column_stack([np.cos(theta[:-1]), np.sin(theta[:-1]), xa])
-        lin_x = models.gp_x.linearize(xp)
-        lin_y = models.gp_y.linearize(xp)
+        lin = models.stack.linearize(xp)
         timer["gp"] += time.perf_counter() - t0
-        steps = np.column_stack([lin_x.mean, lin_y.mean])
-        pos = state[:2] + np.vstack([np.zeros((1, 2)), np.cumsum(steps, axis=0)])
-        lins = (lin_x, lin_y, lin_th)
-        info, grads = 0.0, []
-        for gp, lin in zip(models, lins):
-            value, grad = _information(config.objective, gp, lin)
-            info += value
-            grads.append(grad)
+        pos = state[:2] + np.vstack([np.zeros((1, 2)), np.cumsum(lin.mean[:2].T, axis=0)])
+        info = _information(config.objective, models.stack, lin)
         if config.mode == "oed":
             cost = 0.0
         else:
             q = np.asarray(config.q_weight)
             r = np.asarray(config.r_weight)
             cost = float(np.sum(U**2 * r) + np.sum((pos[1:] - reference) ** 2 * q))
-        ev = _Eval(U, v, theta, pos, lins, info, tuple(grads), cost, np.zeros(0), float("nan"), (xp, xa))
+        ev = _Eval(U, v, theta, pos, lin, info, cost, np.zeros(0), float("nan"), (xp, xa))
         if constraints is not None:
             ev.set_constraints(constraints, config)
         return ev
@@ -231,26 +224,23 @@ class Controller:
         """Jacobians of the rollout with respect to du (paper eq. 6)."""
         H = config.horizon
         nd = 2 * H
-        lin_x, lin_y, lin_th = ev.lins
+        grad = ev.lin.mean_grad  # (3, H, 4); GP_theta's along its inputs x_a = x_p[2:]
         Dv, Dal, Dvf = _input_maps(H, config.dt, models.input_set)
-        inc_th = lin_th.mean_grad[:, :1] * Dvf + lin_th.mean_grad[:, 1:] * Dal
+        inc_th = grad[2, :, 2:3] * Dvf + grad[2, :, 3:] * Dal
         Dth = np.vstack([np.zeros((1, nd)), np.cumsum(inc_th, axis=0)])
         c, s = np.cos(ev.theta[:-1])[:, None], np.sin(ev.theta[:-1])[:, None]
         Dxp = np.stack([-s * Dth[:-1], c * Dth[:-1], Dvf, Dal], axis=1)  # (H, 4, nd)
-        inc_x = np.einsum("kc,kcn->kn", lin_x.mean_grad, Dxp)
-        inc_y = np.einsum("kc,kcn->kn", lin_y.mean_grad, Dxp)
-        Dp = np.stack([np.cumsum(inc_x, axis=0), np.cumsum(inc_y, axis=0)], axis=1)  # (H, 2, nd)
+        inc = np.einsum("gkc,kcn->kgn", grad[:2], Dxp)  # position increments (x, y)
+        Dp = np.cumsum(inc, axis=0)  # (H, 2, nd)
         return _Sensitivities(Dv, Dth, Dxp, Dp)
 
     @staticmethod
-    def _info_gradient(ev: _Eval, sens: _Sensitivities, config) -> np.ndarray:
+    def _info_gradient(ev: _Eval, sens: _Sensitivities, config, stack: GPStack) -> np.ndarray:
         """Gradient of -gamma * info with respect to du."""
-        g_x, g_y, g_th = ev.info_grads
-        Dxp = sens.Dxp
-        grad = (
-            np.einsum("kc,kcn->n", g_x, Dxp) + np.einsum("kc,kcn->n", g_y, Dxp) + np.einsum("kc,kcn->n", g_th, Dxp[:, 2:])
-        )
-        return -config.info_weight * grad
+        if config.info_weight == 0:
+            return np.zeros(sens.Dxp.shape[2])
+        grad = _information_grad(config.objective, stack, ev.lin)
+        return -config.info_weight * np.einsum("kc,kcn->n", grad, sens.Dxp)
 
     def _linear_model(self, ev: _Eval, config, reference, constraints, models, timer):
         """The QP data at `ev` that do not depend on rho, and the rollout's sensitivities."""
@@ -262,16 +252,16 @@ class Controller:
             W = np.zeros((4 * H, nd))
             w0 = np.zeros(4 * H)
         else:
-            sq = np.sqrt(np.tile(config.q_weight, H))
-            sr = np.sqrt(np.tile(config.r_weight, H))
-            W = np.vstack([sq[:, None] * Dp_flat, np.diag(sr)])
+            sq, sr, W = _tracking_weights(H, tuple(config.q_weight), tuple(config.r_weight))
+            W = W.copy()
+            W[: 2 * H] = sq[:, None] * Dp_flat
             w0 = np.concatenate([sq * (ev.pos[1:] - reference).ravel(), sr * ev.U.ravel()])
         T = sens.Dxp[:, :3].reshape(3 * H, nd)
         G = constraints.Mv @ sens.Dv[1:] + constraints.Mp @ Dp_flat
         if constraints.tightens:
-            constraints.add_jacobian(G, ev, models, sens.Dxp, sens.Dxp[:, 2:], timer)
+            constraints.add_jacobian(G, ev, models, sens.Dxp, timer)
         h = -ev.violation
-        return dict(W=W, w0=w0, c=self._info_gradient(ev, sens, config), T=T, G=G, h=h), sens
+        return dict(W=W, w0=w0, c=self._info_gradient(ev, sens, config, models.stack), T=T, G=G, h=h), sens
 
     def _qp(self, shape):
         if shape not in self._qps:
@@ -353,7 +343,7 @@ class Controller:
         if config.scp.curvature == "none" or config.info_weight == 0:
             return None
         t0 = time.perf_counter()
-        hessian = information_hessian(config.objective, models, ev.lins, sens.Dxp)
+        hessian = information_hessian(config.objective, models.stack, ev.lin, sens.Dxp)
         timer["gp"] += time.perf_counter() - t0
         return psd_factor(-config.info_weight * hessian)
 
@@ -361,14 +351,13 @@ class Controller:
         ev = result.ev
         position_cov = tightening = None
         if planes is not None:
-            position_cov = position_covariance(ev.lins, ev.theta)
+            position_cov = position_covariance(ev.lin, ev.theta)
             tightening = np.zeros(len(ev.U)) if ev.tightening is None else ev.tightening
             planes = planes.tightened(tightening)
-        lin_x, lin_y, lin_th = ev.lins
         states = np.column_stack([ev.pos, ev.theta, ev.v])
-        gp_mean = np.column_stack([lin_x.mean, lin_y.mean, lin_th.mean])
-        gp_std = np.sqrt(np.maximum(np.column_stack([lin_x.var, lin_y.var, lin_th.var]), 0.0))
-        entropy = np.array([lin_x.entropy, lin_y.entropy, lin_th.entropy])
+        gp_mean = ev.lin.mean.T.copy()
+        gp_std = np.sqrt(np.maximum(ev.lin.var.T, 0.0))
+        entropy = ev.lin.entropy.copy()
         elapsed = time.perf_counter() - t_start
         if not (np.all(np.isfinite(ev.U)) and np.all(np.isfinite(states))):
             raise FloatingPointError("the plan is not finite")
@@ -413,6 +402,18 @@ def _input_maps(H: int, dt: float, input_set: str) -> tuple[np.ndarray, np.ndarr
     return Dv, Dal, Dvf
 
 
+@functools.lru_cache(maxsize=64)
+def _tracking_weights(H: int, q_weight: tuple, r_weight: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The square roots of Q and R over the horizon (2H each) and the least-squares rows W (4H, 2H)
+    of the tracking cost with the position block left zero (read-only)."""
+    sq = np.sqrt(np.tile(q_weight, H))
+    sr = np.sqrt(np.tile(r_weight, H))
+    W = np.vstack([np.zeros((2 * H, 2 * H)), np.diag(sr)])
+    for a in (sq, sr, W):
+        a.setflags(write=False)
+    return sq, sr, W
+
+
 def _with_rows(base: dict, rows: np.ndarray | None) -> dict:
     """The QP data `base` with `rows` appended to the least-squares part (W, w0)."""
     if rows is None:
@@ -429,38 +430,42 @@ def trust_update(rho: float, ratio: float, p: SCPParams) -> float:
     return p.beta_succ * rho
 
 
-def _information(objective: Objective, gp, lin) -> tuple[float, np.ndarray]:
-    """Value and input gradient of one GP's information term at the horizon inputs."""
+def _information(objective: Objective, stack: GPStack, lin: StackLinearization) -> float:
+    """The three GPs' information term at the horizon inputs."""
     if objective == "logdet":
-        return float(lin.entropy), lin.entropy_grad
-    noise = gp.params.noise_var
+        return float(lin.entropy.sum())
     if objective == "marginal":  # sum_k log(var_k + sn2): Hadamard's upper bound of the log det
-        denom = lin.var + noise
-        return float(np.sum(np.log(denom))), lin.var_grad / denom[:, None]
+        return float(np.log(lin.var + stack.noise_var[:, None]).sum())
     if objective == "variance":
-        return float(np.sum(lin.var)), lin.var_grad
-    return 0.0, np.zeros_like(lin.mean_grad)
+        return float(lin.var.sum())
+    return 0.0
 
 
-def information_hessian(objective: Objective, models, lins, Dxp: np.ndarray) -> np.ndarray:
-    """Hessian of the information term of the three GPs with respect to du, D^T (d^2 info / dX^2) D
-    through the rollout's first-order map D of each GP's inputs (`_Sensitivities.Dxp`; GP_theta
-    sees its last two components): the rollout's own second derivatives are left out."""
-    n = Dxp.shape[2]
-    total = np.zeros((n, n))
-    for gp, lin, D in zip(models, lins, (Dxp, Dxp, Dxp[:, 2:])):
-        if objective == "logdet":
-            m, d, _ = D.shape
-            Df = D.reshape(m * d, n)
-            total += Df.T @ gp.entropy_hessian(lin).reshape(m * d, m * d) @ Df
-            continue
-        if objective == "marginal":
-            denom = (lin.var + gp.params.noise_var)[:, None, None]
-            g = lin.var_grad
-            h = gp.var_hessian(lin) / denom - g[:, :, None] * g[:, None, :] / denom**2
-        elif objective == "variance":
-            h = gp.var_hessian(lin)
-        else:
-            continue
-        total += np.einsum("icn,ice,iem->nm", D, h, D)
-    return total
+def _information_grad(objective: Objective, stack: GPStack, lin: StackLinearization) -> np.ndarray:
+    """The gradient (H, 4) of `_information` in the GP inputs x_p."""
+    if objective == "logdet":
+        return lin.entropy_grad.sum(axis=0)
+    if objective == "marginal":
+        return (lin.var_grad / (lin.var + stack.noise_var[:, None])[..., None]).sum(axis=0)
+    if objective == "variance":
+        return lin.var_grad.sum(axis=0)
+    return np.zeros(lin.Xs.shape)
+
+
+def information_hessian(objective: Objective, stack: GPStack, lin: StackLinearization, Dxp: np.ndarray) -> np.ndarray:
+    """Hessian of the information term of the three GPs with respect to du, D^T (d^2 info / dx_p^2) D
+    through the rollout's first-order map D of the GP inputs (`_Sensitivities.Dxp`): the rollout's
+    own second derivatives are left out."""
+    m, d, n = Dxp.shape
+    if objective == "logdet":
+        Df = Dxp.reshape(m * d, n)
+        return Df.T @ stack.entropy_hessian(lin).sum(axis=0).reshape(m * d, m * d) @ Df
+    if objective == "marginal":
+        denom = (lin.var + stack.noise_var[:, None])[..., None, None]
+        g = lin.var_grad
+        h = (stack.var_hessian(lin) / denom - g[..., :, None] * g[..., None, :] / denom**2).sum(axis=0)
+    elif objective == "variance":
+        h = stack.var_hessian(lin).sum(axis=0)
+    else:
+        return np.zeros((n, n))
+    return np.einsum("icn,ice,iem->nm", Dxp, h, Dxp)

@@ -47,26 +47,21 @@ class PenalisedRows:
             g[self.excess_rows] += self.kappa * ev.normal_std
         return g
 
-    def add_jacobian(self, G: np.ndarray, ev, models, Dxp, Dxa, timer) -> None:
-        """G += d g / d du of the margin terms."""
-        d = self.sigma_jacobian(ev, models, Dxp, Dxa, timer) * self.kappa
+    def add_jacobian(self, G: np.ndarray, ev, models, Dxp, timer) -> None:
+        """G += d g / d du of the margin terms (Dxp: the rollout's map of du to the GP inputs)."""
+        d = self.sigma_jacobian(ev, models, Dxp, timer) * self.kappa
         G[self.excess_rows] += d
         d[self.kappa * ev.normal_std >= self.cap] = 0.0  # a capped margin does not move
         G[self.lower_rows] += d
         G[self.upper_rows] += d
 
-    def sigma_jacobian(self, ev, models, Dxp, Dxa, timer) -> np.ndarray:
+    def sigma_jacobian(self, ev, models, Dxp, timer) -> np.ndarray:
         """d sigma / d du, (H, 2H). Through the GP covariances at the horizon inputs; the lever of the
         heading error (d mu / d theta) is held at its nominal value (it needs the mean's Hessian)."""
         t0 = time.perf_counter()
-        w_x, w_y, w_th = ev.error_weights
-        xp, xa = ev.inputs
-        lin_x, lin_y, lin_th = ev.lins
-        g_x = models.gp_x.quadratic_form_grad(xp, w_x, lin_x)
-        g_y = models.gp_y.quadratic_form_grad(xp, w_y, lin_y)
-        g_th = models.gp_theta.quadratic_form_grad(xa, w_th, lin_th)
+        grads = models.stack.quadratic_form_grad(ev.lin, ev.error_weights)  # (3, H, H, 4)
         timer["gp"] += time.perf_counter() - t0
-        dvar = np.einsum("kmc,mcn->kn", g_x + g_y, Dxp) + np.einsum("kmc,mcn->kn", g_th, Dxa)
+        dvar = np.einsum("gkmc,mcn->kn", grads, Dxp)
         return dvar / (2.0 * np.maximum(ev.normal_std, 1e-12))[:, None]
 
 
@@ -107,28 +102,27 @@ def penalised_rows(config, car, planes, baseline=None) -> PenalisedRows:
 
 def normal_std(ev, normal: np.ndarray) -> tuple[tuple, np.ndarray]:
     """(error weights, std of n_k . p_{k+1}) of a rollout for the normals `normal`."""
-    w = normal_error_weights(theta_lever(ev.lins, ev.theta), normal)
-    var = sum(((wg @ lin.cov) * wg).sum(axis=1) for wg, lin in zip(w, ev.lins))
+    w = normal_error_weights(theta_lever(ev.lin, ev.theta), normal)
+    var = np.einsum("gkm,gmn,gkn->k", w, ev.lin.cov, w)
     return w, np.sqrt(np.maximum(var, 0.0))
 
 
-def theta_lever(lins, theta: np.ndarray) -> np.ndarray:
-    """Q_i = sum_{m<=i} c_m, c_m = (d mu_x / d theta, d mu_y / d theta) at horizon step m, shape (H, 2):
-    a heading error made before step j moves p_{k+1} by (Q_k - Q_j) per radian."""
-    lin_x, lin_y, _ = lins
+def theta_lever(lin, theta: np.ndarray) -> np.ndarray:
+    """Q_i = sum_{m<=i} c_m, c_m = (d mu_x / d theta, d mu_y / d theta) at horizon step m, shape (H, 2),
+    from the three GPs' `StackLinearization` `lin`: a heading error made before step j moves p_{k+1}
+    by (Q_k - Q_j) per radian."""
     th = np.asarray(theta)[:-1]
-    c, s = np.cos(th), np.sin(th)
-    return np.cumsum(np.column_stack([-s * lin_x.mean_grad[:, 0] + c * lin_x.mean_grad[:, 1],
-                                      -s * lin_y.mean_grad[:, 0] + c * lin_y.mean_grad[:, 1]]), axis=0)
+    grad = lin.mean_grad[:2]  # d mu_{x,y} / d (cos theta, sin theta, ...)
+    return np.cumsum((-np.sin(th) * grad[:, :, 0] + np.cos(th) * grad[:, :, 1]).T, axis=0)
 
 
-def normal_error_weights(Q: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(w_x, w_y, w_theta), each (H, H): n_k . d p_{k+1} = sum_j w_x[k, j] w_x,j + w_y[k, j] w_y,j
-    + w_theta[k, j] w_theta,j in the GP errors w (see `position_covariance`), so that its variance is
-    sum over the GPs of w[k] Sigma w[k]."""
+def normal_error_weights(Q: np.ndarray, normal: np.ndarray) -> np.ndarray:
+    """(3, H, H), the weights of GP_x, GP_y and GP_theta: n_k . d p_{k+1} = sum_j w_x[k, j] w_x,j +
+    w_y[k, j] w_y,j + w_theta[k, j] w_theta,j in the GP errors w (see `position_covariance`), so that
+    its variance is sum over the GPs of w[k] Sigma w[k]."""
     upto, before = _triangles(len(normal))
     nq = normal @ Q.T  # [k, j] = n_k . Q_j
-    return normal[:, :1] * upto, normal[:, 1:] * upto, (np.diag(nq)[:, None] - nq) * before
+    return np.stack([normal[:, :1] * upto, normal[:, 1:] * upto, (np.diag(nq)[:, None] - nq) * before])
 
 
 @functools.lru_cache(maxsize=32)
@@ -141,8 +135,9 @@ def _triangles(H: int) -> tuple[np.ndarray, np.ndarray]:
     return upto, before
 
 
-def position_covariance(lins, theta: np.ndarray) -> np.ndarray:
-    """(H, 2, 2) covariance of the predicted positions p_1..p_H of a GP-mean rollout, to first order.
+def position_covariance(lin, theta: np.ndarray) -> np.ndarray:
+    """(H, 2, 2) covariance of the predicted positions p_1..p_H of a GP-mean rollout, to first order,
+    from the three GPs' `StackLinearization` `lin` at its inputs.
 
     The GP errors w_j = f(z_j) - mu(z_j) at the rollout's inputs z_0..z_{H-1} are jointly Gaussian
     with each GP's latent posterior covariance (independent across the three GPs; the true
@@ -155,14 +150,14 @@ def position_covariance(lins, theta: np.ndarray) -> np.ndarray:
 
     with c_m = (d mu_x / d theta, d mu_y / d theta) at step m. Correlated errors at nearby inputs add
     up, as a systematic model error does."""
-    lin_x, lin_y, lin_th = lins
-    Q = theta_lever(lins, theta)
-    sum_x = np.cumsum(np.cumsum(lin_x.cov, axis=0), axis=1).diagonal()  # 1^T S[:k+1, :k+1] 1
-    sum_y = np.cumsum(np.cumsum(lin_y.cov, axis=0), axis=1).diagonal()
+    cov_x, cov_y, cov_th = lin.cov
+    Q = theta_lever(lin, theta)
+    sum_x = np.cumsum(np.cumsum(cov_x, axis=0), axis=1).diagonal()  # 1^T S[:k+1, :k+1] 1
+    sum_y = np.cumsum(np.cumsum(cov_y, axis=0), axis=1).diagonal()
     H = len(Q)
     out = np.zeros((H, 2, 2))
     out[:, 0, 0], out[:, 1, 1] = sum_x, sum_y
     for k in range(1, H):
         C = Q[k] - Q[:k]  # (k, 2): coefficients of w_theta,0..k-1
-        out[k] += C.T @ lin_th.cov[:k, :k] @ C
+        out[k] += C.T @ cov_th[:k, :k] @ C
     return out

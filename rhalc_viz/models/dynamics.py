@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 from pathlib import Path
 
 import numpy as np
 
 from ..car import CarParams, GPInputs, feature_speed, features_p
 from .gp import GP, GPBounds, GPParams, se_kernel, sq_dist
+from .stack import GPStack
 
 GP_NAMES = ("gp_x", "gp_y", "gp_theta")
 FIT_RESTARTS = 3
@@ -136,6 +138,11 @@ class DynamicsModels:
 
     def __iter__(self):
         return iter((self.gp_x, self.gp_y, self.gp_theta))
+
+    @functools.cached_property
+    def stack(self) -> GPStack:
+        """The three GPs queried together at x_p (`GPStack`; GP_theta sees its last two columns)."""
+        return GPStack(tuple(self), self.gp_x.X, (range(4), range(4), range(2, 4)))
 
     @property
     def n_data(self) -> int:

@@ -7,7 +7,7 @@ so `GP` factorises once and the query methods use a handful of numpy calls each.
 
 from __future__ import annotations
 
-import dataclasses
+import functools
 
 import numpy as np
 
@@ -26,6 +26,7 @@ from .hyper import (  # noqa: F401 (re-exported: the GP's public types)
     se_kernel,
     sq_dist,
 )
+from .stack import GPStack, Linearization, StackLinearization
 
 __all__ = [
     "GP",
@@ -37,30 +38,6 @@ __all__ = [
     "se_kernel",
     "sq_dist",
 ]
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class Linearization:
-    """Posterior quantities at M inputs X*, from one evaluation of the kernel matrices."""
-
-    mean: np.ndarray
-    """Posterior mean mu_i = k_i^T K^-1 y, shape (M,)."""
-    mean_grad: np.ndarray
-    """d mu_i / d x_i, shape (M, d)."""
-    var: np.ndarray
-    """Latent posterior variance Sigma_ii, shape (M,)."""
-    cov: np.ndarray
-    """Latent joint posterior covariance Sigma(X*), shape (M, M); its diagonal is `var`."""
-    var_grad: np.ndarray
-    """d Sigma_ii / d x_i, shape (M, d)."""
-    entropy: float
-    """log det(Sigma(X*) + sn2 I), Sigma the latent joint posterior covariance (paper eq. 2b)."""
-    entropy_grad: np.ndarray
-    """d entropy / d X*_ic for every input coordinate, shape (M, d)."""
-    kernels: tuple = dataclasses.field(default=(), repr=False)
-    """(X*, K(X*, X), K(X*, X*), K(X*, X) K^-1, (Sigma + sn2 I)^-1), reused by
-    `GP.quadratic_form_grad` and the Hessians."""
-
 
 
 # ----------------------------------------------------------------------------- GP
@@ -266,30 +243,14 @@ class GP:
 
     def quadratic_form_grad(self, Xs, weights, lin: Linearization | None = None) -> np.ndarray:
         """d (w_r^T Sigma(X*) w_r) / d X* for each weight vector w_r (rows of `weights`, (R, M)),
-        shape (R, M, d): the input gradient of the variance of sum_i w_ri f(x_i). `lin`, this GP's
-        `linearize(Xs)`, saves recomputing the kernel matrices.
-
-        d/dx_i = 2 w_i [sum_j w_j dk(x_i, x_j)/dx_i - sum_n u_n dk(x_i, x_n)/dx_i],  u = K^-1 K(X, X*) w
-        (dk(x_i, x_i)/dx_i = 0 for the stationary kernel).
-        """
-        if lin is not None and lin.kernels:
-            Xs, Ksx, Kss, Wt = lin.kernels[:4]
-        else:
-            Xs = self._inputs(Xs)
-            Zs = Xs * self._inv_l
-            Ksx = self._kcross(Zs)
-            Kss = se_kernel(_sq_dist_direct(Zs, Zs), self._params.signal_var)
-            Wt = Ksx @ self._Linv.T @ self._Linv
+        shape (R, M, d): the input gradient of the variance of sum_i w_ri f(x_i)
+        (`GPStack.quadratic_form_grad`). `lin`, this GP's `linearize(Xs)`, saves recomputing it."""
+        if lin is None or not lin.kernels:
+            lin = self.linearize(Xs)
         w = np.atleast_2d(np.asarray(weights, dtype=float))
-        if w.shape[1] != Xs.shape[0]:
-            raise ValueError(f"weights must have shape (R, {Xs.shape[0]}), got {w.shape}")
-        u = w @ Wt  # (R, N): rows of w^T K(X*, X) K^-1
-        Xs_l2 = Xs * self._inv_l2
-        P_ss = w[:, :, None] * w[:, None, :] * Kss
-        P_sx = w[:, :, None] * u[:, None, :] * Ksx
-        G_ss = P_ss @ Xs_l2 - P_ss.sum(axis=2)[:, :, None] * Xs_l2
-        G_sx = P_sx @ self._X_l2 - P_sx.sum(axis=2)[:, :, None] * Xs_l2
-        return 2.0 * (G_ss - G_sx)
+        if w.shape[1] != lin.mean.shape[0]:
+            raise ValueError(f"weights must have shape (R, {lin.mean.shape[0]}), got {w.shape}")
+        return self.solo.quadratic_form_grad(StackLinearization.of(lin), w[None])[0]
 
     def entropy(self, Xs) -> float:
         """log det(Sigma(X*) + sn2 I) (paper eq. 2b)."""
@@ -300,99 +261,21 @@ class GP:
         except np.linalg.LinAlgError:
             return _logdet_and_inverse(A)[0]
 
+    @functools.cached_property
+    def solo(self) -> GPStack:
+        """This GP as a stack of one (`stack`), which answers `linearize` and the Hessians."""
+        return GPStack((self,), self._X, (range(self.dim),))
+
     def linearize(self, Xs) -> Linearization:
-        """Mean, variance, entropy and their input gradients at X*, sharing one K(X*, X).
-
-        For weights w_in on k(x_i, x_n):  T(w, X)_i = sum_n w_in dk(x_i, x_n)/dx_i
-                                                    = (w X - rowsum(w) x_i) / l^2.
-        dmu_i = T(alpha o k_i, X);   dSigma_ii = -2 T((K^-1 k_i) o k_i, X);
-        with A = Sigma + sn2 I, B = A^-1 and only row/column i of Kss and row i of Ksx depending on x_i,
-        dlog|A|/dx_i = tr(B dSigma/dx_i) = 2 T(B o Kss, X*) - 2 T((B K_*x K^-1) o K_*x, X).
-        """
-        Xs = self._inputs(Xs)
-        sf2, sn2 = self._params.signal_var, self._params.noise_var
-        m = Xs.shape[0]
-        Zs = Xs * self._inv_l
-        Ksx = self._kcross(Zs)
-        Vt = Ksx @ self._Linv.T  # V^T, V = L^-1 Ksx^T
-        Wt = Vt @ self._Linv  # Ksx K^-1
-        Kss = se_kernel(_sq_dist_direct(Zs, Zs), sf2)
-        A = Kss - Vt @ Vt.T
-        cov = A.copy()
-        var = A.diagonal().copy()
-        A.flat[:: m + 1] += sn2
-        logdet, B = _logdet_and_inverse(A)
-        P = np.empty((3,) + Ksx.shape)  # weights on k(x_i, x_n): alpha, K^-1 k_i, (B Ksx K^-1)_i
-        P[0] = self._alpha
-        P[1] = Wt
-        np.matmul(B, Wt, out=P[2])
-        P *= Ksx
-        Xs_l2 = Xs * self._inv_l2
-        G = P @ self._X_l2 - P.sum(axis=2)[:, :, None] * Xs_l2
-        BK = B * Kss
-        Gss = BK @ Xs_l2 - BK.sum(axis=1)[:, None] * Xs_l2
-        return Linearization(
-            mean=Ksx @ self._alpha,
-            mean_grad=G[0],
-            var=var,
-            cov=cov,
-            var_grad=-2.0 * G[1],
-            entropy=logdet,
-            entropy_grad=2.0 * (Gss - G[2]),
-            kernels=(Xs, Ksx, Kss, Wt, B),
-        )
-
-    def _second_derivatives(self, lin: Linearization):
-        """The pieces of the input Hessians at the linearisation's inputs X* (M, d):
-        Rs[i, j] = (x_i - x_j) / l^2; D[i, c] = d k(x_i, X) / d x_ic (N,); DKD = D K^-1 D^T (M, d, M, d);
-        and `weighted_d2k(w)` = sum_n w_in d^2 k(x_i, x_n) / dx_i^2, shape (M, d, d)."""
-        Xs, Ksx = lin.kernels[:2]
-        il2 = self._inv_l2
-        m, d = Xs.shape
-        R = (Xs[:, None, :] - self._X[None, :, :]) * il2  # (M, N, d)
-        KR = Ksx[:, :, None] * R
-        D = -np.transpose(KR, (0, 2, 1))  # (M, d, N)
-        E = D.reshape(m * d, -1) @ self._Linv.T
-        DKD = (E @ E.T).reshape(m, d, m, d)
-        Rt = np.transpose(R, (0, 2, 1))
-
-        def weighted_d2k(w):  # sum_n w_in k(x_i, x_n) (r r^T - diag(1/l^2))_cc',  r = (x_i - x_n) / l^2
-            return Rt @ (w[:, :, None] * KR) - (w * Ksx).sum(axis=1)[:, None, None] * np.diag(il2)
-
-        Rs = (Xs[:, None, :] - Xs[None, :, :]) * il2  # (M, M, d)
-        return Rs, D, DKD, weighted_d2k
+        """Mean, variance, entropy and their input gradients at X*, sharing one K(X*, X)
+        (`GPStack.linearize`)."""
+        return self.solo.linearize(self._inputs(Xs)).lins[0]
 
     def entropy_hessian(self, lin: Linearization) -> np.ndarray:
-        """d^2 log det(Sigma(X*) + sn2 I) / dX*^2 at the linearisation's inputs, shape (M, d, M, d).
-
-        With A = Sigma + sn2 I, B = A^-1 and dA/dx_ic = e_i a^T + a e_i^T (only row and column i
-        depend on x_i), d^2 log|A| = tr(B d^2 A) - tr(B dA_p B dA_q), where
-        tr(B dA_p B dA_q) = 2 [(B a_p)_j (B a_q)_i + B_ij a_p^T B a_q]  for p = (i, c), q = (j, c')."""
-        Xs, Ksx, Kss, Wt, B = lin.kernels
-        il2 = self._inv_l2
-        m, d = Xs.shape
-        idx = np.arange(m)
-        Rs, D, DKD, weighted_d2k = self._second_derivatives(lin)
-        # a_(ic)_j = d Kss_ij / d x_ic - D_ic^T K^-1 k_j
-        a = -np.transpose(Kss[:, :, None] * Rs, (0, 2, 1)) - (D.reshape(m * d, -1) @ Wt.T).reshape(m, d, m)
-        Ba = a @ B  # (M, d, M): (B a_(ic))_k
-        aBa = (a.reshape(m * d, m) @ Ba.reshape(m * d, m).T).reshape(m, d, m, d)
-        second = Ba[:, :, :, None] * np.transpose(Ba, (2, 0, 1))[:, None, :, :] + B[:, None, :, None] * aBa
-        # tr(B d^2 A): the cross terms d^2 A_ij / dx_ic dx_jc' (i != j), k(x_i, x_j) (1/l^2 - r r^T) ...
-        RR = Rs[:, :, :, None] * Rs[:, :, None, :]  # (M, M, d, d)
-        cross = Kss[:, :, None, None] * (np.diag(il2) - RR)
-        cross[idx, idx] = 0.0
-        first = 2.0 * B[:, None, :, None] * (np.transpose(cross, (0, 2, 1, 3)) - DKD)
-        # ... and the blocks d^2 A_il / dx_i^2 of each row i: k(x_i, x_l) (r r^T - 1/l^2) and the posterior part
-        BK = B * Kss
-        BK[idx, idx] = 0.0
-        kss_d2 = np.tensordot(BK, RR, axes=([1], [1]))[idx, idx] - BK.sum(axis=1)[:, None, None] * np.diag(il2)
-        first[idx, :, idx, :] += 2.0 * kss_d2 - 2.0 * weighted_d2k(B @ Wt)
-        return first - 2.0 * second
+        """d^2 log det(Sigma(X*) + sn2 I) / dX*^2 at the linearisation's inputs, shape (M, d, M, d)
+        (`GPStack.entropy_hessian`)."""
+        return self.solo.entropy_hessian(StackLinearization.of(lin))[0]
 
     def var_hessian(self, lin: Linearization) -> np.ndarray:
-        """d^2 Sigma_ii / dx_i^2 at each linearisation input, shape (M, d, d):
-        -2 [sum_n (K^-1 k_i)_n d^2 k(x_i, x_n) / dx_i^2 + D_i^T K^-1 D_i]."""
-        m = lin.mean.shape[0]
-        _, _, DKD, weighted_d2k = self._second_derivatives(lin)
-        return -2.0 * (weighted_d2k(lin.kernels[3]) + DKD[np.arange(m), :, np.arange(m), :])
+        """d^2 Sigma_ii / dx_i^2 at each linearisation input, shape (M, d, d) (`GPStack.var_hessian`)."""
+        return self.solo.var_hessian(StackLinearization.of(lin))[0]
