@@ -6,8 +6,9 @@ only through its gradient in c. Along the directions that only the information t
 model is linear, so its minimiser lies on the trust region's border and Algorithm 1 spends most
 of its iterations growing and shrinking the radius. With `SCPParams.curvature` "hessian" the
 objective gets du^T B du / 2 more, where B is the Hessian of -gamma * info in the GPs' inputs
-(`GP.entropy_hessian`, `GP.var_hessian`), mapped through the rollout's first-order sensitivities
-D (D^T H D: the rollout's own second derivatives are left out) and projected onto the PSD cone.
+(`GPStack.entropy_hessian`, `GPStack.var_hessian`), mapped through the rollout's first-order
+sensitivities D (D^T H D: the rollout's own second derivatives are left out) and projected onto the
+PSD cone.
 It enters as 2H more rows of W, a factor L with L^T L = B / 2, and zeros in w0, so both backends
 (and cvxpy's DPP problem, where W is a parameter) take it without another form of the QP.
 

@@ -2,7 +2,9 @@
 hyperparameters and their fit).
 
 At these sizes (N <= ~300 training points, M = 5..20 query points) Python call overhead dominates,
-so `GP` factorises once and the query methods use a handful of numpy calls each.
+so `GP` factorises once and the query methods use a handful of numpy calls each; `linearize` and
+the Hessians are `stack`'s, for a stack of one GP (the controller queries the three dynamics GPs as
+one stack).
 """
 
 from __future__ import annotations

@@ -114,27 +114,17 @@ class StackLinearization:
         return self._weighted_grad(self._stack._alpha[:, :, 0][:, None, :] * self.Ksx)
 
     @functools.cached_property
-    def _variance_grads(self) -> tuple[np.ndarray, np.ndarray]:
-        # dSigma_ii = -2 T((K^-1 k_i) o k_i, X); with only row/column i of Kss and row i of Ksx
-        # depending on x_i, dlog|A|/dx_i = tr(B dSigma/dx_i) = 2 T(B o Kss, X*) - 2 T((B K_*x K^-1) o K_*x, X).
-        P = np.empty((2,) + self.Ksx.shape)
-        P[0] = self.Wt
-        np.matmul(self.B, self.Wt, out=P[1])
-        P *= self.Ksx
-        Gr = self._weighted_grad(P)
+    def var_grad(self) -> np.ndarray:
+        """(G, M, d) d Sigma_ii / d x_i = -2 T((K^-1 k_i) o k_i, X)."""
+        return -2.0 * self._weighted_grad(self.Wt * self.Ksx)
+
+    @functools.cached_property
+    def entropy_grad(self) -> np.ndarray:
+        """(G, M, d) d entropy / d X*: with only row/column i of Kss and row i of Ksx depending on
+        x_i, dlog|A|/dx_i = tr(B dSigma/dx_i) = 2 T(B o Kss, X*) - 2 T((B K_*x K^-1) o K_*x, X)."""
         BK = self.B * self.Kss
         Gss = BK @ self._Xs_l2 - BK.sum(axis=2)[..., None] * self._Xs_l2
-        return -2.0 * Gr[0], 2.0 * (Gss - Gr[1])
-
-    @property
-    def var_grad(self) -> np.ndarray:
-        """(G, M, d) d Sigma_ii / d x_i."""
-        return self._variance_grads[0]
-
-    @property
-    def entropy_grad(self) -> np.ndarray:
-        """(G, M, d) d entropy / d X*."""
-        return self._variance_grads[1]
+        return 2.0 * (Gss - self._weighted_grad((self.B @ self.Wt) * self.Ksx))
 
     @functools.cached_property
     def lins(self) -> tuple:
