@@ -6,6 +6,7 @@ import pytest
 from rhalc_viz.car import CarParams, features_p, step, true_increments
 from rhalc_viz.control import Controller, ControllerConfig, SCPParams, trust_update
 from rhalc_viz.control.margins import penalised_rows
+from rhalc_viz.control.pilot import drive_off_inputs
 from rhalc_viz.models.dynamics import Dataset, DynamicsModels
 from rhalc_viz.control.qp import QPResult
 from rhalc_viz.track import Track
@@ -212,3 +213,19 @@ def test_configuration_errors_raise_and_numerical_faults_fall_back(models, ucb):
         ctrl.plan(state[:3], models, ControllerConfig(mode="oed"))
     plan = ctrl.plan(np.array([0.0, 0.0, np.nan, 0.5]), models, ControllerConfig(mode="tracking"), track=ucb)
     assert plan.status == "fallback" and "not finite" in plan.reason
+
+
+def test_oed_at_rest_also_starts_from_the_speed_loop(models):
+    """OED has no track to pursue; at rest its second start is the speed loop towards v_ref, straight
+    ahead. From rest at the area's border, heading out, the shifted plan alone stays near rest deep
+    in the penalty, and driving off (and turning back) reaches a far lower merit."""
+    state = np.array([4.1, -0.5, -1.1, 0.0])
+    alone = Controller().plan(state, models, ControllerConfig(mode="oed", second_start="never"), guess=np.zeros((5, 2)))
+    both = Controller().plan(state, models, ControllerConfig(mode="oed"), guess=np.zeros((5, 2)))
+    assert both.merit < 0.8 * alone.merit
+    assert both.inputs[0, 0] > 1.0 > alone.inputs[0, 0]
+    v, a = 0.0, []
+    for _ in range(5):  # the speed loop's own rollout: a = clip(2 (v_ref - v), a_min, a_max)
+        a.append(min(max(2.0 * (1.0 - v), CAR.a_min), CAR.a_max))
+        v += 0.2 * a[-1]
+    np.testing.assert_allclose(drive_off_inputs(state, 1.0, 0.2, 5, CAR), np.column_stack([a, np.zeros(5)]))

@@ -118,10 +118,12 @@ class ControllerConfig:
     (the shifted previous plan, or the pure-pursuit guess where that has the lower merit); None =
     iterate until converged (at most `SCPParams.j_max`), from the starts `second_start` picks."""
     second_start: SecondStart = "auto"
-    """On a track, a pure-pursuit guess is a second start besides the shifted previous plan:
-    both = run the SCP from both and keep the lower final merit (twice the time; removes stalls,
-    docs/modelling.md, "The controller"); best = only from the start of lower initial merit; auto = both while the car is
-    slower than half of v_ref (where the SCP can stall), else best; never = only the previous plan."""
+    """On a track, a pure-pursuit guess is a second start besides the shifted previous plan (in OED
+    the speed loop towards v_ref, straight ahead): both = run the SCP from both and keep the lower
+    final merit (twice the time; removes stalls, docs/modelling.md, "The controller"); best = only
+    from the start of lower initial merit; auto = both while the car is slower than half of v_ref
+    (where the SCP can stall), else best (in OED: no second start at speed); never = only the
+    previous plan."""
 
     def __post_init__(self) -> None:
         if self.horizon < 1:

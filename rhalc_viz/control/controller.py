@@ -28,7 +28,7 @@ from ..models.stack import GPStack, StackLinearization
 from .config import Backend, ControllerConfig, Objective, Plan, SCPParams
 from .curvature import psd_factor
 from .margins import PenalisedRows, penalised_rows, position_covariance
-from .pilot import pursuit_inputs
+from .pilot import drive_off_inputs, pursuit_inputs
 from .qp import BACKENDS, QPData, model_objective
 
 @dataclasses.dataclass
@@ -190,6 +190,11 @@ class Controller:
         if track is not None and config.mode != "oed" and (config.second_start != "never" or not starts):
             pursuit = len(starts)
             starts.append(pursuit_inputs(state, track, s_hint, config.v_ref, config.dt, H, self.car))
+        slow = state[3] < 0.5 * config.v_ref
+        if config.mode == "oed" and (config.second_start in ("both", "best") or (config.second_start == "auto" and slow)):
+            # At rest among its own data the information term can be stationary in every input: no
+            # first-order step leaves it, so the car would never drive off again.
+            starts.append(drive_off_inputs(state, config.v_ref, config.dt, H, self.car))
         if not starts:  # OED with no warm start: cruise straight at the current speed
             starts.append(np.zeros((H, 2)))
         return [np.clip(U, self.car.u_min, self.car.u_max) for U in starts], pursuit

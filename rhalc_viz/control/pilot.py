@@ -1,7 +1,7 @@
 """Simple automatic drivers: a speed loop with pure-pursuit steering.
 
 They drive the weakly exciting initial-data runs (docs/modelling.md, "Scenarios") and give the SCP a second starting
-guess (`ControllerConfig.second_start`). They use only the car's geometry and the track, never a learned model.
+guess (`ControllerConfig.second_start`): pure pursuit on a track, the speed loop alone in OED. They use only the car's geometry and the track, never a learned model.
 """
 
 from __future__ import annotations
@@ -43,6 +43,17 @@ def pursuit_inputs(state, track, s_hint, v_ref, dt, horizon, params: CarParams) 
         target = track.point(hint + lookahead_distance(s[V]))
         inputs[k] = speed_loop(s[V], v_ref, params), pure_pursuit_steer(s, target, params)
         s = _rk4_step(s, inputs[k], dt, params)
+    return inputs
+
+
+def drive_off_inputs(state, v_ref, dt, horizon, params: CarParams) -> np.ndarray:
+    """(horizon, 2) inputs of the speed loop towards v_ref, steering straight: OED's second start
+    (`ControllerConfig.second_start`), which needs no track."""
+    v = float(state[V])
+    inputs = np.zeros((horizon, 2))
+    for k in range(horizon):
+        inputs[k, 0] = a = speed_loop(v, v_ref, params)
+        v += dt * a
     return inputs
 
 
