@@ -200,6 +200,9 @@ def _dispatch(cmd) -> None:
         config = cmd.sim.config()
         _check_track(config.track)
         from .experiments.run import run_scenario
+        from .threads import limit_blas_threads
+
+        limit_blas_threads(1)  # as in sweep and reproduce: the same seed gives the same run (rhalc_viz/threads.py)
 
         metrics = run_scenario(config, cmd.out, progress=True, record=cmd.record)
         _print_summary(metrics, cmd.out)

@@ -7,7 +7,11 @@ def limit_blas_threads(n: int = 1) -> None:
     """Limit every BLAS library loaded in this process to n threads, from now on.
 
     At this package's matrix sizes (Gram matrices of a few hundred rows, QPs of tens of variables)
-    on 2 cores, BLAS threads only contend: one thread measured 0-25 % faster than the default.
+    on 2 cores, BLAS threads only contend: one thread measured 0-25 % faster than the default for
+    the controller alone, and a whole online-AL learning run (`run --learning-only`, its refits
+    included) 3x faster (9 s against 27 s). Rounding differs with the thread count, so every
+    command limits it to one (`run`, `serve`, `sweep` and `reproduce` workers, `bench`, `replay`)
+    and the same seed gives the same run under each.
     ``threadpoolctl`` changes the limit of libraries already loaded, so this works after
     ``import numpy`` too (a notebook); it loads numpy's and scipy's BLAS (separate libraries in
     their wheels) first so that both are limited. The limit is per process: call it in each

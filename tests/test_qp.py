@@ -175,11 +175,12 @@ def test_qp_matches_independent_slsqp(seed):
         assert exact_objective(d, r.du) <= exact_objective(d, ref.x[:n]) + 1e-9
 
 
-def test_warm_start_gives_the_same_optimum():
-    """NativeQP first tries the previous active set; it must land on the same optimum as a cold solve."""
+@pytest.mark.parametrize("backend", [NativeQP, CvxpyQP])
+def test_warm_start_gives_the_same_optimum(backend):
+    """Both backends first try the previous active set; it must land on the same optimum as a cold solve."""
     rng = np.random.default_rng(21)
     d = make_data(rng, 5, lp=False)
-    warm, cold = NativeQP(*shape_of(d)), NativeQP(*shape_of(d))
+    warm, cold = backend(*shape_of(d)), backend(*shape_of(d))
     cold.warm_start = False
     hits = 0
     for rho in [0.3, 0.15, 0.075, 0.0375, 0.0375, 0.075]:  # what rejected / accepted SCP steps do to rho

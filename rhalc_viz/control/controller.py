@@ -31,6 +31,11 @@ from .margins import PenalisedRows, penalised_rows, position_covariance
 from .pilot import drive_off_inputs, pursuit_inputs
 from .qp import BACKENDS, QPData, model_objective
 
+OED_REST = 0.1
+"""In OED, "at rest" is slower than this fraction of v_ref: the speed-loop start is added there
+(`ControllerConfig.second_start` auto)."""
+
+
 @dataclasses.dataclass
 class _Eval:
     """The GP-mean rollout of one input sequence and everything derived from it."""
@@ -190,8 +195,8 @@ class Controller:
         if track is not None and config.mode != "oed" and (config.second_start != "never" or not starts):
             pursuit = len(starts)
             starts.append(pursuit_inputs(state, track, s_hint, config.v_ref, config.dt, H, self.car))
-        slow = state[3] < 0.5 * config.v_ref
-        if config.mode == "oed" and (config.second_start in ("both", "best") or (config.second_start == "auto" and slow)):
+        at_rest = state[3] < OED_REST * config.v_ref
+        if config.mode == "oed" and (config.second_start in ("both", "best") or (config.second_start == "auto" and at_rest)):
             # At rest among its own data the information term can be stationary in every input: no
             # first-order step leaves it, so the car would never drive off again.
             starts.append(drive_off_inputs(state, config.v_ref, config.dt, H, self.car))

@@ -336,7 +336,9 @@ _CVXPY_STATUS = {
 
 
 class CvxpyQP:
-    """The same subproblem stated once in cvxpy with Parameters (DPP) and solved by Clarabel."""
+    """The same subproblem stated once in cvxpy with Parameters (DPP) and solved by Clarabel, with
+    `NativeQP`'s warm start (the previous solution's active set, tried first when P is positive
+    definite)."""
 
     def __init__(self, n_du: int, n_quad: int, n_trust: int, n_pen: int) -> None:
         import cvxpy as cp
@@ -372,6 +374,10 @@ class CvxpyQP:
         self._robust_opts = dict(_ROBUST)
         self._last: dict[str, np.ndarray] = {}
         self.polished = False
+        self.warm = False
+        """Whether the last solution came from the previous active set (no cvxpy call; as `NativeQP`)."""
+        self.warm_start = True
+        self._warm_set = None
 
     def solve(self, data: QPData) -> QPResult:
         import cvxpy as cp
@@ -387,6 +393,15 @@ class CvxpyQP:
         bC = np.concatenate([data.ub, -data.lb, np.full(2 * data.T.shape[0], float(data.rho)), data.h])
         if not _usable(data, P, qdu, C, bC):
             return _failed(self.shape, _INVALID, t0)
+        n_hard = C.shape[0] - data.G.shape[0]
+        qp = ActiveSetQP(P, qdu, C, bC, n_hard, float(data.tau))
+        self.warm = False
+        if self._warm_set is not None and self.warm_start and _dpotrf(P)[1] == 0:
+            polished = warm_polish(qp, *self._warm_set)
+            if polished is not None:
+                self.warm = self.polished = True
+                self._warm_set = polished[2:]
+                return _finish("Solved", polished, None, self.shape, t0)
         # Assigning a Parameter runs cvxpy's validation (~30 us each); after a rejected SCP step only
         # lb, ub and rho change, so skip the unchanged ones.
         last = self._last
@@ -396,7 +411,6 @@ class CvxpyQP:
             if old is None or not np.array_equal(old, value):
                 param.value = value
                 last[name] = np.copy(value)
-        n_hard = C.shape[0] - data.G.shape[0]
         polished = fallback = None
         status = "NumericalError"
         for opts in (self._solver_opts, self._robust_opts):
@@ -419,12 +433,13 @@ class CvxpyQP:
             duals = [con.dual_value for con in self._constraints]
             if all(dv is not None for dv in duals):
                 z = np.maximum(np.concatenate([np.atleast_1d(dv) for dv in duals]).astype(float), 0.0)
-                polished = polish(ActiveSetQP(P, qdu, C, bC, n_hard, float(data.tau)), du_ipm, s_ipm, z)
+                polished = polish(qp, du_ipm, s_ipm, z)
                 if polished is not None:
                     break
             if fallback is None:
                 fallback = (du_ipm, s_ipm)
         self.polished = polished is not None
+        self._warm_set = None if polished is None else polished[2:]
         return _finish(status, polished, fallback, self.shape, t0)
 
 

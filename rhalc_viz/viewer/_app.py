@@ -29,6 +29,7 @@ from ..sim.config import SimConfig
 from ..sim.loop import SimLoop
 from ..sim.simulation import Simulation
 from ..sim.snapshot import Snapshot
+from ..threads import limit_blas_threads
 from . import _geometry as geo
 from ._gui import ControlPanel
 from ._scene import SceneLayers
@@ -117,9 +118,11 @@ class ViewerApp:
         return f"http://{host}:{self.port}"
 
     def start(self) -> "ViewerApp":
-        """Start the server, build the scene and the panel, then the loop and render threads."""
+        """Start the server, build the scene and the panel, then the loop and render threads. Limits
+        this process's BLAS to one thread (`rhalc_viz.threads`), as `run`, `sweep` and `reproduce` do."""
         if self.server is not None:
             raise RuntimeError("ViewerApp.start() called twice")
+        limit_blas_threads(1)
         if not is_loopback(self.host):
             print(f"warning: serving on {self.host}: anyone who can reach this machine can drive the "
                   "app (there is no login); use --host 127.0.0.1 to keep it local", file=sys.stderr)
