@@ -14,6 +14,7 @@ import tyro
 
 from .control import SCPParams
 from .sim.config import SimConfig
+from .threads import limit_blas_threads
 
 @dataclasses.dataclass(frozen=True)
 class _SCPFields(SCPParams):
@@ -200,7 +201,6 @@ def _dispatch(cmd) -> None:
         config = cmd.sim.config()
         _check_track(config.track)
         from .experiments.run import run_scenario
-        from .threads import limit_blas_threads
 
         limit_blas_threads(1)  # as in sweep and reproduce: the same seed gives the same run (rhalc_viz/threads.py)
 
@@ -221,6 +221,7 @@ def _dispatch(cmd) -> None:
         if cmd.soak:
             from .experiments.soak import soak
 
+            limit_blas_threads(1)  # like the app, whose long runs the soak stands for
             soak(cmd.out)
             return
         from .experiments.bench import bench
