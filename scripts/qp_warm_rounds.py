@@ -2,9 +2,9 @@
 solve (`control/_polish.py`, `_WARM_ROUNDS`).
 
 Records every SCP subproblem of the benchmark's captured problems (seed 0, H = 5, N = 75; see
-`rhalc_viz.experiments.bench.problems`), then solves the recorded sequences again with 0, 1, 2 and 4
-repair rounds, interleaved and best of three, and prints per mode the share of subproblems solved
-without the IPM, the mean ms per subproblem and the largest difference in du from 0 rounds.
+`rhalc_viz.experiments.bench.problems`), then solves the recorded sequences again with 0, 1, 2, 4
+and 8 repair rounds, interleaved and best of three, and prints per mode the share of subproblems
+solved without the IPM, the mean ms per subproblem and the largest difference in du from 0 rounds.
 
     python scripts/qp_warm_rounds.py
 """
@@ -20,7 +20,7 @@ from rhalc_viz.control import _polish, qp
 from rhalc_viz.experiments.bench.problems import ModelCache, capture_problems
 from rhalc_viz.threads import limit_blas_threads
 
-ROUNDS = (0, 1, 2, 4)
+ROUNDS = (0, 1, 2, 4, 8)
 
 
 def record(problems, n: int = 75) -> list:

@@ -17,9 +17,10 @@ _POLISH_TOL_P = 1e-9
 _POLISH_TOL_D = 1e-12
 _POLISH_ROUNDS = 2
 # Repairs of the previous active set before giving up on it: on the benchmark's captured problems
-# (scripts/qp_warm_rounds.py) two rounds raise the share of subproblems solved without the IPM from
-# about 25 % to 50 % in the track modes, at about 0.1 ms per round against ~0.6 ms for IPM + polish.
-_WARM_ROUNDS = 2
+# (scripts/qp_warm_rounds.py) four rounds raise the share of subproblems solved without the IPM from
+# 15 % to 49 % (rhalc) and from 60 % to 85 % (tracking), 0.53 to 0.46 and 0.34 to 0.28 ms per
+# subproblem, the same du to 1e-12. (OED's P is singular where the curvature is clipped: no warm start.)
+_WARM_ROUNDS = 4
 
 _dgesv = get_lapack_funcs("gesv", dtype=np.float64)
 _dgelsy, _dgelsy_lwork = get_lapack_funcs(("gelsy", "gelsy_lwork"), dtype=np.float64)
