@@ -25,3 +25,30 @@ def test_limit_after_numpy_is_loaded_reaches_every_blas():
 def test_limit_needs_a_whole_positive_number(n):
     with pytest.raises(ValueError, match="whole number of threads"):
         limit_blas_threads(n)
+
+
+def _blas_threads_after(code: str, tmp_path) -> str:
+    """Run `code` in a fresh interpreter whose environment asks for 2 BLAS threads, then print the
+    thread counts of every BLAS pool."""
+    code += (
+        "\nimport threadpoolctl\n"
+        "print(sorted({lib['num_threads'] for lib in threadpoolctl.threadpool_info() if lib['user_api'] == 'blas'}))\n"
+    )
+    env = {"PATH": "/usr/bin:/bin", "OPENBLAS_NUM_THREADS": "2", "HOME": str(tmp_path)}
+    run = subprocess.run([sys.executable, "-c", code], env=env, cwd=tmp_path, capture_output=True, text=True,
+                         timeout=300)
+    assert run.returncode == 0, run.stderr
+    return run.stdout.strip().splitlines()[-1]
+
+
+def test_run_and_the_app_limit_blas_to_one_thread(tmp_path):
+    """As the sweep and reproduce workers do, so that a seed gives the same run under every command."""
+    assert _blas_threads_after("import numpy", tmp_path) == "[2]"  # the environment's default
+    run = ("from rhalc_viz.cli import main\n"
+           "main(['run', '--steps', '1', '--learning-only', '--no-record', '--out', 'run'])")
+    assert _blas_threads_after(run, tmp_path) == "[1]"
+    app = ("from rhalc_viz.sim.config import SimConfig\n"
+           "from rhalc_viz.viewer import ViewerApp\n"
+           "app = ViewerApp(SimConfig(scenario='online-al', steps=1), port=0, speed=0).start()\n"
+           "app.stop()")
+    assert _blas_threads_after(app, tmp_path) == "[1]"
