@@ -51,7 +51,7 @@ class _Eval:
     merit: float
     inputs: tuple  # the GP inputs (x_p, x_a) along the horizon
     tightening: np.ndarray | None = None  # (H,) uncertainty margin of each horizon row
-    error_weights: tuple | None = None  # see PenalisedRows.tighten
+    error_weights: np.ndarray | None = None  # (3, H, H), see PenalisedRows.tighten
     normal_std: np.ndarray | None = None  # (H,) std of n_k . p_{k+1}
 
     def set_constraints(self, constraints: "PenalisedRows", config: "ControllerConfig") -> None:

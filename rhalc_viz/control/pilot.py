@@ -1,7 +1,8 @@
 """Simple automatic drivers: a speed loop with pure-pursuit steering.
 
-They drive the weakly exciting initial-data runs (docs/modelling.md, "Scenarios") and give the SCP a second starting
-guess (`ControllerConfig.second_start`): pure pursuit on a track, the speed loop alone in OED. They use only the car's geometry and the track, never a learned model.
+They drive the weakly exciting initial-data runs (docs/modelling.md, "Scenarios") and give the SCP a
+second starting guess (`ControllerConfig.second_start`): pure pursuit on a track, the speed loop
+alone in OED. They use only the car's geometry and the track, never a learned model.
 """
 
 from __future__ import annotations

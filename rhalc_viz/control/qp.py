@@ -133,6 +133,14 @@ def _failed(shape, status: str, t0: float) -> QPResult:
     return QPResult(np.full(shape[0], np.nan), np.full(shape[3], np.nan), status, time.perf_counter() - t0)
 
 
+def _warm(solver, qp: ActiveSetQP):
+    """The previous solution's active set of `solver` (either backend), certified on `qp`, or None:
+    only tried when P is positive definite, where a certified point is the unique optimum."""
+    if solver._warm_set is None or not solver.warm_start or _dpotrf(qp.P)[1] != 0:
+        return None
+    return warm_polish(qp, *solver._warm_set)
+
+
 def _finish(status: str, polished, fallback, shape, t0) -> QPResult:
     """Status mapping shared by both backends: polished -> Solved, uncertified IPM point -> AlmostSolved."""
     if polished is not None:
@@ -286,11 +294,9 @@ class NativeQP:
         self.iterations = 0
         self.warm = False
         qp = ActiveSetQP(P, qdu, A[: r + m, :n], b[: r + m], r, float(data.tau))
-        polished = fallback = None
-        status = "Solved"
-        if self._warm_set is not None and self.warm_start and _dpotrf(P)[1] == 0:
-            polished = warm_polish(qp, *self._warm_set)
-            self.warm = polished is not None
+        fallback, status = None, "Solved"
+        polished = _warm(self, qp)
+        self.warm = polished is not None
         if polished is None:
             polished, fallback, status = self._solve_ipm(q, qp)
         self._warm_set = None if polished is None else polished[2:]
@@ -380,8 +386,6 @@ class CvxpyQP:
         self._warm_set = None
 
     def solve(self, data: QPData) -> QPResult:
-        import cvxpy as cp
-
         t0 = time.perf_counter()
         _check_shapes(data, _expected_shapes(self.shape))
         n = self.shape[0]
@@ -393,15 +397,20 @@ class CvxpyQP:
         bC = np.concatenate([data.ub, -data.lb, np.full(2 * data.T.shape[0], float(data.rho)), data.h])
         if not _usable(data, P, qdu, C, bC):
             return _failed(self.shape, _INVALID, t0)
-        n_hard = C.shape[0] - data.G.shape[0]
-        qp = ActiveSetQP(P, qdu, C, bC, n_hard, float(data.tau))
-        self.warm = False
-        if self._warm_set is not None and self.warm_start and _dpotrf(P)[1] == 0:
-            polished = warm_polish(qp, *self._warm_set)
-            if polished is not None:
-                self.warm = self.polished = True
-                self._warm_set = polished[2:]
-                return _finish("Solved", polished, None, self.shape, t0)
+        qp = ActiveSetQP(P, qdu, C, bC, C.shape[0] - data.G.shape[0], float(data.tau))
+        fallback, status = None, "Solved"
+        polished = _warm(self, qp)
+        self.warm = polished is not None
+        if polished is None:
+            polished, fallback, status = self._solve_cvxpy(data, qp)
+        self.polished = polished is not None
+        self._warm_set = None if polished is None else polished[2:]
+        return _finish(status, polished, fallback, self.shape, t0)
+
+    def _solve_cvxpy(self, data: QPData, qp: ActiveSetQP):
+        """cvxpy + Clarabel (fast settings, then robust ones if needed) + polish: (polished, fallback, status)."""
+        import cvxpy as cp
+
         # Assigning a Parameter runs cvxpy's validation (~30 us each); after a rejected SCP step only
         # lb, ub and rho change, so skip the unchanged ones.
         last = self._last
@@ -438,9 +447,7 @@ class CvxpyQP:
                     break
             if fallback is None:
                 fallback = (du_ipm, s_ipm)
-        self.polished = polished is not None
-        self._warm_set = None if polished is None else polished[2:]
-        return _finish(status, polished, fallback, self.shape, t0)
+        return polished, fallback, status
 
 
 BACKENDS = {"native": NativeQP, "cvxpy": CvxpyQP}
