@@ -133,12 +133,20 @@ def _failed(shape, status: str, t0: float) -> QPResult:
     return QPResult(np.full(shape[0], np.nan), np.full(shape[3], np.nan), status, time.perf_counter() - t0)
 
 
-def _warm(solver, qp: ActiveSetQP):
-    """The previous solution's active set of `solver` (either backend), certified on `qp`, or None:
-    only tried when P is positive definite, where a certified point is the unique optimum."""
-    if solver._warm_set is None or not solver.warm_start or _dpotrf(qp.P)[1] != 0:
-        return None
-    return warm_polish(qp, *solver._warm_set)
+def _solve_warm_first(solver, qp: ActiveSetQP, cold, t0: float) -> QPResult:
+    """Either backend's solve of `qp`: first the previous solution's active set, certified on `qp`
+    (only when P is positive definite, where a certified point is the unique optimum), else
+    `cold()` -> (polished, fallback, status); the certified active set is kept for the next call."""
+    polished = None
+    if solver._warm_set is not None and solver.warm_start and _dpotrf(qp.P)[1] == 0:
+        polished = warm_polish(qp, *solver._warm_set)
+    solver.warm = polished is not None
+    fallback, status = None, "Solved"
+    if polished is None:
+        polished, fallback, status = cold()
+    solver._warm_set = None if polished is None else polished[2:]
+    solver.polished = polished is not None
+    return _finish(status, polished, fallback, solver.shape, t0)
 
 
 def _finish(status: str, polished, fallback, shape, t0) -> QPResult:
@@ -292,16 +300,8 @@ class NativeQP:
             self._solver = None
 
         self.iterations = 0
-        self.warm = False
         qp = ActiveSetQP(P, qdu, A[: r + m, :n], b[: r + m], r, float(data.tau))
-        fallback, status = None, "Solved"
-        polished = _warm(self, qp)
-        self.warm = polished is not None
-        if polished is None:
-            polished, fallback, status = self._solve_ipm(q, qp)
-        self._warm_set = None if polished is None else polished[2:]
-        self.polished = polished is not None
-        return _finish(status, polished, fallback, self.shape, t0)
+        return _solve_warm_first(self, qp, lambda: self._solve_ipm(q, qp), t0)
 
     def _solve_ipm(self, q, qp: ActiveSetQP):
         """Clarabel (fast settings, then robust ones if needed) + polish: (polished, fallback, status)."""
@@ -398,14 +398,7 @@ class CvxpyQP:
         if not _usable(data, P, qdu, C, bC):
             return _failed(self.shape, _INVALID, t0)
         qp = ActiveSetQP(P, qdu, C, bC, C.shape[0] - data.G.shape[0], float(data.tau))
-        fallback, status = None, "Solved"
-        polished = _warm(self, qp)
-        self.warm = polished is not None
-        if polished is None:
-            polished, fallback, status = self._solve_cvxpy(data, qp)
-        self.polished = polished is not None
-        self._warm_set = None if polished is None else polished[2:]
-        return _finish(status, polished, fallback, self.shape, t0)
+        return _solve_warm_first(self, qp, lambda: self._solve_cvxpy(data, qp), t0)
 
     def _solve_cvxpy(self, data: QPData, qp: ActiveSetQP):
         """cvxpy + Clarabel (fast settings, then robust ones if needed) + polish: (polished, fallback, status)."""

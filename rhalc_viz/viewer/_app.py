@@ -63,7 +63,58 @@ def is_loopback(host: str) -> bool:
         return False
 
 
-class ViewerApp:
+class ServedApp:
+    """What the live app and the replay share: a viser server on (host, port), its URL, `with`.
+
+    Subclasses set `host`, `_port` (`_check_port`) and `server` (None until `start`), and define
+    `start` and `stop`."""
+
+    host: str
+    _port: int
+    server: viser.ViserServer | None
+
+    def _check_port(self, host: str, port) -> None:
+        if not 0 <= int(port) < 65536:
+            raise ValueError(f"port must be in 0..65535 (0 = any free port), got {port}")
+        self.host, self._port = host, int(port)
+
+    @property
+    def port(self) -> int:
+        return self.server.get_port() if self.server is not None else self._port
+
+    @property
+    def url(self) -> str:
+        host = self.host
+        if host in ("0.0.0.0", "::", ""):
+            host = "127.0.0.1"
+        elif ":" in host:
+            host = f"[{host}]"
+        return f"http://{host}:{self.port}"
+
+    def _open_server(self, label: str, exposure: str) -> viser.ViserServer:
+        """Limit this process's BLAS to one thread (`rhalc_viz.threads`, as `run`, `sweep` and
+        `reproduce` do), warn when anyone on the network can `exposure`, and open the server on
+        exactly the port asked for (viser would silently take the next)."""
+        limit_blas_threads(1)
+        if not is_loopback(self.host):
+            print(f"warning: serving on {self.host}: anyone who can reach this machine can {exposure}",
+                  file=sys.stderr)
+        if self._port != 0:
+            _check_port_free(self.host, self._port)
+        server = viser.ViserServer(host=self.host, port=self._port, label=label, verbose=False)
+        if self._port != 0 and server.get_port() != self._port:  # taken between the check and the bind
+            server.stop()
+            raise OSError(f"port {self._port} on {self.host} is in use; choose another with --port")
+        return server
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+class ViewerApp(ServedApp):
     """The simulation of `sim_config` served at http://host:port, stepped at `speed` x real time.
 
     `speed` is simulated seconds per wall-clock second; 0 or inf runs as fast as the controller
@@ -74,10 +125,7 @@ class ViewerApp:
                  speed: float = 1.0) -> None:
         if not isinstance(sim_config, SimConfig):
             raise TypeError(f"sim_config must be a SimConfig, got {type(sim_config).__name__}")
-        if not 0 <= int(port) < 65536:
-            raise ValueError(f"port must be in 0..65535 (0 = any free port), got {port}")
-        self.host = host
-        self._port = int(port)
+        self._check_port(host, port)
         self.sim = Simulation(sim_config)
         """The simulation the loop steps; the viewer only calls its `snapshot()` and `post()`."""
         self.loop = SimLoop(self.sim, speed, on_error=self._on_loop_error)
@@ -104,34 +152,14 @@ class ViewerApp:
 
     # ------------------------------------------------------------------ lifecycle
 
-    @property
-    def port(self) -> int:
-        return self.server.get_port() if self.server is not None else self._port
-
-    @property
-    def url(self) -> str:
-        host = self.host
-        if host in ("0.0.0.0", "::", ""):
-            host = "127.0.0.1"
-        elif ":" in host:
-            host = f"[{host}]"
-        return f"http://{host}:{self.port}"
-
     def start(self) -> "ViewerApp":
-        """Start the server, build the scene and the panel, then the loop and render threads. Limits
-        this process's BLAS to one thread (`rhalc_viz.threads`), as `run`, `sweep` and `reproduce` do."""
+        """Start the server (`ServedApp._open_server`), build the scene and the panel, then the loop
+        and render threads."""
         if self.server is not None:
             raise RuntimeError("ViewerApp.start() called twice")
-        limit_blas_threads(1)
-        if not is_loopback(self.host):
-            print(f"warning: serving on {self.host}: anyone who can reach this machine can drive the "
-                  "app (there is no login); use --host 127.0.0.1 to keep it local", file=sys.stderr)
-        if self._port != 0:
-            _check_port_free(self.host, self._port)
-        self.server = viser.ViserServer(host=self.host, port=self._port, label="RHALC", verbose=False)
+        self.server = self._open_server("RHALC", "drive the app (there is no login); use --host 127.0.0.1 "
+                                                 "to keep it local")
         try:
-            if self._port != 0 and self.server.get_port() != self._port:  # viser moved on to the next port
-                raise OSError(f"port {self._port} on {self.host} is in use; choose another with --port")
             self.server.scene.set_up_direction("+z")
             self.scene = SceneLayers(self.server, self.snapshot().car)
             self.cameras = Cameras(self.server, lambda: self.scene.track_points, self.report_error)
@@ -171,12 +199,6 @@ class ViewerApp:
             self.panel.close()
         if self.server is not None:
             self.server.stop()
-
-    def __enter__(self) -> "ViewerApp":
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
 
     # ------------------------------------------------------------------ clients and errors
 
@@ -295,6 +317,11 @@ def serve(sim_config: SimConfig, host: str = "127.0.0.1", port: int = 8080, spee
     """Run the app until Ctrl-C, then stop it cleanly."""
     app = ViewerApp(sim_config, host=host, port=port, speed=speed).start()
     print(f"RHALC viewer running at {app.url}  (Ctrl-C to stop)", flush=True)
+    serve_until_interrupted(app)
+
+
+def serve_until_interrupted(app: ServedApp) -> None:
+    """Keep a started app running until Ctrl-C, then stop it."""
     try:
         while True:
             time.sleep(0.5)

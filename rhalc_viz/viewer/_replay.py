@@ -21,7 +21,7 @@ from ..car import DT
 from ..sim.loop import SPEEDS
 from ..sim.replay import JUMPS, Replay
 from ..sim.snapshot import Snapshot
-from ._app import Cameras, _check_port_free, is_loopback, show_error
+from ._app import Cameras, ServedApp, serve_until_interrupted, show_error
 from ._scene import SceneLayers, layer_toggles
 from ._views import ModelPicture, ReplayPlots, status_table
 
@@ -79,7 +79,7 @@ def metrics_table(replays: Sequence[Replay]) -> str:
     return header + "\n".join(f"| {k} | " + " | ".join(v) + " |" for k, v in rows)
 
 
-class ReplayApp:
+class ReplayApp(ServedApp):
     """One finished run (or two, compared) served at http://host:port; port 0 picks a free port."""
 
     def __init__(self, replays: Sequence[Replay], host: str = "127.0.0.1", port: int = 8080,
@@ -88,13 +88,10 @@ class ReplayApp:
         if not replays:
             raise ValueError("replay needs a run folder")
         check_comparable(replays)
-        if not 0 <= int(port) < 65536:
-            raise ValueError(f"port must be in 0..65535 (0 = any free port), got {port}")
+        self._check_port(host, port)
         self.replays = replays
         self.n = max(r.n for r in replays)
         """Steps on the slider (the longer run's)."""
-        self.host = host
-        self._port = int(port)
         self.speed = speed
         """Simulated seconds per wall-clock second while playing (inf = MAX_SPEED_STEPS steps/s)."""
         self.cursor = 0
@@ -148,25 +145,10 @@ class ReplayApp:
 
     # ------------------------------------------------------------------ lifecycle
 
-    @property
-    def port(self) -> int:
-        return self.server.get_port() if self.server is not None else self._port
-
-    @property
-    def url(self) -> str:
-        host = "127.0.0.1" if self.host in ("0.0.0.0", "::", "") else (f"[{self.host}]" if ":" in self.host
-                                                                       else self.host)
-        return f"http://{host}:{self.port}"
-
     def start(self) -> "ReplayApp":
         if self.server is not None:
             raise RuntimeError("ReplayApp.start() called twice")
-        if not is_loopback(self.host):
-            print(f"warning: serving on {self.host}: anyone who can reach this machine can watch the replay",
-                  file=sys.stderr)
-        if self._port != 0:
-            _check_port_free(self.host, self._port)
-        self.server = viser.ViserServer(host=self.host, port=self._port, label="RHALC replay", verbose=False)
+        self.server = self._open_server("RHALC replay", "watch the replay")
         try:
             self.scenes = build_scenes(self.server, self.replays)
             self.cameras = Cameras(self.server, lambda: self.scenes[0].track_points, self.report_error)
@@ -193,12 +175,6 @@ class ReplayApp:
                 thread.join(10.0)
         if self.server is not None:
             self.server.stop()
-
-    def __enter__(self) -> "ReplayApp":
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
 
     def report_error(self, message: str, client: viser.ClientHandle | None = None, count: str | None = None) -> None:
         """Print an error and show it to `client` (or every client); a replay has no faults to count."""
@@ -402,17 +378,8 @@ class ReplayPanel:
 
 def serve_replay(replays: Sequence[Replay], host: str = "127.0.0.1", port: int = 8080, speed: float = 1.0) -> None:
     """Serve the replay until Ctrl-C."""
-    from ..threads import limit_blas_threads
-
-    limit_blas_threads(1)  # BLAS threads only contend at these sizes (rhalc_viz/threads.py)
     t0 = time.perf_counter()
     app = ReplayApp(replays, host=host, port=port, speed=speed).start()
     print(f"RHALC replay of {', '.join(str(r.folder) for r in replays)} at {app.url} "
           f"(ready in {time.perf_counter() - t0:.1f} s; Ctrl-C to stop)", flush=True)
-    try:
-        while True:
-            time.sleep(0.5)
-    except KeyboardInterrupt:
-        print("stopping ...", file=sys.stderr)
-    finally:
-        app.stop()
+    serve_until_interrupted(app)
