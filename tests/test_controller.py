@@ -5,6 +5,7 @@ import pytest
 
 from rhalc_viz.car import CarParams, features_p, step, true_increments
 from rhalc_viz.control import Controller, ControllerConfig, SCPParams, trust_update
+from rhalc_viz.control.controller import rejected_radius
 from rhalc_viz.control.margins import penalised_rows
 from rhalc_viz.control.pilot import drive_off_inputs
 from rhalc_viz.models.dynamics import Dataset, DynamicsModels
@@ -71,6 +72,19 @@ def test_trust_radius_follows_algorithm_1():
         new = trust_update(rho, ratio, p)
         assert new == pytest.approx(rho * factor), (ratio, rho, new)
         rho = new
+
+
+def test_a_rejected_step_shrinks_the_radius_from_its_own_length():
+    p = SCPParams()
+    T = np.array([[1.0, 1.0], [0.0, 1.0]])
+    # On the boundary in du: Algorithm 1's beta_fail * rho.
+    assert rejected_radius(0.4, np.array([0.4, -0.1]), np.zeros((2, 2)), p) == pytest.approx(0.2)
+    # Inside the region (stopped at an input bound or at the model's minimum): half the step's length,
+    # so the next subproblem cannot return the same step.
+    assert rejected_radius(6.4, np.array([1.42, -0.3]), np.zeros((2, 2)), p) == pytest.approx(0.71)
+    # The length counts the GP-input perturbations T du too: |T du|_inf = 0.5 here.
+    assert rejected_radius(1.0, np.array([0.3, 0.2]), T, p) == pytest.approx(0.25)
+    assert rejected_radius(1.0, np.zeros(2), T, p) == 0.0
 
 
 def test_tracking_keeps_the_true_car_on_ucb_for_a_lap(models, ucb):

@@ -334,7 +334,7 @@ class Controller:
             ratio = actual / pred if np.isfinite(cand.merit) else -np.inf
             if ratio < p.r0:
                 rejected += 1
-                rho *= p.beta_fail
+                rho = rejected_radius(rho, sol.du, data.T, p)
                 continue
             accepted += 1
             ev = cand
@@ -438,6 +438,16 @@ def trust_update(rho: float, ratio: float, p: SCPParams) -> float:
     if ratio < p.r2:
         return rho
     return p.beta_succ * rho
+
+
+def rejected_radius(rho: float, du: np.ndarray, T: np.ndarray, p: SCPParams) -> float:
+    """The trust radius after rejecting the step du: beta_fail times the smaller of rho and the step's
+    own length in the trust region's norm, max(|du|_inf, |T du|_inf). Algorithm 1 shrinks rho alone
+    (line 15); a step that stopped inside the region (at an input bound, or at the subproblem's own
+    minimum) would then come back unchanged for as many rejections as the region takes to reach it
+    (Nocedal & Wright, Numerical Optimization, Alg. 4.1, shrink from the step's length)."""
+    step = max(float(np.abs(du).max(initial=0.0)), float(np.abs(T @ du).max(initial=0.0)))
+    return p.beta_fail * min(rho, step)
 
 
 def _information(objective: Objective, stack: GPStack, lin: StackLinearization) -> float:
