@@ -243,3 +243,21 @@ def test_oed_at_rest_also_starts_from_the_speed_loop(models):
         a.append(min(max(2.0 * (1.0 - v), CAR.a_min), CAR.a_max))
         v += 0.2 * a[-1]
     np.testing.assert_allclose(drive_off_inputs(state, 1.0, 0.2, 5, CAR), np.column_stack([a, np.zeros(5)]))
+
+
+def test_oed_stalled_while_moving_also_starts_from_the_speed_loop(models):
+    """Circling at top speed and full lock, the shifted plan is a stationary point of the SCP: it
+    accepts no step. Only then does OED (moving) also run from the speed-loop start; a start that
+    moves is kept alone."""
+    ctrl = Controller()
+    never, auto = ControllerConfig(mode="oed", second_start="never"), ControllerConfig(mode="oed")
+    state, circling = np.array([-1.23, 1.61, 0.16, CAR.v_max]), np.tile([0.0, CAR.steer_min], (5, 1))
+    alone = ctrl.plan(state, models, never, guess=circling)
+    assert alone.accepted == 0 and alone.iterations == 1
+    default = ctrl.plan(state, models, auto, guess=circling)
+    assert default.accepted > 0 and default.merit < alone.merit - 10.0
+    moving = np.array([0.0, 0.0, 0.3, 1.5])
+    alone = ctrl.plan(moving, models, never, guess=np.zeros((5, 2)))
+    assert alone.accepted > 0
+    default = ctrl.plan(moving, models, auto, guess=np.zeros((5, 2)))
+    np.testing.assert_array_equal(default.inputs, alone.inputs)

@@ -122,8 +122,8 @@ class ControllerConfig:
     the speed loop towards v_ref, straight ahead): both = run the SCP from both and keep the lower
     final merit (twice the time; removes stalls, docs/modelling.md, "The controller"); best = only
     from the start of lower initial merit; auto = both while the car is slower than half of v_ref
-    (where the SCP can stall), else best (in OED: both at rest, below a tenth of v_ref, else no
-    second start); never = only the previous plan."""
+    (where the SCP can stall), else best (in OED: the second start only when the SCP from the first
+    accepted no step); never = only the previous plan (or the second start when there is none)."""
 
     def __post_init__(self) -> None:
         if self.horizon < 1:

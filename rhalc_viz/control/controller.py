@@ -31,11 +31,6 @@ from .margins import PenalisedRows, penalised_rows, position_covariance
 from .pilot import drive_off_inputs, pursuit_inputs
 from .qp import BACKENDS, QPData, model_objective
 
-OED_REST = 0.1
-"""In OED, "at rest" is slower than this fraction of v_ref: the speed-loop start is added there
-(`ControllerConfig.second_start` auto)."""
-
-
 @dataclasses.dataclass
 class _Eval:
     """The GP-mean rollout of one input sequence and everything derived from it."""
@@ -141,11 +136,13 @@ class Controller:
             prepared = [self._prepare(ev, config, track, s_hint, baseline) for ev in rollouts]
             policy = "best" if config.max_iterations is not None else config.second_start
             if policy == "auto":
-                policy = "both" if state[3] < 0.5 * config.v_ref else "best"
+                policy = "both" if state[3] < 0.5 * config.v_ref else "stalled" if config.mode == "oed" else "best"
             if policy == "best":
                 prepared = [min(prepared, key=lambda p: p[0].merit)]
             best = best_planes = None
             for ev0, constraints, planes in prepared:
+                if policy == "stalled" and best is not None and best.accepted > 0:
+                    break  # the next start only where the first could not take a single step
                 result = SCPResult(*self._scp(ev0, state, models, config, reference, constraints, timer))
                 if best is None or result.ev.merit < best.ev.merit:
                     best, best_planes = result, planes
@@ -195,13 +192,11 @@ class Controller:
         if track is not None and config.mode != "oed" and (config.second_start != "never" or not starts):
             pursuit = len(starts)
             starts.append(pursuit_inputs(state, track, s_hint, config.v_ref, config.dt, H, self.car))
-        at_rest = state[3] < OED_REST * config.v_ref
-        if config.mode == "oed" and (config.second_start in ("both", "best") or (config.second_start == "auto" and at_rest)):
-            # At rest among its own data the information term can be stationary in every input: no
-            # first-order step leaves it, so the car would never drive off again.
+        if config.mode == "oed" and (config.second_start != "never" or not starts):
+            # Among its own data the information term can be stationary in the inputs (at rest, or
+            # circling at full lock and top speed): no first-order step leaves, and the car would
+            # stay there. The speed loop, straight ahead, starts somewhere else.
             starts.append(drive_off_inputs(state, config.v_ref, config.dt, H, self.car))
-        if not starts:  # OED with no warm start: cruise straight at the current speed
-            starts.append(np.zeros((H, 2)))
         return [np.clip(U, self.car.u_min, self.car.u_max) for U in starts], pursuit
 
     def _evaluate(self, U, state, models, config, reference, constraints, timer) -> _Eval:
