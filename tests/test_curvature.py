@@ -110,11 +110,11 @@ def test_psd_factor_gives_the_nearest_psd_matrix(rng):
         np.testing.assert_allclose(2 * psd_factor(S).T @ psd_factor(S), S, atol=1e-10 * np.abs(S).max())
 
 
-@pytest.mark.parametrize("curvature", ["hessian", "none"])
+@pytest.mark.parametrize("curvature,second_order", [("hessian", False), ("none", False), ("hessian", True)])
 @pytest.mark.parametrize("mode", ["rhalc", "oed"])
-def test_merit_never_rises_over_accepted_iterations(models, ucb, curvature, mode):
+def test_merit_never_rises_over_accepted_iterations(models, ucb, curvature, second_order, mode):
     ctrl = Controller()
-    cfg = ControllerConfig(mode=mode, scp=SCPParams(curvature=curvature, eps_rel=0.0, j_max=40))
+    cfg = ControllerConfig(mode=mode, scp=SCPParams(curvature=curvature, eps_rel=0.0, j_max=40, second_order=second_order))
     state = start_state(ucb, 1.0)
     plan = None
     for _ in range(5):
@@ -125,6 +125,36 @@ def test_merit_never_rises_over_accepted_iterations(models, ucb, curvature, mode
         assert len(trace) == plan.accepted + 1
         assert np.all(np.diff(trace) <= 1e-9 * np.maximum(1, np.abs(trace[:-1])))
         state = step(state, plan.control, 0.2, CAR)
+
+
+def test_second_order_correction_rescues_steps_rejected_for_curved_rows(models, ucb, monkeypatch):
+    """At H = 10 the track rows are curved in the inputs: steps get rejected because the rollout
+    violates rows the subproblem predicted to hold. The correction is tried exactly there, and the
+    steps it rescues pass the acceptance test: a lower merit than both the start and the rejected step."""
+    tried, rescued = [], []
+    original = Controller._corrected_step
+
+    def spy(self, data, sol, ev, cand, ratio, qp, *args):
+        out = original(self, data, sol, ev, cand, ratio, qp, *args)
+        excess = float(np.max(np.maximum(cand.violation, 0.0) - sol.s))
+        tried.append(excess)
+        if out[0] is not cand:
+            rescued.append((excess, out[0].merit, ev.merit, cand.merit, out[1]))
+        return out
+
+    monkeypatch.setattr(Controller, "_corrected_step", spy)
+    ctrl = Controller()
+    cfg = ControllerConfig(horizon=10, kappa=0.0, scp=SCPParams(second_order=True))
+    state, plan, s = start_state(ucb, 1.0), None, 1.0
+    for _ in range(15):
+        plan = ctrl.plan(state, models, cfg, previous=plan, track=ucb, s_hint=s)
+        assert plan.status != "fallback", plan.reason
+        state = step(state, plan.control, 0.2, CAR)
+        s = ucb.project(state[:2], s).s
+    assert len(rescued) >= 5, (len(tried), len(rescued))
+    for excess, merit, start, rejected, ratio in rescued:
+        assert excess > 1e-9  # only where the rows were violated beyond the prediction
+        assert merit < start and merit < rejected and ratio >= SCPParams().r0
 
 
 def test_curvature_reaches_the_same_optimum_in_fewer_iterations(models, ucb):

@@ -59,6 +59,11 @@ class SCPParams:
     iterations shrinking rho after the merit has settled (docs/modelling.md, "The controller"). 0 = the paper's rule."""
     penalty: float = 1e6
     """Exact-penalty weight tau for the speed, track and area constraints."""
+    second_order: bool = False
+    """Not in the paper: when a rejected step violates a penalised row by more than the subproblem
+    predicted (the row is curved in the inputs), solve the subproblem once more with the rows
+    shifted by their linearisation error at that step and take that step if it passes the same test
+    (a second-order correction, part of the same iteration)."""
     curvature: Curvature = "hessian"
     """Not in the paper: the subproblem's curvature model of the information term (`curvature`):
     hessian, its Hessian in the GP inputs through the rollout's Jacobian, projected onto the PSD

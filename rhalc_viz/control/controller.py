@@ -327,6 +327,9 @@ class Controller:
             cand = self._evaluate(U_new, state, models, config, reference, constraints, timer)
             actual = ev.merit - cand.merit
             ratio = actual / pred if np.isfinite(cand.merit) else -np.inf
+            if ratio < p.r0 and p.second_order:
+                cand, ratio = self._corrected_step(data, sol, ev, cand, ratio, qp, state, models, config, reference,
+                                                   constraints, timer)
             if ratio < p.r0:
                 rejected += 1
                 rho = rejected_radius(rho, sol.du, data.T, p)
@@ -340,6 +343,31 @@ class Controller:
             quad = _with_rows(base, rows)
             rho = trust_update(rho, ratio, p)
         return SCPResult(ev, j, accepted, rejected, rho, status, tuple(trace))
+
+    def _corrected_step(self, data, sol, ev, cand, ratio, qp, state, models, config, reference, constraints, timer):
+        """A second-order correction (Nocedal & Wright, Numerical Optimization, Sec. 18.3) of the step
+        `sol` that `cand` rejected: where the rollout violates a penalised row by more than the
+        subproblem predicted (the row is curved in the inputs), solve the subproblem once more with
+        every row shifted by the error its linearisation made at that step, from the same point.
+        Returns the corrected rollout and its ratio when it passes the acceptance test, else `cand`
+        and `ratio` unchanged."""
+        if not np.isfinite(cand.merit) or not np.any(np.maximum(cand.violation, 0.0) > sol.s + _VIOLATION_TOL):
+            return cand, ratio
+        shifted = dataclasses.replace(data, h=data.h - (cand.violation - ev.violation - data.G @ sol.du))
+        t0 = time.perf_counter()
+        fix = qp.solve(shifted)
+        timer["qp"] += time.perf_counter() - t0
+        if not fix.ok or not np.all(np.isfinite(fix.du)):
+            return cand, ratio
+        pred = ev.merit - (model_objective(shifted, fix.du, fix.s) - config.info_weight * ev.info)
+        if not pred > 0:
+            return cand, ratio
+        H = config.horizon
+        corrected = self._evaluate((ev.U.ravel() + fix.du).reshape(H, 2), state, models, config, reference,
+                                   constraints, timer)
+        if not np.isfinite(corrected.merit) or (ev.merit - corrected.merit) / pred < config.scp.r0:
+            return cand, ratio
+        return corrected, (ev.merit - corrected.merit) / pred
 
     @staticmethod
     def _curvature_rows(ev, sens, models, config, timer) -> np.ndarray | None:
@@ -388,6 +416,10 @@ class Controller:
             position_cov=position_cov,
             tightening=tightening,
         )
+
+
+_VIOLATION_TOL = 1e-9
+"""A rollout violates a penalised row by more than its subproblem predicted when by more than this (m, m/s)."""
 
 
 @functools.lru_cache(maxsize=64)
