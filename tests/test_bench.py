@@ -65,6 +65,8 @@ def test_solvers_change_only_what_they_name():
     assert base.scp.curvature != "none"  # native is the new default, native-linear the old SCP
     for k in (1, 3):
         assert by_name[f"native-rt{k}"].config(base) == dataclasses.replace(base, max_iterations=k)
+    assert not base.scp.second_order and by_name["native-soc"].config(base) == dataclasses.replace(
+        base, scp=dataclasses.replace(base.scp, second_order=True))
     oed = {s.name for s in _bench.solvers_for("oed")}
     assert _bench.KAPPA_SOLVER not in oed and (DEFAULT_KAPPA == 0 or _bench.KAPPA_SOLVER in
                                                {s.name for s in _bench.solvers_for("rhalc")})

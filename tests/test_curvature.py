@@ -134,11 +134,11 @@ def test_second_order_correction_rescues_steps_rejected_for_curved_rows(models, 
     tried, rescued = [], []
     original = Controller._corrected_step
 
-    def spy(self, data, sol, ev, cand, ratio, qp, *args):
-        out = original(self, data, sol, ev, cand, ratio, qp, *args)
+    def spy(self, data, sol, ev, cand, *args):
+        out = original(self, data, sol, ev, cand, *args)
         excess = float(np.max(np.maximum(cand.violation, 0.0) - sol.s))
         tried.append(excess)
-        if out[0] is not cand:
+        if out is not None:
             rescued.append((excess, out[0].merit, ev.merit, cand.merit, out[1]))
         return out
 

@@ -9,8 +9,9 @@ x_{k+1} = x_k + mu_x(x_p,k), y_{k+1} = y_k + mu_y(x_p,k), theta_{k+1} = theta_k 
 v_{k+1} = v_k + dt a_k, the input bounds as hard constraints and the speed bounds and the track
 half-planes (or, in OED, the area box) as exact penalties. Each SCP iteration linearises the GP
 means and the information terms around the nominal rollout, adds the information term's
-PSD-projected Hessian (`curvature`), and solves one QP (see `qp`). `ControllerConfig.max_iterations`
-caps the iterations per step (real-time mode).
+PSD-projected Hessian (`curvature`), and solves one QP (see `qp`); optionally a rejected step gets a
+second-order correction (`SCPParams.second_order`). `ControllerConfig.max_iterations` caps the
+iterations per step (real-time mode).
 """
 
 from __future__ import annotations
@@ -328,8 +329,10 @@ class Controller:
             actual = ev.merit - cand.merit
             ratio = actual / pred if np.isfinite(cand.merit) else -np.inf
             if ratio < p.r0 and p.second_order:
-                cand, ratio = self._corrected_step(data, sol, ev, cand, ratio, qp, state, models, config, reference,
-                                                   constraints, timer)
+                corrected = self._corrected_step(data, sol, ev, cand, qp, state, models, config, reference,
+                                                 constraints, timer)
+                if corrected is not None:
+                    cand, ratio = corrected
             if ratio < p.r0:
                 rejected += 1
                 rho = rejected_radius(rho, sol.du, data.T, p)
@@ -344,30 +347,28 @@ class Controller:
             rho = trust_update(rho, ratio, p)
         return SCPResult(ev, j, accepted, rejected, rho, status, tuple(trace))
 
-    def _corrected_step(self, data, sol, ev, cand, ratio, qp, state, models, config, reference, constraints, timer):
+    def _corrected_step(self, data, sol, ev, cand, qp, state, models, config, reference, constraints, timer):
         """A second-order correction (Nocedal & Wright, Numerical Optimization, Sec. 18.3) of the step
         `sol` that `cand` rejected: where the rollout violates a penalised row by more than the
         subproblem predicted (the row is curved in the inputs), solve the subproblem once more with
         every row shifted by the error its linearisation made at that step, from the same point.
-        Returns the corrected rollout and its ratio when it passes the acceptance test, else `cand`
-        and `ratio` unchanged."""
+        Returns the corrected rollout and its actual / predicted ratio when it passes the acceptance
+        test, else None."""
         if not np.isfinite(cand.merit) or not np.any(np.maximum(cand.violation, 0.0) > sol.s + _VIOLATION_TOL):
-            return cand, ratio
+            return None
         shifted = dataclasses.replace(data, h=data.h - (cand.violation - ev.violation - data.G @ sol.du))
         t0 = time.perf_counter()
         fix = qp.solve(shifted)
         timer["qp"] += time.perf_counter() - t0
         if not fix.ok or not np.all(np.isfinite(fix.du)):
-            return cand, ratio
+            return None
         pred = ev.merit - (model_objective(shifted, fix.du, fix.s) - config.info_weight * ev.info)
         if not pred > 0:
-            return cand, ratio
-        H = config.horizon
-        corrected = self._evaluate((ev.U.ravel() + fix.du).reshape(H, 2), state, models, config, reference,
+            return None
+        corrected = self._evaluate((ev.U.ravel() + fix.du).reshape(ev.U.shape), state, models, config, reference,
                                    constraints, timer)
-        if not np.isfinite(corrected.merit) or (ev.merit - corrected.merit) / pred < config.scp.r0:
-            return cand, ratio
-        return corrected, (ev.merit - corrected.merit) / pred
+        ratio = (ev.merit - corrected.merit) / pred if np.isfinite(corrected.merit) else -np.inf
+        return (corrected, ratio) if ratio >= config.scp.r0 else None
 
     @staticmethod
     def _curvature_rows(ev, sens, models, config, timer) -> np.ndarray | None:

@@ -83,7 +83,8 @@ def _versions() -> dict:
 
 def _print_setup(settings: BenchSettings, note: BlasNote, have_casadi: bool, load_start) -> None:
     print("bench: SCP solvers " + ", ".join(s.name for s in SCP_SOLVERS) + "; native = the controller's defaults "
-          "(curvature hessian, until converged), native-linear = curvature none, native-rtK = max_iterations K")
+          "(curvature hessian, until converged), native-linear = curvature none, native-rtK = max_iterations K, "
+          "native-soc = second_order")
     print(f"bench: {note.text}")
     if not have_casadi:
         print("bench: casadi is not installed (optional extra `bench`: pip install 'rhalc_viz[bench]'); "

@@ -37,14 +37,20 @@ class SCPSolver:
     """Real-time mode: `ControllerConfig.max_iterations` (None = until converged)."""
     kappa: float | None = None
     """Uncertainty margins instead of the capture's kappa = 0 (None = keep it)."""
+    second_order: bool | None = None
+    """`SCPParams.second_order` instead of the config's default (None = keep it)."""
     track_only: bool = False
     """Only on the track modes (rhalc, tracking)."""
 
     def config(self, config: ControllerConfig) -> ControllerConfig:
         """The captured config with this solver's changes."""
-        changes = {}
+        changes, scp = {}, {}
         if self.curvature is not None:
-            changes["scp"] = dataclasses.replace(config.scp, curvature=self.curvature)
+            scp["curvature"] = self.curvature
+        if self.second_order is not None:
+            scp["second_order"] = self.second_order
+        if scp:
+            changes["scp"] = dataclasses.replace(config.scp, **scp)
         if self.max_iterations is not None:
             changes["max_iterations"] = self.max_iterations
         if self.kappa is not None:
@@ -57,12 +63,14 @@ SCP_SOLVERS: tuple[SCPSolver, ...] = (
     SCPSolver("native-linear", "native", curvature="none"),
     SCPSolver("native-rt1", "native", max_iterations=1),
     SCPSolver("native-rt3", "native", max_iterations=3),
+    SCPSolver("native-soc", "native", second_order=True, track_only=True),
     *(SCPSolver(b, b) for b in SCP_BACKENDS if b != "native"),
     *((SCPSolver(KAPPA_SOLVER, "native", kappa=DEFAULT_KAPPA, track_only=True),) if DEFAULT_KAPPA > 0 else ()),
 )
 """Every SCP row, in the order of the table: the native default (the config's curvature, until
 converged), native-linear (curvature none: the paper's linear model of the information term), native-rt1 / -rt3 (real-time mode, at most 1 / 3 iterations from one start),
-the other backends, and native-kappa (the default margins; track modes only)."""
+native-soc (the second-order correction; track modes only), the other backends, and native-kappa (the
+default margins; track modes only)."""
 SOLVER_NAMES: tuple[str, ...] = tuple(s.name for s in SCP_SOLVERS) + ("ipopt",)
 """Every solver name of the rows, IPOPT last."""
 
