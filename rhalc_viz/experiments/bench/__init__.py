@@ -24,11 +24,11 @@ How the problems are made (everything seeded; `problems`):
   `set_constraints`): the SCP's `plan.merit`, and phi at IPOPT's inputs with its start's rows.
 
 Solvers (`scp.SCP_SOLVERS`): the native default (the controller's curvature, until converged),
-`native-linear` (curvature none: the paper's linear model, for the
-before/after ratio in one run), the real-time `native-rt1` / `native-rt3` (max_iterations 1 / 3),
-`native-soc` (the second-order correction, track modes), cvxpy, native-kappa, and IPOPT. Rows: H = 5 at N = 25 .. 300 and H = 5 .. 30 at N = 75, with the
-growth exponents time ~ N^a and ~ H^b fitted per mode and solver (`stats.growth_fits`) and the
-speed targets evaluated on them (`report.TARGETS`).
+`native-linear` (curvature none: the paper's linear model, for the before/after ratio in one run),
+the real-time `native-rt1` / `native-rt3` (max_iterations 1 / 3), `native-soc` (the second-order
+correction, track modes), cvxpy, native-kappa, and IPOPT. Rows: H = 5 at N = 25 .. 300 and
+H = 5 .. 30 at N = 75, with the growth exponents time ~ N^a and ~ H^b fitted per mode and solver
+(`stats.growth_fits`) and the speed targets evaluated on them (`report.TARGETS`).
 
 The capture runs use kappa = 0 (the paper's formulation, which the IPOPT peer models); on the track
 modes a `native-kappa` row solves the same problems with the default uncertainty margins (kappa =

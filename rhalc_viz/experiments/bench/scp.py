@@ -68,9 +68,10 @@ SCP_SOLVERS: tuple[SCPSolver, ...] = (
     *((SCPSolver(KAPPA_SOLVER, "native", kappa=DEFAULT_KAPPA, track_only=True),) if DEFAULT_KAPPA > 0 else ()),
 )
 """Every SCP row, in the order of the table: the native default (the config's curvature, until
-converged), native-linear (curvature none: the paper's linear model of the information term), native-rt1 / -rt3 (real-time mode, at most 1 / 3 iterations from one start),
-native-soc (the second-order correction; track modes only), the other backends, and native-kappa (the
-default margins; track modes only)."""
+converged), native-linear (curvature none: the paper's linear model of the information term),
+native-rt1 / -rt3 (real-time mode, at most 1 / 3 iterations from one start), native-soc (the
+second-order correction; track modes only), the other backends, and native-kappa (the default
+margins; track modes only)."""
 SOLVER_NAMES: tuple[str, ...] = tuple(s.name for s in SCP_SOLVERS) + ("ipopt",)
 """Every solver name of the rows, IPOPT last."""
 
