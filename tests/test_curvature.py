@@ -77,7 +77,8 @@ def test_information_hessian_is_the_gauss_newton_map_of_the_input_hessian(sparse
     timer = {"gp": 0.0, "qp": 0.0}
     ev = ctrl._evaluate(U, state, models, cfg, None, None, timer)
     sens = ctrl._sensitivities(ev, cfg, models)
-    xp, xa = ev.inputs
+    xp = ev.lin.Xs
+    xa = xp[:, 2:]
     maps = (sens.Dxp, sens.Dxp, sens.Dxp[:, 2:])
 
     def gradient(du):

@@ -40,12 +40,11 @@ class _Eval:
     v: np.ndarray  # (H+1,)
     theta: np.ndarray  # (H+1,)
     pos: np.ndarray  # (H+1, 2)
-    lin: StackLinearization  # of gp_x, gp_y, gp_theta at the GP inputs x_p (`DynamicsModels.stack`)
+    lin: StackLinearization  # of gp_x, gp_y, gp_theta at the GP inputs x_p = lin.Xs (`DynamicsModels.stack`)
     info: float
     cost: float  # J
     violation: np.ndarray  # penalised rows g(U)
     merit: float
-    inputs: tuple  # the GP inputs (x_p, x_a) along the horizon
     tightening: np.ndarray | None = None  # (H,) uncertainty margin of each horizon row
     error_weights: np.ndarray | None = None  # (3, H, H), see PenalisedRows.tighten
     normal_std: np.ndarray | None = None  # (H,) std of n_k . p_{k+1}
@@ -221,7 +220,7 @@ class Controller:
             q = np.asarray(config.q_weight)
             r = np.asarray(config.r_weight)
             cost = float(np.sum(U**2 * r) + np.sum((pos[1:] - reference) ** 2 * q))
-        ev = _Eval(U, v, theta, pos, lin, info, cost, np.zeros(0), float("nan"), (xp, xa))
+        ev = _Eval(U, v, theta, pos, lin, info, cost, np.zeros(0), float("nan"))
         if constraints is not None:
             ev.set_constraints(constraints, config)
         return ev
