@@ -7,7 +7,7 @@ from rhalc_viz.car import CarParams, features_p, step, true_increments
 from rhalc_viz.control import Controller, ControllerConfig, SCPParams, trust_update
 from rhalc_viz.control.controller import rejected_radius
 from rhalc_viz.control.margins import penalised_rows
-from rhalc_viz.control.pilot import drive_off_inputs
+from rhalc_viz.control.pilot import drive_off_inputs, pursuit_inputs
 from rhalc_viz.models.dynamics import Dataset, DynamicsModels
 from rhalc_viz.control.qp import QPResult
 from rhalc_viz.track import Track
@@ -134,25 +134,29 @@ def test_oed_stays_in_the_area_and_explores(models):
 
 
 @pytest.mark.parametrize("mode", ["rhalc", "tracking", "oed"])
-def test_backends_return_the_same_plan(models, ucb, mode):
-    # The SCP path is sensitive to 1e-10 differences between QP solutions after a few accepted
-    # steps (the entropy gradient of GPs with noise variance ~1e-6 is ill-conditioned), so plans are
-    # compared after a few iterations; the QPs of whole closed-loop runs are compared below.
+def test_backends_take_the_same_step_from_the_same_iterate(models, ucb, mode):
+    """One SCP iteration at a time: over several, a 1e-10 difference between the two QPs' solutions
+    can flip an accept / reject test (the entropy gradient of GPs with noise variance ~1e-6 is
+    ill-conditioned), so both start each iteration from the native plan's iterate and are compared
+    after it. The QPs of whole closed-loop runs are compared below."""
     native, cvx = Controller("native"), Controller("cvxpy")
-    cfg = ControllerConfig(mode=mode, second_start="never", scp=SCPParams(j_max=4 if mode != "tracking" else 100))
+    cfg = ControllerConfig(mode=mode, second_start="never", scp=SCPParams(j_max=1))
     # In OED (no input cost) the last acceleration affects no GP input in the horizon: the LP is
     # indifferent to it, so it is left out of the comparison.
     compare = (slice(None), slice(None)) if mode != "oed" else (np.s_[:, 1], np.s_[:-1, 0])
-    state, s, prev = start_state(ucb, 3.0, 0.7), 3.0, None
-    for _ in range(3):
-        track = None if mode == "oed" else ucb
-        a = native.plan(state, models, cfg, track=track, s_hint=s, previous=prev)
-        b = cvx.plan(state, models, cfg, track=track, s_hint=s, previous=prev)
-        assert a.status == b.status != "fallback"
+    track = None if mode == "oed" else ucb
+    state, s = start_state(ucb, 3.0, 0.7), 3.0
+    iterate = pursuit_inputs(state, ucb, s, cfg.v_ref, cfg.dt, cfg.horizon, CAR)
+    steps = 0
+    for _ in range(4):
+        a = native.plan(state, models, cfg, track=track, s_hint=s, guess=iterate)
+        b = cvx.plan(state, models, cfg, track=track, s_hint=s, guess=iterate)
+        assert a.status == b.status != "fallback" and a.accepted == b.accepted
         for idx in ([compare] if mode != "oed" else compare):
             np.testing.assert_allclose(a.inputs[idx], b.inputs[idx], atol=1e-6)
-        state, prev = step(state, a.control, 0.2, CAR), a
-        s = ucb.project(state[:2], s).s
+        steps += a.accepted
+        iterate = a.inputs
+    assert steps >= 2  # the comparison covers steps taken, not only a start kept
 
 
 def test_backends_solve_every_closed_loop_qp_alike(models, ucb, monkeypatch):
@@ -252,9 +256,13 @@ def test_oed_stalled_while_moving_also_starts_from_the_speed_loop(models):
     ctrl = Controller()
     never, auto = ControllerConfig(mode="oed", second_start="never"), ControllerConfig(mode="oed")
     state, circling = np.array([-1.23, 1.61, 0.16, CAR.v_max]), np.tile([0.0, CAR.steer_min], (5, 1))
+    # A planted stationary point, not a rounding event: the steering sits at its lower bound with the
+    # information gradient pushing it further (+70 to +240 per rad), and speeding up costs the speed
+    # row's penalty tau = 1e6, so the first subproblem's optimum is du = 0 on any machine.
     alone = ctrl.plan(state, models, never, guess=circling)
     assert alone.accepted == 0 and alone.iterations == 1
     default = ctrl.plan(state, models, auto, guess=circling)
+    # 1691 against 1728 under two BLAS kernels (they differ by 1e-3): 10 leaves a wide margin.
     assert default.accepted > 0 and default.merit < alone.merit - 10.0
     moving = np.array([0.0, 0.0, 0.3, 1.5])
     alone = ctrl.plan(moving, models, never, guess=np.zeros((5, 2)))

@@ -175,22 +175,53 @@ def test_qp_matches_independent_slsqp(seed):
         assert exact_objective(d, r.du) <= exact_objective(d, ref.x[:n]) + 1e-9
 
 
+def vertex_data(H: int = 5) -> QPData:
+    """A subproblem whose optimum is known for every rho <= 0.5: P is diagonal and the unconstrained
+    minimiser lies beyond the box in every coordinate, while the trust and penalty rows stay slack
+    (|T du| <= 0.2 rho, G du - h < 0). So du is the box's vertex nearest to it, with the same active
+    set at every radius and multipliers of order one: a warm start must be certified."""
+    n = 2 * H
+    rng = np.random.default_rng(21)
+    diag = rng.uniform(0.5, 1.5, n)
+    c = -rng.choice([-1.0, 1.0], n) * rng.uniform(2.0, 4.0, n)  # |c| / diag >= 1.3 > 0.5
+    T = rng.uniform(-1, 1, (3 * H, n)) * 0.02  # |T du| <= 0.02 * n * rho = 0.2 rho
+    return QPData(W=np.vstack([np.zeros((2 * H, n)), np.diag(np.sqrt(diag))]), w0=np.zeros(4 * H), c=c,
+                  lb=np.full(n, -1.0), ub=np.full(n, 1.0), T=T, rho=0.5,
+                  G=rng.normal(size=(4 * H, n)) * 0.1, h=np.full(4 * H, 10.0), tau=TAU)
+
+
+@pytest.mark.parametrize("backend", [NativeQP, CvxpyQP])
+def test_warm_start_is_certified_where_the_active_set_stays(backend):
+    """Both backends first try the previous active set. Where it stays (the vertex of `vertex_data`)
+    every solve after the first is warm, and lands on the known optimum, as the cold solve does."""
+    d = vertex_data()
+    warm, cold = backend(*shape_of(d)), backend(*shape_of(d))
+    cold.warm_start = False
+    optimum_sign = -np.sign(d.c)  # the unconstrained minimiser -c / diag, clipped into the box
+    hits = []
+    for rho in [0.3, 0.15, 0.075, 0.0375, 0.0375, 0.075]:  # what rejected / accepted SCP steps do to rho
+        di = dataclasses.replace(d, rho=rho, lb=np.full_like(d.lb, -rho), ub=np.full_like(d.ub, rho))
+        a, b = warm.solve(di), cold.solve(di)
+        hits.append(warm.warm)
+        assert a.status == b.status == "Solved"
+        np.testing.assert_allclose(a.du, rho * optimum_sign, atol=1e-9, rtol=0)
+        np.testing.assert_allclose(b.du, rho * optimum_sign, atol=1e-9, rtol=0)
+        assert not cold.warm
+    assert hits == [False] + [True] * 5
+
+
 @pytest.mark.parametrize("backend", [NativeQP, CvxpyQP])
 def test_warm_start_gives_the_same_optimum(backend):
-    """Both backends first try the previous active set; it must land on the same optimum as a cold solve."""
+    """Where the active set moves, a warm start that is certified is the cold solve's optimum."""
     rng = np.random.default_rng(21)
     d = make_data(rng, 5, lp=False)
     warm, cold = backend(*shape_of(d)), backend(*shape_of(d))
     cold.warm_start = False
-    hits = 0
-    for rho in [0.3, 0.15, 0.075, 0.0375, 0.0375, 0.075]:  # what rejected / accepted SCP steps do to rho
+    for rho in [0.3, 0.15, 0.075, 0.0375, 0.0375, 0.075]:
         di = dataclasses.replace(d, rho=rho, lb=np.maximum(d.lb, -rho), ub=np.minimum(d.ub, rho))
         a, b = warm.solve(di), cold.solve(di)
-        hits += warm.warm
         assert a.status == b.status == "Solved"
         np.testing.assert_allclose(a.du, b.du, atol=1e-8, rtol=0)
-        assert not cold.warm
-    assert hits >= 1
 
 
 def test_lp_warm_start_is_not_used():

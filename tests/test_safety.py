@@ -1,5 +1,6 @@
 """Uncertainty-aware track margins (kappa) and the safety counts of a run."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -8,7 +9,7 @@ import pytest
 import rhalc_viz.control.margins as margins_module
 from rhalc_viz.control.margins import penalised_rows
 from rhalc_viz.car import CarParams, feature_speed, features_a, features_p, step, true_increments
-from rhalc_viz.control import MAX_TIGHTENING, Controller, ControllerConfig, position_covariance
+from rhalc_viz.control import MAX_TIGHTENING, Controller, ControllerConfig, SCPParams, position_covariance
 from rhalc_viz.models.dynamics import Dataset, DynamicsModels
 from rhalc_viz.sim.config import SimConfig
 from rhalc_viz.sim.simulation import Simulation
@@ -177,8 +178,17 @@ def test_kappa_zero_is_the_untightened_plan_exactly(models, ucb, monkeypatch):
     monkeypatch.setattr(margins_module, "normal_error_weights", lambda Q, normal: np.zeros((3, 5, 5)))
     blind = Controller().plan(state, models, ControllerConfig(mode="rhalc", kappa=2.0), track=ucb, s_hint=1.0)
     assert np.all(blind.tightening == 0)
-    np.testing.assert_allclose(blind.inputs, plan0.inputs, atol=1e-7)
-    assert blind.merit == pytest.approx(plan0.merit, rel=1e-9) and blind.iterations == plan0.iterations
+    # The margin rows of zero weight leave each subproblem's optimum where it was but change the QP's
+    # size, so its last bits: one iteration agrees to the QP's polish (du to ~1e-8), and the converged
+    # plans to the SCP's tolerance (both stop with a predicted decrease below eps), not bit for bit.
+    one = ControllerConfig(mode="rhalc", scp=SCPParams(j_max=1))
+    first0 = Controller().plan(state, models, dataclasses.replace(one, kappa=0.0), track=ucb, s_hint=1.0)
+    first = Controller().plan(state, models, dataclasses.replace(one, kappa=2.0), track=ucb, s_hint=1.0)
+    assert first0.accepted == first.accepted == 1
+    np.testing.assert_allclose(first.inputs, first0.inputs, atol=1e-7)
+    assert plan0.status == blind.status == "converged"
+    assert abs(blind.merit - plan0.merit) <= 2 * SCPParams().eps
+    np.testing.assert_allclose(blind.inputs, plan0.inputs, atol=1e-3)
     np.testing.assert_array_equal(blind.half_planes.lower, plan0.half_planes.lower)
     np.testing.assert_array_equal(blind.half_planes.upper, plan0.half_planes.upper)
 

@@ -68,6 +68,12 @@ def test_dataset_records_its_input_set(tmp_path, rng):
 
 
 def test_a_refit_never_returns_a_lower_likelihood_than_its_warm_start(rng):
+    """L-BFGS-B never accepts a step that raises its objective, so a fit ends at or above the
+    likelihood of its warm start (up to the rounding of one evaluation). With fresh starts it keeps the
+    best start, the warm one included; but two fits are two optimiser runs, which another BLAS kernel
+    can round onto paths that stop at different points within L-BFGS-B's tolerance (factr * eps =
+    2.2e-9 relative per step; seen: 1.5e-6 apart at an LML of 352). So those two are compared to
+    1e-7 relative, not to the last bit."""
     theta, v, a, alpha, d = random_steps(rng, 60)
     X = np.column_stack([v + 0.5 * DT * a, alpha])
     bounds = fit_bounds("gp_theta")
@@ -78,8 +84,9 @@ def test_a_refit_never_returns_a_lower_likelihood_than_its_warm_start(rng):
         at_warm = GP(X, d[:, 2], warm).log_marginal_likelihood()
         for restarts in (0, 3):
             fitted = GP.fit(X, d[:, 2], init=warm, bounds=bounds, restarts=restarts, seed=trial)
-            assert fitted.log_marginal_likelihood() >= at_warm - 1e-9
-        assert fitted.log_marginal_likelihood() >= GP.fit(X, d[:, 2], init=warm, bounds=bounds, restarts=0).log_marginal_likelihood() - 1e-9
+            assert fitted.log_marginal_likelihood() >= at_warm - 1e-9 * max(1.0, abs(at_warm))
+        alone = GP.fit(X, d[:, 2], init=warm, bounds=bounds, restarts=0).log_marginal_likelihood()
+        assert fitted.log_marginal_likelihood() >= alone - 1e-7 * max(1.0, abs(alone))
 
 
 def test_hyperparameters_are_fitted_on_a_bounded_subset_and_conditioned_on_all_rows(rng):
