@@ -1,6 +1,17 @@
-"""BLAS threads, limited at run time (``OPENBLAS_NUM_THREADS`` works only before numpy loads BLAS)."""
+"""BLAS threads, limited at run time (``OPENBLAS_NUM_THREADS`` works only before numpy loads BLAS).
+
+The commands limit the whole process (`limit_blas_threads`); the library's own heavy calls (fitting,
+planning, a simulation's steps) limit themselves for their duration (`one_blas_thread`), as
+scikit-learn does, so that a program or notebook that imports the package gets the commands' speed
+and their numbers without changing anything global: importing this package changes nothing.
+"""
 
 from __future__ import annotations
+
+import functools
+from typing import Callable, TypeVar
+
+F = TypeVar("F", bound=Callable)
 
 
 def limit_blas_threads(n: int = 1) -> None:
@@ -24,3 +35,34 @@ def limit_blas_threads(n: int = 1) -> None:
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(limits=int(n), user_api="blas")
+
+
+@functools.cache
+def _blas_pools():
+    """One `ThreadpoolController` for the process, made at the first limited call: a fresh
+    `threadpool_limits` looks every library up again (0.2-0.9 ms), a kept controller's `limit` costs
+    microseconds. numpy's and scipy's BLAS (separate libraries in their wheels) are loaded first so
+    that it sees both."""
+    import numpy  # noqa: F401  (loads numpy's BLAS)
+    import scipy.linalg  # noqa: F401  (loads scipy's BLAS)
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
+
+
+def one_blas_thread(func: F) -> F:
+    """Run `func` with every BLAS at one thread, and give the caller's limit back afterwards.
+
+    At this package's sizes BLAS threads only contend (see `limit_blas_threads`): fitting the three
+    GPs to 150 rows took 3.7 s with the default two OpenBLAS threads against 0.7 s with one, and 35 s
+    against 0.8 s on a loaded machine. One thread is also what every command uses, so a library call
+    gives the numbers the commands give. Calls nest (a plan inside a simulation step) at a few
+    microseconds each.
+    """
+
+    @functools.wraps(func)
+    def limited(*args, **kwargs):
+        with _blas_pools().limit(limits=1, user_api="blas"):
+            return func(*args, **kwargs)
+
+    return limited  # type: ignore[return-value]

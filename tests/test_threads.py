@@ -52,3 +52,35 @@ def test_run_and_the_app_limit_blas_to_one_thread(tmp_path):
            "app = ViewerApp(SimConfig(scenario='online-al', steps=1), port=0, speed=0).start()\n"
            "app.stop()")
     assert _blas_threads_after(app, tmp_path) == "[1]"
+
+
+def test_the_library_limits_blas_inside_its_heavy_calls_only(tmp_path):
+    """Fitting, planning and a simulation's steps run at one BLAS thread in a program that set
+    nothing, and the program's own limit (here the environment's 2) is back after each call."""
+    code = (
+        "import threadpoolctl\n"
+        "from rhalc_viz import Controller, ControllerConfig, DynamicsModels, SimConfig, Simulation, Track\n"
+        "from rhalc_viz.models.gp import GP\n"
+        "from rhalc_viz.models.stack import GPStack\n"
+        "seen = set()\n"
+        "def spy(original):\n"
+        "    def inner(*args, **kwargs):\n"
+        "        seen.update(lib['num_threads'] for lib in threadpoolctl.threadpool_info() if lib['user_api'] == 'blas')\n"
+        "        return original(*args, **kwargs)\n"
+        "    return inner\n"
+        "GP.__init__ = spy(GP.__init__)\n"
+        "GPStack.linearize = spy(GPStack.linearize)\n"
+        "def after():\n"
+        "    return {lib['num_threads'] for lib in threadpoolctl.threadpool_info() if lib['user_api'] == 'blas'}\n"
+        "sim = Simulation(SimConfig(scenario='online-al', steps=30, seed=1))\n"
+        "for _ in range(25):\n"
+        "    sim.step()\n"
+        "assert after() == {2}, after()\n"
+        "models = DynamicsModels.fit(sim.learner.data)\n"
+        "assert after() == {2}, after()\n"
+        "track = Track.from_name('ucb')\n"
+        "plan = Controller().plan([0.5, 0.0, 0.0, 0.8], models, ControllerConfig(), track=track)\n"
+        "assert plan.status != 'fallback', plan.reason\n"
+        "assert seen == {1}, seen\n"
+    )
+    assert _blas_threads_after(code, tmp_path) == "[2]"

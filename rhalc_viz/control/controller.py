@@ -26,6 +26,7 @@ import numpy as np
 from ..car import ACCEL, STEER, CarParams, feature_speed
 from ..models.dynamics import DynamicsModels
 from ..models.stack import GPStack, StackLinearization
+from ..threads import one_blas_thread
 from .config import Backend, ControllerConfig, Objective, Plan, SCPParams
 from .curvature import psd_factor
 from .margins import PenalisedRows, penalised_rows, position_covariance
@@ -96,6 +97,7 @@ class Controller:
 
     # ------------------------------------------------------------------ public
 
+    @one_blas_thread
     def plan(
         self,
         state: np.ndarray,

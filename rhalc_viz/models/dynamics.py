@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ..car import CarParams, GPInputs, feature_speed, features_p
+from ..threads import one_blas_thread
 from .gp import GP, GPBounds, GPParams, se_kernel, sq_dist
 from .stack import GPStack
 
@@ -149,6 +150,7 @@ class DynamicsModels:
         return self.gp_x.n
 
     @classmethod
+    @one_blas_thread
     def fit(
         cls,
         data: Dataset,

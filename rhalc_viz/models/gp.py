@@ -13,6 +13,7 @@ import functools
 
 import numpy as np
 
+from ..threads import one_blas_thread
 from .hyper import (  # noqa: F401 (re-exported: the GP's public types)
     GPBounds,
     GPNumericalError,
@@ -124,6 +125,7 @@ class GP:
     # -- constructors
 
     @classmethod
+    @one_blas_thread
     def fit(
         cls,
         X,

@@ -21,6 +21,7 @@ from ..car import DT, THETA, V, X, Y, CarParams, step as car_step
 from ..control import Controller, ControllerConfig, Plan
 from ..models.dynamics import Dataset, DynamicsModels
 from ..models.quality import model_quality
+from ..threads import one_blas_thread
 from ..track import Track
 from .commands import Command, CommandQueue, Settings
 from .config import SimConfig
@@ -254,6 +255,7 @@ class Simulation:
 
     # ------------------------------------------------------------ the step
 
+    @one_blas_thread
     def step(self) -> Snapshot:
         """Advance one control step (dt of simulated time) and return the new snapshot."""
         if self._apply_commands() and self.done:
@@ -401,6 +403,7 @@ class Simulation:
             message=self.message,
         )
 
+    @one_blas_thread
     def run(self, max_steps: int | None = None, progress=None) -> None:
         """Step until the scenario is done (or max_steps); `progress(sim)` is called after each step."""
         n = 0
@@ -418,6 +421,7 @@ class Simulation:
         """{phase: {"one_step": {gp: coverage}, "horizon": {k: coverage}}} (`Coverage.to_dict`)."""
         return self._snapshot.tallies.calibration_summary()
 
+    @one_blas_thread
     def metrics(self) -> dict:
         """The run's metrics so far (`Snapshot.metrics`)."""
         return self._snapshot.metrics()
