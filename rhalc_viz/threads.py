@@ -9,6 +9,7 @@ and their numbers without changing anything global: importing this package chang
 from __future__ import annotations
 
 import functools
+import threading
 from typing import Callable, TypeVar
 
 F = TypeVar("F", bound=Callable)
@@ -50,19 +51,48 @@ def _blas_pools():
     return ThreadpoolController()
 
 
+class _OneThread:
+    """The one-thread limit, held while any thread is inside a limited call: the first to enter sets
+    it, the last to leave gives the caller's limit back. (A limit per call would not do with a refit
+    running in a worker thread: OpenBLAS's thread count is one per process, and a call that ended on
+    the loop's thread would lift the limit under the refit, whose rounding would then depend on
+    timing.)"""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._inside = 0
+        self._limiter = None
+
+    def __enter__(self) -> None:
+        with self._lock:
+            if self._inside == 0:
+                self._limiter = _blas_pools().limit(limits=1, user_api="blas")
+            self._inside += 1
+
+    def __exit__(self, *exc) -> None:
+        with self._lock:
+            self._inside -= 1
+            if self._inside == 0:
+                self._limiter.restore_original_limits()
+                self._limiter = None
+
+
+_ONE_THREAD = _OneThread()
+
+
 def one_blas_thread(func: F) -> F:
     """Run `func` with every BLAS at one thread, and give the caller's limit back afterwards.
 
     At this package's sizes BLAS threads only contend (see `limit_blas_threads`): fitting the three
     GPs to 150 rows took 3.7 s with the default two OpenBLAS threads against 0.7 s with one, and 35 s
     against 0.8 s on a loaded machine. One thread is also what every command uses, so a library call
-    gives the numbers the commands give. Calls nest (a plan inside a simulation step) at a few
-    microseconds each.
+    gives the numbers the commands give. Calls nest (a plan inside a simulation step), from any
+    thread, at well under a microsecond for the inner ones.
     """
 
     @functools.wraps(func)
     def limited(*args, **kwargs):
-        with _blas_pools().limit(limits=1, user_api="blas"):
+        with _ONE_THREAD:
             return func(*args, **kwargs)
 
     return limited  # type: ignore[return-value]

@@ -73,6 +73,12 @@ class SimConfig:
     """Std of the observation noise on the increments."""
     refit_every: int = 10
     """Refit the GP hyperparameters after this many new points (re-condition in between)."""
+    refit_delay: int = 0
+    """Rows between the start of a refit and the step its models take over, at most refit_every.
+    0: the loop refits on its own thread and waits. Else the refit runs in a worker thread on the
+    data up to its start, and its models take over exactly refit_delay rows later, conditioned on the
+    rows since (the loop waits only if it is not done by then): the same seed gives the same run on
+    any machine."""
     lap_time_factor: float = 3.0
     """A lap that takes longer than this times length / v_ref is given up."""
     stall_steps: int = 25
@@ -114,6 +120,9 @@ class SimConfig:
             raise ValueError(f"kappa (--kappa) must be a finite number >= 0, got {self.kappa}")
         if self.noise_std < 0 or self.refit_every < 1:
             raise ValueError("noise_std must be >= 0 and refit_every >= 1")
+        if not 0 <= self.refit_delay <= self.refit_every:
+            raise ValueError(f"refit_delay (--refit-delay) must be in [0, refit_every = {self.refit_every}], "
+                             f"got {self.refit_delay}")
         if self.max_data < 10:
             raise ValueError(f"max_data (--max-data) must be >= 10, got {self.max_data}")
         if self.dataset is not None and self.scenario != "race":

@@ -9,8 +9,10 @@ changed in place, so a snapshot can share it.
 
 from __future__ import annotations
 
+import concurrent.futures
 import copy
 import dataclasses
+import functools
 import math
 from typing import Callable, Mapping
 
@@ -76,6 +78,7 @@ class Learner:
         self.pruned_rows = 0
         """Rows dropped by pruning so far."""
         self._since_refit = 0
+        self._pending: _PendingRefit | None = None
         if config.dataset is not None:
             self.data = Dataset.load(config.dataset)
             self.data_xy = np.full((len(self.data), 2), math.nan)
@@ -134,14 +137,18 @@ class Learner:
             self._prune()
             return
         self._since_refit += 1
+        pending = self._pending
+        if pending is not None and len(self.data) >= pending.due:
+            self._take_over()
+        elif self._since_refit < self.config.refit_every or self.config.refit_delay > 0:
+            try:
+                self.models = self.models.condition_on(xp, dx, dy, dth)
+            except Exception as exc:  # keep the old models; the data stays in the dataset
+                self._report("condition_failures", f"could not condition the GPs ({exc}); refitting")
+                self.refit()
+                return
         if self._since_refit >= self.config.refit_every:
-            self.refit()
-            return
-        try:
-            self.models = self.models.condition_on(xp, dx, dy, dth)
-        except Exception as exc:  # keep the old models; the data stays in the dataset
-            self._report("condition_failures", f"could not condition the GPs ({exc}); refitting")
-            self.refit()
+            self._start_refit()
 
     def _prune(self) -> None:
         """Keep the max_data most informative rows (greedy log det), then refit."""
@@ -149,18 +156,71 @@ class Learner:
         self.pruned_rows += len(self.data) - len(keep)
         self.data = self.data.subset(keep)
         self.data_xy = self.data_xy[keep]
-        self.refit()
+        if self.config.refit_delay == 0:
+            self.refit()
+            return
+        self.drop_pending()
+        # The models at once on the rows kept (their hyperparameters as they are), the refit behind.
+        self._adopt(lambda: DynamicsModels.with_params(self.data, self.models.params()), scale=False)
+        self._start_refit()
+
+    # ------------------------------------------------------------ refits
+
+    @property
+    def refit_due(self) -> int | None:
+        """The row count at which the pending refit's models take over (None: none pending)."""
+        return None if self._pending is None else self._pending.due
+
+    def _start_refit(self) -> None:
+        """Refit on the data so far: at once with `refit_delay` 0, else in the refit worker, its
+        models taking over `refit_delay` rows later (`_take_over`)."""
+        if self.config.refit_delay == 0:
+            self.refit()
+            return
+        self.drop_pending()
+        self._since_refit = 0
+        data, init = self.data, self.models
+        future = _refit_worker().submit(DynamicsModels.fit, data, init=init, seed=self._fit_seed(data),
+                                        car=self.car)
+        self._pending = _PendingRefit(future, rows=len(data), due=len(data) + self.config.refit_delay)
+
+    def _take_over(self) -> None:
+        """The pending refit's models, conditioned on the rows collected since it started (waiting for
+        it if it is not done: the step it takes over at is fixed, however fast the machine)."""
+        pending, self._pending = self._pending, None
+        since = self.data.subset(np.arange(pending.rows, len(self.data)))
+        self._adopt(lambda: pending.future.result().condition_on(since.xp, since.dx, since.dy, since.dtheta))
+
+    def finish_pending(self) -> None:
+        """Take the pending refit over now (the learning phase ended: nothing of it is lost)."""
+        if self._pending is not None:
+            self._take_over()
+
+    def drop_pending(self) -> None:
+        """Forget the pending refit (a reset, learning switched off); the models stay as they are."""
+        if self._pending is not None:
+            self._pending.future.cancel()
+            self._pending = None
+
+    def _fit_seed(self, data: Dataset) -> int:
+        return self.config.seed * 7919 + len(data)
 
     def refit(self) -> None:
-        """Fit the hyperparameters afresh (warm-started from the current ones) and condition on all data."""
+        """Fit the hyperparameters afresh (warm-started from the current ones) and condition on all
+        data, at once (a pending refit is dropped)."""
+        self.drop_pending()
         self._since_refit = 0
         if len(self.data) < 3:
             raise ValueError("not enough data to fit the models (need at least 3 rows)")
+        data, init = self.data, self.models
+        self._adopt(lambda: DynamicsModels.fit(data, init=init, seed=self._fit_seed(data), car=self.car))
+
+    def _adopt(self, fitted: Callable[[], DynamicsModels], scale: bool = True) -> None:
+        """Take the models `fitted()` gives (with the variance scales when `scale`); if it fails, keep
+        the previous hyperparameters on all the data, or else the previous models."""
         try:
-            fitted = DynamicsModels.fit(
-                self.data, init=self.models, seed=self.config.seed * 7919 + len(self.data), car=self.car
-            )
-            self.models = fitted.scaled(self.variance_scale)
+            models = fitted()
+            self.models = models.scaled(self.variance_scale) if scale else models
         except Exception as exc:
             self._report("fit_failures", f"hyperparameter fit failed ({exc}); kept the previous models")
             if self.models is not None:
@@ -169,3 +229,20 @@ class Learner:
                 except Exception:  # the newest rows stay in the dataset for the next refit
                     self._report("condition_failures", f"hyperparameter fit failed ({exc}) and the previous "
                                  "hyperparameters do not take the new rows; kept the previous models")
+
+
+@dataclasses.dataclass(frozen=True)
+class _PendingRefit:
+    future: concurrent.futures.Future
+    rows: int
+    """Rows of the data it fits."""
+    due: int
+    """The row count at which its models take over."""
+
+
+@functools.cache
+def _refit_worker() -> concurrent.futures.ThreadPoolExecutor:
+    """The thread that refits off the loop's thread, one for the process, made at the first refit.
+    (numpy and LAPACK release the GIL in the fit's factorisations; its calls limit BLAS through
+    `one_blas_thread`, held as long as either thread is inside one.)"""
+    return concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="rhalc-refit")

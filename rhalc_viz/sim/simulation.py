@@ -88,6 +88,8 @@ class Simulation:
                 return
             if name == "horizon":
                 self.plan = None
+            if name == "learning" and not self.learning:
+                self.learner.drop_pending()
 
     # ------------------------------------------------------------ set-up
 
@@ -96,6 +98,8 @@ class Simulation:
         commands posted so far stay queued)."""
         if scenario is not None and not isinstance(scenario, Scenario):
             raise TypeError(f"scenario must be a Scenario (or None for config.scenario), got {type(scenario).__name__}")
+        if hasattr(self, "learner"):
+            self.learner.drop_pending()  # the old run's refit is of no use to the new one
         self.config = config
         self.scenario: Scenario = scenario if scenario is not None else config.make_scenario()
         for phase in self.scenario.phases:
@@ -211,6 +215,7 @@ class Simulation:
         """Close the current phase and start the next one (or finish)."""
         if self.phase_index >= 0:
             self._close_phase()
+            self.learner.finish_pending()
         if self.phase_index + 1 >= len(self.scenario.phases):
             if self.config.endless:
                 self._start_phase(self.phase, fresh=True)
@@ -401,6 +406,7 @@ class Simulation:
             run=self._run,
             applied=self._applied,
             message=self.message,
+            refit_due=learner.refit_due,
         )
 
     @one_blas_thread

@@ -136,6 +136,8 @@ class Snapshot:
     """Id of the last command applied (`Simulation.post` returns the ids; 0 = none yet)."""
     message: str = ""
     """The last notable event (a crash, a fault, an ignored command)."""
+    refit_due: int | None = None
+    """The row count at which a pending refit's models take over (None: none pending)."""
 
     def metrics(self) -> dict:
         """The run's metrics (metrics.json): model quality, races, SCP times, safety, calibration, faults."""

@@ -39,7 +39,8 @@ def status_table(snap: Snapshot, paused: bool, rate: float | None) -> str:
         ("gamma / learning", f"{snap.gamma:g} / {'on' if snap.learning else 'off'} ({snap.objective})"),
         ("kappa", f"{snap.kappa:g}" + ("" if tightening is None
                                        else f" (borders in by up to {np.max(tightening) * 100:.0f} cm)")),
-        ("N data", f"{snap.n_data} ({int(np.sum(snap.data.collected))} collected)"),
+        ("N data", f"{snap.n_data} ({int(np.sum(snap.data.collected))} collected)"
+                   + ("" if snap.refit_due is None else f", refit pending: its models at {snap.refit_due}")),
     ]
     if plan is not None:
         e = plan.entropy
