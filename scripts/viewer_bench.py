@@ -1,14 +1,19 @@
 """Benchmark the web app with one headless browser connected: `python scripts/viewer_bench.py`.
 
-Starts the app at full speed on online-al / upenn, opens it in headless Chromium, and reports the
-time to the first frame, the simulation's speed (steps per wall-clock second, as a multiple of real
-time at dt = 0.2 s) per phase, and the server's resident memory over the run.
+Starts the app at full speed (or `--speed S` x real time) on online-al / upenn, opens it in headless
+Chromium, and reports the time to the first frame, the simulation's speed (steps per wall-clock
+second, as a multiple of real time at dt = 0.2 s) per phase, the wall-clock interval between
+control steps per phase (p50, p99, max), and the server's resident memory over the run.
+
+    python scripts/viewer_bench.py --speed 1 --seconds 60 --refit-delay 10    # the 1x intervals
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+
+import numpy as np
 
 from rhalc_viz.car import DT
 from rhalc_viz.experiments.soak import rss_mb
@@ -21,8 +26,22 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=120.0, help="how long to run with the page open")
     parser.add_argument("--track", default="upenn")
+    parser.add_argument("--speed", type=float, default=0.0, help="x real time (0 = as fast as it goes)")
+    parser.add_argument("--steps", type=int, default=None, help="learning steps (default: the scenario's)")
+    parser.add_argument("--refit-delay", type=int, default=SimConfig().refit_delay)
     args = parser.parse_args()
-    app = ViewerApp(SimConfig(scenario="online-al", track=args.track, endless=True, quality_every=10), port=0, speed=0)
+    config = SimConfig(scenario="online-al", track=args.track, endless=True, quality_every=10, steps=args.steps,
+                       refit_delay=args.refit_delay)
+    app = ViewerApp(config, port=0, speed=args.speed)
+    stepped: list[tuple[float, str]] = []  # (wall time, phase) after every step
+    step = app.sim.step
+
+    def timed_step():
+        snap = step()
+        stepped.append((time.monotonic(), snap.phase))
+        return snap
+
+    app.sim.step = timed_step
     app.start()
     try:
         with open_page(app.url) as page:
@@ -42,6 +61,13 @@ def main() -> None:
         wall = sum(p[0] for p in parts)
         steps = sum(p[1] for p in parts)
         print(f"{phase:9s} {steps:5d} steps in {wall:5.1f} s: {steps / wall:6.1f} steps/s = {steps * DT / wall:5.1f}x real time")
+    intervals: dict[str, list] = {}
+    for (t_a, _), (t_b, phase) in zip(stepped, stepped[1:]):
+        intervals.setdefault(phase, []).append(t_b - t_a)
+    for phase, gaps in intervals.items():
+        p50, p99 = np.percentile(gaps, [50, 99])
+        print(f"{phase:9s} interval between control steps: p50 {1e3 * p50:.0f} ms, p99 {1e3 * p99:.0f} ms, "
+              f"max {1e3 * max(gaps):.0f} ms over {len(gaps)} steps")
     rss = [s[3] for s in samples]
     third = max(1, len(rss) // 3)
     print(f"server memory: {rss[0]:.0f} MB at the start, {rss[third]:.0f} MB after a third, {rss[-1]:.0f} MB at the end")

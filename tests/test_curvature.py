@@ -130,18 +130,18 @@ def test_merit_never_rises_over_accepted_iterations(models, ucb, curvature, seco
 
 
 # Planted problems for the second-order correction: (arc length, state) on ucb, H = 10, from the pure
-# pursuit start, one step of trust radius 0.6. Each first step leaves a border row by 2-15 cm where
-# its linearisation had it hold, at a penalty 10^2-10^4 times the predicted decrease (ratio -300 to
-# -7000), and the corrected step passes the acceptance test with ratio 0.9-1.7 (r0 = 0.01): an
-# event that no rounding can move.
+# pursuit start, one step of trust radius 0.6. Each first step leaves a border row by 2.5-10 cm
+# where its linearisation had it hold, and the merit rises by 370-6900 times the predicted decrease
+# (ratio -375 to -6868); the corrected step passes the acceptance test at a ratio of 1.4-1.7
+# (r0 = 0.01): events that no rounding can move.
 CURVED_ROW_STARTS = [
     (5.118, [1.382, 2.831, 3.133, 1.201]),
     (10.233, [-2.073, 5.564, -3.068, 1.557]),
     (1.564, [1.499, 0.232, 0.251, 1.638]),
     (2.393, [2.24, 0.587, 0.903, 1.301]),
 ]
-# A first step rejected with every row within its prediction (the model of the merit was wrong, not
-# the rows): the correction declines.
+# A first step rejected (ratio -0.17) with every row within its prediction (the model of the merit
+# was wrong, not the rows): the correction declines.
 MODEL_REJECTED_START = (7.021, [-0.285, 3.58, 2.336, 0.637])
 
 
