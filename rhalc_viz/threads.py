@@ -87,7 +87,8 @@ def one_blas_thread(func: F) -> F:
     GPs to 150 rows took 3.7 s with the default two OpenBLAS threads against 0.7 s with one, and 35 s
     against 0.8 s on a loaded machine. One thread is also what every command uses, so a library call
     gives the numbers the commands give. Calls nest (a plan inside a simulation step), from any
-    thread, at well under a microsecond for the inner ones.
+    thread: the outermost costs about 20 µs (the limit set and given back on both BLAS libraries),
+    a nested one about 1 µs.
     """
 
     @functools.wraps(func)

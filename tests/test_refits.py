@@ -136,3 +136,14 @@ def test_refit_delay_is_checked():
         SimConfig(refit_delay=11)
     with pytest.raises(ValueError, match="--refit-delay"):
         SimConfig(refit_delay=-1)
+
+
+def test_pruning_with_a_pending_refit_keeps_the_models_on_the_data():
+    """Past 110 % of max_data the rows are pruned: the models are conditioned on the rows kept at
+    once, and a refit on them starts behind; at every step the models hold exactly the data."""
+    sim = Simulation(dataclasses.replace(CONFIG, max_data=40))
+    for _ in range(95):
+        sim.step()
+        if sim.learner.models is not None:
+            assert sim.learner.models.n_data == len(sim.learner.data)
+    assert sim.learner.pruned_rows > 0

@@ -88,7 +88,9 @@ def test_frames_are_the_live_snapshots_pruning_included(tmp_path, rng):
         assert np.allclose(frame.state, snap.state, atol=1e-5)
         mine, live = frame.records[-1], snap.records[-1]
         floats = ("time", "x", "y", "theta", "v", "a", "alpha", "s", "lateral", "scp_ms", "entropy", "model_rmse")
-        assert mine == dataclasses.replace(live, **{k: getattr(mine, k) for k in floats})
+        # field by field: Python 3.13 compares dataclasses by their fields, where NaN != NaN
+        exact = [f.name for f in dataclasses.fields(mine) if f.name not in floats]
+        assert [getattr(mine, k) for k in exact] == [getattr(live, k) for k in exact]
         assert np.allclose([getattr(mine, k) for k in floats], [getattr(live, k) for k in floats],
                            rtol=1e-6, atol=1e-6, equal_nan=True)
         assert frame.n_data == snap.n_data and np.array_equal(frame.data.xp, snap.data.xp)

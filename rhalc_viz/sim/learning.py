@@ -159,7 +159,6 @@ class Learner:
         if self.config.refit_delay == 0:
             self.refit()
             return
-        self.drop_pending()
         # The models at once on the rows kept (their hyperparameters as they are), the refit behind.
         self._adopt(lambda: DynamicsModels.with_params(self.data, self.models.params()), scale=False)
         self._start_refit()
