@@ -7,6 +7,7 @@ from rhalc_viz.car import (
     V,
     X,
     Y,
+    derivative,
     features_a,
     features_p,
     slip_angle,
@@ -80,3 +81,25 @@ def test_the_pilots_float_rk4_step_is_the_cars_step(rng):
         u = np.array([rng.uniform(-2, 2), rng.uniform(-0.78, 0.78)])
         np.testing.assert_allclose(_rk4_step(s, u, 0.2, CarParams()), step(s, u, 0.2, CarParams(), substeps=1),
                                    rtol=0, atol=1e-12)
+
+
+def test_step_is_rk4_on_the_derivative_to_the_bit(rng):
+    """`step` works per component for speed; it must be the classic RK4 on `derivative`, operation for
+    operation, for one state and for a batch."""
+
+    def rk4(state, u, dt, substeps):
+        s, h = np.array(state, dtype=float), dt / substeps
+        for _ in range(substeps):
+            k1 = derivative(s, u, P)
+            k2 = derivative(s + 0.5 * h * k1, u, P)
+            k3 = derivative(s + 0.5 * h * k2, u, P)
+            k4 = derivative(s + h * k3, u, P)
+            s = s + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        return s
+
+    states = np.column_stack([rng.normal(size=(200, 3)) * [5, 5, 3], rng.uniform(0, 2, 200)])
+    inputs = rng.uniform(P.u_min, P.u_max, size=(200, 2))
+    for substeps in (1, 4):
+        for s, u in zip(states, inputs):
+            np.testing.assert_array_equal(step(s, u, 0.2, P, substeps), rk4(s, u, 0.2, substeps))
+        np.testing.assert_array_equal(step(states, inputs, 0.2, P, substeps), rk4(states, inputs, 0.2, substeps))
