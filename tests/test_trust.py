@@ -224,3 +224,22 @@ def test_a_runs_one_step_coverage_matches_a_recount_from_its_records(tmp_path, r
         assert c["n"] == got[g]["n"] == 30
         assert (got[g]["inside"]["1"], got[g]["inside"]["2"]) == (c["1"], c["2"])
     assert 0 < counts["gp_x"]["2"] < 30  # a count that can fail both ways
+
+
+def test_fresh_starts_never_displace_a_better_warm_optimum():
+    """A planted case of two optima: a wiggle of period 0.25 m/s in v, which the warm start (near a
+    short length scale) resolves at an LML of 411, while the fresh starts from the data's scales end
+    near 162 with a long one. A refit with restarts keeps the warm start's optimum."""
+    rng = np.random.default_rng(0)
+    n = 150
+    v, alpha = rng.uniform(0, 2, n), rng.uniform(-np.pi / 4, np.pi / 4, n)
+    _, _, dth = true_increments(features_p(np.zeros(n), v, alpha), DT, CAR)
+    y = dth + 0.1 * np.sin(2 * np.pi * v / 0.25) + 1e-3 * rng.normal(size=n)
+    X = np.column_stack([v, alpha])
+    warm = GPParams([0.05, 1.0], float(np.var(y)), 1e-6)
+    alone = GP.fit(X, y, init=warm, bounds=GPBounds(), restarts=0).log_marginal_likelihood()
+    fresh = GP.fit(X, y, init=GPParams(X.std(axis=0), float(np.var(y)), 1e-2 * float(np.var(y))),
+                   bounds=GPBounds(), restarts=0).log_marginal_likelihood()
+    assert alone > fresh + 100  # the planted gap: 411 against 162
+    fitted = GP.fit(X, y, init=warm, bounds=GPBounds(), restarts=3).log_marginal_likelihood()
+    assert fitted >= alone - 1e-7 * abs(alone)
