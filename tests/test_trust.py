@@ -102,16 +102,19 @@ def test_hyperparameters_are_fitted_on_a_bounded_subset_and_conditioned_on_all_r
         models.gp_x.params.to_log().tolist()
 
 
+def wiggle_data(n: int = 150) -> tuple[np.ndarray, np.ndarray]:
+    """GP_theta's data with a wiggle of period 0.25 m/s in v added (an unmodelled effect)."""
+    rng = np.random.default_rng(0)
+    v, alpha = rng.uniform(0, 2, n), rng.uniform(-np.pi / 4, np.pi / 4, n)
+    _, _, dth = true_increments(features_p(np.zeros(n), v, alpha), DT, CAR)
+    return np.column_stack([v, alpha]), dth + 0.1 * np.sin(2 * np.pi * v / 0.25) + 1e-3 * rng.normal(size=n)
+
+
 def test_physical_bounds_exclude_a_planted_noise_interpolating_optimum():
     """A wiggle of period 0.25 m/s in v (an unmodelled effect, like the acceleration that the
     paper's inputs leave out) is interpolated under the default box, with length scale ~0.17 m/s
     and a noise of ~1e-6; the bounds from the input ranges call it noise instead."""
-    rng = np.random.default_rng(0)
-    n = 150
-    v, alpha = rng.uniform(0, 2, n), rng.uniform(-np.pi / 4, np.pi / 4, n)
-    _, _, dth = true_increments(features_p(np.zeros(n), v, alpha), DT, CAR)
-    y = dth + 0.1 * np.sin(2 * np.pi * v / 0.25) + 1e-3 * rng.normal(size=n)
-    X = np.column_stack([v, alpha])
+    X, y = wiggle_data()
     planted = GPParams([0.05, 1.0], float(np.var(y)), 1e-6)
     wide = GP.fit(X, y, init=planted, bounds=GPBounds(), restarts=3)
     assert wide.params.length_scales[0] < 0.25 and wide.params.noise_var < 1e-5
@@ -230,12 +233,7 @@ def test_fresh_starts_never_displace_a_better_warm_optimum():
     """A planted case of two optima: a wiggle of period 0.25 m/s in v, which the warm start (near a
     short length scale) resolves at an LML of 411, while the fresh starts from the data's scales end
     near 162 with a long one. A refit with restarts keeps the warm start's optimum."""
-    rng = np.random.default_rng(0)
-    n = 150
-    v, alpha = rng.uniform(0, 2, n), rng.uniform(-np.pi / 4, np.pi / 4, n)
-    _, _, dth = true_increments(features_p(np.zeros(n), v, alpha), DT, CAR)
-    y = dth + 0.1 * np.sin(2 * np.pi * v / 0.25) + 1e-3 * rng.normal(size=n)
-    X = np.column_stack([v, alpha])
+    X, y = wiggle_data()
     warm = GPParams([0.05, 1.0], float(np.var(y)), 1e-6)
     alone = GP.fit(X, y, init=warm, bounds=GPBounds(), restarts=0).log_marginal_likelihood()
     fresh = GP.fit(X, y, init=GPParams(X.std(axis=0), float(np.var(y)), 1e-2 * float(np.var(y))),
