@@ -64,10 +64,10 @@ def test_a_slow_refit_gives_the_same_run_and_takes_over_at_its_row(monkeypatch):
     assert [rows for rows, _ in taken] == started[1:]  # started[0]: the first, direct fit
 
 
-def test_the_taken_over_models_are_the_fit_at_the_start_conditioned_on_the_rows_since(monkeypatch):
+def test_the_taken_over_models_are_the_fit_at_the_start_conditioned_on_the_rows_since():
     """An independent recomputation of one takeover from the data: the fit of the rows up to the
-    refit's start (warm-started from the models then), conditioned on the rows since, times the
-    variance scales."""
+    refit's start (warm-started from the models then), conditioned on the rows since (recalibration
+    off, so the variance scales are one)."""
     sim = Simulation(dataclasses.replace(CONFIG, recalibrate=False))
     due = until_pending(sim)
     learner = sim.learner
