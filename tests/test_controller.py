@@ -6,6 +6,7 @@ import pytest
 from rhalc_viz.car import CarParams, features_p, step, true_increments
 from rhalc_viz.control import Controller, ControllerConfig, SCPParams, trust_update
 from rhalc_viz.control.controller import rejected_radius
+from rhalc_viz.control.engine import kernels
 from rhalc_viz.control.margins import penalised_rows
 from rhalc_viz.control.pilot import drive_off_inputs, pursuit_inputs
 from rhalc_viz.models.dynamics import Dataset, DynamicsModels
@@ -37,7 +38,7 @@ def start_state(track: Track, s: float = 0.0, v: float = 0.5) -> np.ndarray:
 
 def test_linearised_rollout_matches_finite_differences(models, rng, ucb):
     ctrl = Controller()
-    cfg = ControllerConfig(mode="rhalc")
+    cfg = ControllerConfig(mode="rhalc", engine="numpy")  # the reference's own sensitivities (tests/test_engine.py: the kernels')
     state = np.array([0.3, -0.2, 0.4, 0.8])
     U = np.column_stack([rng.uniform(-1, 1, 5), rng.uniform(-0.5, 0.5, 5)])
     ref = ucb.reference(0.0, 1.0, 0.2, 5)
@@ -186,9 +187,10 @@ def test_backends_solve_every_closed_loop_qp_alike(models, ucb, monkeypatch):
         np.testing.assert_allclose(a.du, b.du, atol=1e-6)
 
 
-def test_solver_failure_and_nan_give_fallback(models, ucb, monkeypatch):
+@pytest.mark.parametrize("engine", ["compiled", "numpy"])
+def test_solver_failure_and_nan_give_fallback(models, ucb, monkeypatch, engine):
     ctrl = Controller()
-    cfg = ControllerConfig(mode="rhalc")
+    cfg = ControllerConfig(mode="rhalc", engine=engine)
     state = start_state(ucb, 1.0)
     good = ctrl.plan(state, models, cfg, track=ucb, s_hint=1.0)
     assert good.status != "fallback"
@@ -212,6 +214,8 @@ def test_solver_failure_and_nan_give_fallback(models, ucb, monkeypatch):
 
     # NaN out of the GP: fallback with braking when there is no previous plan.
     monkeypatch.setattr(type(models.stack), "linearize", lambda self, X: (_ for _ in ()).throw(FloatingPointError("nan")))
+    if engine == "compiled" and kernels() is not None:
+        monkeypatch.setattr(kernels(), "evaluate", lambda *args: (_ for _ in ()).throw(FloatingPointError("nan")))
     plan = Controller().plan(state, models, cfg, track=ucb, s_hint=1.0)
     assert plan.status == "fallback"
     np.testing.assert_array_equal(plan.control, [CAR.a_min, 0.0])

@@ -72,7 +72,7 @@ def test_information_hessian_is_the_gauss_newton_map_of_the_input_hessian(sparse
     the gradient taken GP by GP (GP_theta on its own two inputs), not through the stack."""
     models = sparse_models
     ctrl = Controller()
-    cfg = ControllerConfig(mode="oed", objective=objective)
+    cfg = ControllerConfig(mode="oed", objective=objective, engine="numpy")  # the kernels': tests/test_engine.py
     state = np.array([0.1, -0.2, 0.3, 0.8])
     U = np.column_stack([rng.uniform(-1, 1, 5), rng.uniform(-0.5, 0.5, 5)])
     timer = {"gp": 0.0, "qp": 0.0}

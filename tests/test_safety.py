@@ -44,7 +44,7 @@ U_TURN = np.column_stack([np.full(5, 0.6), np.linspace(0.2, 0.45, 5)])
 def prepare(models, track, kappa, U=U_TURN, state=None, config=None):
     """The controller's start at inputs U: (rollout, constraints, untightened half-planes, tightened ones)."""
     ctrl = Controller()
-    cfg = config or ControllerConfig(mode="rhalc", kappa=kappa)
+    cfg = config or ControllerConfig(mode="rhalc", kappa=kappa, engine="numpy")  # the kernels': tests/test_engine.py
     state = start_state(track) if state is None else state
     s = track.project(state[:2]).s
     ev = ctrl._evaluate(U, state, models, cfg, track.reference(s, 1.0, 0.2, 5), None, {"gp": 0.0, "qp": 0.0})
@@ -57,7 +57,7 @@ def test_position_covariance_matches_a_finite_difference_jacobian(models, rng):
     """Independent check: perturb each GP increment of the rollout by w and difference the positions;
     Cov(p) = J blockdiag(Sigma_x, Sigma_y, Sigma_theta) J^T."""
     ctrl = Controller()
-    cfg = ControllerConfig(mode="oed")
+    cfg = ControllerConfig(mode="oed", engine="numpy")
     state = np.array([0.1, -0.3, 0.7, 0.6])
     U = np.column_stack([rng.uniform(-1, 1, 5), rng.uniform(-0.4, 0.4, 5)])
     ev = ctrl._evaluate(U, state, models, cfg, None, None, {"gp": 0.0, "qp": 0.0})
@@ -143,7 +143,7 @@ def test_margin_jacobian_matches_finite_differences(models, ucb, scale):
     state = start_state(ucb)
     ref = ucb.reference(ucb.project(state[:2]).s, 1.0, 0.2, 5)
     timer = {"gp": 0.0, "qp": 0.0}
-    cfg = ControllerConfig(mode="rhalc", kappa=kappa)
+    cfg = ControllerConfig(mode="rhalc", kappa=kappa, engine="numpy")
     with_margin, _ = ctrl._linear_model(ev, cfg, ref, constraints, models, timer)
     plain, _ = ctrl._linear_model(ev, cfg, ref, penalised_rows(ControllerConfig(kappa=0.0), ctrl.car, planes), models, timer)
     J = with_margin["G"][-5:]
@@ -165,23 +165,24 @@ def test_margin_jacobian_matches_finite_differences(models, ucb, scale):
 
 def test_kappa_zero_is_the_untightened_plan_exactly(models, ucb, monkeypatch):
     """kappa = 0 plans on the plain half-planes with no margin rows; and kappa enters only through the
-    margins: with the position std forced to zero a kappa > 0 plan is the kappa = 0 plan."""
+    margins: with the position std forced to zero a kappa > 0 plan is the kappa = 0 plan (in the
+    numpy engine, whose margins can be patched; tests/test_engine.py ties the kernels to it)."""
     state = start_state(ucb)
-    plan0 = Controller().plan(state, models, ControllerConfig(mode="rhalc", kappa=0.0), track=ucb, s_hint=1.0)
+    plan0 = Controller().plan(state, models, ControllerConfig(mode="rhalc", kappa=0.0, engine="numpy"), track=ucb, s_hint=1.0)
     assert plan0.status != "fallback" and np.all(plan0.tightening == 0)
     ev, constraints, plain, _ = prepare(models, ucb, 0.0, U=np.zeros((5, 2)), state=state)
     assert not constraints.tightens and constraints.e.size == 4 * 5  # speed and border rows only
-    planned = Controller().plan(state, models, ControllerConfig(mode="rhalc", kappa=2.0), track=ucb, s_hint=1.0)
+    planned = Controller().plan(state, models, ControllerConfig(mode="rhalc", kappa=2.0, engine="numpy"), track=ucb, s_hint=1.0)
     assert np.any(planned.tightening > 0)
     width = planned.half_planes.upper - planned.half_planes.lower
     assert np.all(width < plan0.half_planes.upper - plan0.half_planes.lower)
     monkeypatch.setattr(margins_module, "normal_error_weights", lambda Q, normal: np.zeros((3, 5, 5)))
-    blind = Controller().plan(state, models, ControllerConfig(mode="rhalc", kappa=2.0), track=ucb, s_hint=1.0)
+    blind = Controller().plan(state, models, ControllerConfig(mode="rhalc", kappa=2.0, engine="numpy"), track=ucb, s_hint=1.0)
     assert np.all(blind.tightening == 0)
     # The margin rows of zero weight leave each subproblem's optimum where it was but change the QP's
     # size, so its last bits: one iteration agrees to the QP's polish (du to ~1e-8), and the converged
     # plans to the SCP's tolerance (both stop with a predicted decrease below eps), not bit for bit.
-    one = ControllerConfig(mode="rhalc", scp=SCPParams(j_max=1))
+    one = ControllerConfig(mode="rhalc", scp=SCPParams(j_max=1), engine="numpy")
     first0 = Controller().plan(state, models, dataclasses.replace(one, kappa=0.0), track=ucb, s_hint=1.0)
     first = Controller().plan(state, models, dataclasses.replace(one, kappa=2.0), track=ucb, s_hint=1.0)
     assert first0.accepted == first.accepted == 1

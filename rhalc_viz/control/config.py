@@ -10,6 +10,7 @@ import numpy as np
 
 from ..car import DT
 from .curvature import Curvature
+from .engine import Engine
 
 Mode = Literal["rhalc", "tracking", "oed"]
 Objective = Literal["logdet", "marginal", "variance", "none"]
@@ -130,6 +131,11 @@ class ControllerConfig:
     (where the SCP can stall), else best (in OED: the second start only when the SCP from the first
     accepted no step); never = only the previous plan (or the second start when there is none)."""
 
+    engine: Engine = "compiled"
+    """Who runs the SCP iteration: compiled, numba's machine code of each iteration's rollout,
+    information term, margins and QP data (`engine`); numpy, the reference those kernels are tested
+    against (the same iterates to rounding, several times slower)."""
+
     def __post_init__(self) -> None:
         if self.horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {self.horizon}")
@@ -145,7 +151,7 @@ class ControllerConfig:
             raise ValueError(f"max_iterations must be >= 1 (or None: until converged), got {self.max_iterations}")
         if self.second_start not in get_args(SecondStart):
             raise ValueError(f"second_start must be auto, best, both or never, got {self.second_start!r}")
-        for name, names in (("mode", Mode), ("objective", Objective)):
+        for name, names in (("mode", Mode), ("objective", Objective), ("engine", Engine)):
             if getattr(self, name) not in get_args(names):
                 raise ValueError(f"{name} must be one of {', '.join(get_args(names))}, got {getattr(self, name)!r}")
         x0, x1, y0, y1 = self.area

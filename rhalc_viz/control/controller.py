@@ -29,6 +29,7 @@ from ..models.stack import GPStack, StackLinearization
 from ..threads import one_blas_thread
 from .config import Backend, ControllerConfig, Objective, Plan, SCPParams
 from .curvature import psd_factor
+from .engine import KernelLinearization, kernels
 from .margins import PenalisedRows, penalised_rows, position_covariance
 from .pilot import drive_off_inputs, pursuit_inputs
 from .qp import BACKENDS, QPData, model_objective
@@ -204,6 +205,10 @@ class Controller:
     def _evaluate(self, U, state, models, config, reference, constraints, timer) -> _Eval:
         """GP-mean rollout (paper eq. 10-11), information term, cost and merit phi (when the
         penalised rows are known)."""
+        if config.engine == "compiled" and (k := kernels()) is not None:
+            ev = self._evaluate_compiled(k, U, state, models, config, reference, constraints, timer)
+            if ev is not None:
+                return ev
         dt = config.dt
         a, alpha = U[:, ACCEL], U[:, STEER]
         v = state[3] + dt * np.concatenate([[0.0], np.cumsum(a)])
@@ -226,6 +231,62 @@ class Controller:
         if constraints is not None:
             ev.set_constraints(constraints, config)
         return ev
+
+    def _evaluate_compiled(self, k, U, state, models, config, reference, constraints, timer) -> _Eval | None:
+        """`_evaluate` by the compiled kernel, or None where the horizon covariance of a GP is not
+        numerically positive definite (the numpy engine then guards the log det by eigenvalues)."""
+        H = config.horizon
+        a = models.stack.kernel_arrays
+        rows = constraints is not None
+        Mv, Mp, e = (constraints.Mv, constraints.Mp, constraints.e) if rows else (_NO_ROWS[H], _NO_ROWS[2 * H], _NONE)
+        kappa, normal, cap = _margin_arrays(constraints)
+        if reference is None:
+            reference = _NO_REFERENCE[H]
+        t0 = time.perf_counter()
+        (v, theta, Xs, pos, Ksx, Vt, Kss, cov, LA, var, mean, logdet, ok, mean_grad, info, cost, violation,
+         merit, weights, std, tightening) = k.evaluate(
+            U, state, config.dt, models.input_set == "mid-speed", a.X, a.inv_l, a.Zt, a.c, a.LinvT, a.alpha, a.sf2,
+            a.noise_var, a.il2, _OBJECTIVE_CODE[config.objective], config.info_weight, config.mode != "oed",
+            _weights(config.q_weight), _weights(config.r_weight), np.ascontiguousarray(reference, dtype=float),
+            rows, Mv, Mp, e, normal, kappa, cap, config.scp.penalty)
+        timer["gp"] += time.perf_counter() - t0
+        if not ok:
+            return None
+        lin = KernelLinearization(Xs, Ksx, Vt, Kss, cov, LA, var, mean, logdet, mean_grad)
+        ev = _Eval(U, v, theta, pos, lin, info, cost, violation, merit)
+        if kappa > 0:
+            ev.tightening, ev.error_weights, ev.normal_std = tightening, weights, std
+        return ev
+
+    def _quadratic_model(self, ev: _Eval, config, reference, constraints, models, timer) -> tuple[dict, bool]:
+        """The QP data at `ev` that do not depend on rho (`_linear_model` with the curvature rows of
+        `_curvature_rows` appended), and whether they carry the curvature of the information term."""
+        if isinstance(ev.lin, KernelLinearization):
+            return self._quadratic_model_compiled(kernels(), ev, config, reference, constraints, models, timer)
+        base, sens = self._linear_model(ev, config, reference, constraints, models, timer)
+        rows = self._curvature_rows(ev, sens, models, config, timer)
+        return _with_rows(base, rows), rows is not None
+
+    def _quadratic_model_compiled(self, k, ev, config, reference, constraints, models, timer) -> tuple[dict, bool]:
+        H = config.horizon
+        a = models.stack.kernel_arrays
+        lin = ev.lin
+        Dv, Dal, Dvf = _input_maps(H, config.dt, models.input_set)
+        tracking = config.mode != "oed"
+        sq, sr, _ = _tracking_weights(H, tuple(config.q_weight), tuple(config.r_weight))
+        curved = config.scp.curvature != "none" and config.info_weight != 0
+        kappa, _, cap = _margin_arrays(constraints)
+        weights = ev.error_weights if kappa > 0 else _NO_WEIGHTS[H]
+        std = ev.normal_std if kappa > 0 else _NONE
+        t0 = time.perf_counter()
+        W, w0, c, T, G, h = k.linear_model(
+            ev.U, ev.theta, ev.pos, lin.Xs, lin.Ksx, lin.Vt, lin.Kss, lin.LA, lin.var, lin.mean_grad,
+            weights, std, ev.violation, a.X, a.Linv, a.LinvT, a.il2, a.noise_var, Dv, Dal, Dvf,
+            _OBJECTIVE_CODE[config.objective], config.info_weight, curved, tracking, sq, sr,
+            np.ascontiguousarray(reference if tracking else _NO_REFERENCE[H], dtype=float),
+            constraints.Mv, constraints.Mp, kappa, cap)
+        timer["gp"] += time.perf_counter() - t0
+        return dict(W=W, w0=w0, c=c, T=T, G=G, h=h), curved
 
     def _sensitivities(self, ev: _Eval, config, models) -> _Sensitivities:
         """Jacobians of the rollout with respect to du (paper eq. 6)."""
@@ -294,9 +355,8 @@ class Controller:
         accepted = rejected = 0
         trace = [ev.merit]
         status = "max-iterations"
-        base, sens = self._linear_model(ev, config, reference, constraints, models, timer)
-        rows = self._curvature_rows(ev, sens, models, config, timer)
-        quad = _with_rows(base, rows)  # rebuilt only when the linearisation point moves
+        quad, curved = self._quadratic_model(ev, config, reference, constraints, models, timer)  # rebuilt only when
+        # the linearisation point moves
         u_star = ev.U.ravel()
         u_min, u_max = np.tile(car.u_min, H), np.tile(car.u_max, H)
         qp = None
@@ -321,7 +381,7 @@ class Controller:
             # deep in the penalties makes the progress huge while the merit left is small). Without
             # curvature only once the trust region is no larger than at the start: while steps keep
             # succeeding the linear model's predicted decrease is just the radius times the slope.
-            rel_tol = p.eps_rel * min(trace[0] - ev.merit, abs(ev.merit)) if rows is not None or rho <= p.rho0 else 0.0
+            rel_tol = p.eps_rel * min(trace[0] - ev.merit, abs(ev.merit)) if curved or rho <= p.rho0 else 0.0
             if abs(pred) <= max(p.eps, rel_tol):
                 status = "converged"
                 break
@@ -342,9 +402,7 @@ class Controller:
             ev = cand
             trace.append(ev.merit)
             u_star = ev.U.ravel()
-            base, sens = self._linear_model(ev, config, reference, constraints, models, timer)
-            rows = self._curvature_rows(ev, sens, models, config, timer)
-            quad = _with_rows(base, rows)
+            quad, curved = self._quadratic_model(ev, config, reference, constraints, models, timer)
             rho = trust_update(rho, ratio, p)
         return SCPResult(ev, j, accepted, rejected, rho, status, tuple(trace))
 
@@ -418,6 +476,46 @@ class Controller:
             position_cov=position_cov,
             tightening=tightening,
         )
+
+
+_OBJECTIVE_CODE = {"logdet": 0, "marginal": 1, "variance": 2, "none": 3}
+"""`ControllerConfig.objective` as the compiled kernels' codes (`_kernels.LOGDET` ...)."""
+
+
+class _Empty(dict):
+    """Zero arrays of the shapes the compiled kernels take where a part is absent, by H (writable,
+    like the arrays they stand for: numba compiles read-only arrays apart)."""
+
+    def __init__(self, shape) -> None:
+        super().__init__()
+        self._shape = shape
+
+    def __missing__(self, H):
+        self[H] = np.zeros(self._shape(H))
+        return self[H]
+
+
+_NO_ROWS = _Empty(lambda n: (0, n))
+_NO_REFERENCE = _Empty(lambda H: (H, 2))
+_NO_WEIGHTS = _Empty(lambda H: (3, H, H))
+_NONE = np.zeros(0)
+_NO_NORMAL = np.zeros((0, 2))
+
+
+def _margin_arrays(constraints) -> tuple[float, np.ndarray, np.ndarray]:
+    """(kappa, normals, caps) of the penalised rows' margins, for the compiled kernels."""
+    if constraints is None or not constraints.tightens:
+        return 0.0, _NO_NORMAL, _NONE
+    return float(constraints.kappa), np.ascontiguousarray(constraints.normal, dtype=float), constraints.cap
+
+
+@functools.lru_cache(maxsize=16)
+def _weights_cached(w: tuple) -> np.ndarray:
+    return np.array(w, dtype=float)
+
+
+def _weights(w) -> np.ndarray:
+    return _weights_cached(tuple(w))
 
 
 _VIOLATION_TOL = 1e-9

@@ -16,12 +16,41 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
 from .hyper import _logdet_and_inverse
 
-__all__ = ["GPStack", "Linearization", "StackLinearization"]
+__all__ = ["GPStack", "KernelArrays", "Linearization", "StackLinearization"]
+
+
+class KernelArrays(NamedTuple):
+    """A stack's arrays, C-contiguous float64 with the GP axis first, for compiled code
+    (`GPStack.kernel_arrays`): k(x*, x_n) = exp(z* . z_n - |z*|^2 / 2 + c_n), z = x / l."""
+
+    X: np.ndarray
+    """(N, d) the common inputs."""
+    inv_l: np.ndarray
+    """(G, d) inverse length scales, 0 on the columns a GP does not see."""
+    Zt: np.ndarray
+    """(G, d, N) the inputs over the length scales, transposed."""
+    c: np.ndarray
+    """(G, N) log sf2 - |z_n|^2 / 2."""
+    Linv: np.ndarray
+    """(G, N, N) L^-1, L = chol(K + sn2 I)."""
+    LinvT: np.ndarray
+    """(G, N, N) L^-T."""
+    alpha: np.ndarray
+    """(G, N) K^-1 y."""
+    sf2: np.ndarray
+    """(G,) signal variances."""
+    noise_var: np.ndarray
+    """(G,) noise variances."""
+    X_l2: np.ndarray
+    """(G, N, d) x_n / l^2."""
+    il2: np.ndarray
+    """(G, d) 1 / l^2."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -177,6 +206,13 @@ class GPStack:
         self._sf2 = np.array([gp.params.signal_var for gp in gps])[:, None, None]
         self.noise_var = np.array([gp.params.noise_var for gp in gps])
         """(G,) each GP's noise variance sn2."""
+
+    @functools.cached_property
+    def kernel_arrays(self) -> KernelArrays:
+        """The stack's arrays for compiled code (`KernelArrays`)."""
+        arrays = (self._X, self._inv_l, self._Zt, self._c[:, 0, :], self._Linv, self._LinvT, self._alpha[:, :, 0],
+                  self._sf2[:, 0, 0], self.noise_var, self._X_l2, self._il2)
+        return KernelArrays(*(np.ascontiguousarray(a, dtype=float) for a in arrays))
 
     def linearize(self, Xs: np.ndarray) -> StackLinearization:
         """Mean, variance, entropy and (on use) their input gradients of every GP at X* (M, d)."""

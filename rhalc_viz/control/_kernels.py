@@ -1,0 +1,558 @@
+"""The SCP iteration in compiled code (numba): the GP-mean rollout with its GP quantities, the
+information term with its gradient and Hessian, the uncertainty margins and the QP data, for the
+compiled engine (`engine`).
+
+Each kernel writes out once more a formula of the numpy reference, which names it, and is tested
+against it to 1e-10 (tests/test_engine.py). The arrays are a `GPStack`'s (`GPStack.kernel_arrays`),
+C-contiguous float64, with the GP axis first. numba compiles per dtype and rank, not per shape, and
+caches the machine code on disk (`cache=True`), so a refit that changes N compiles nothing and a
+second process only loads it.
+
+Written as plain loops, with BLAS (`np.dot`) for the products of size N^2 and LAPACK only for the
+eigendecomposition: numba's front end takes several times longer over array expressions, slice
+assignments and the error handling of its LAPACK wrappers than over loops (a first compile of 37 s
+against 12 s here, docs/speed.md); for the Cholesky factor of an M x M matrix (M = H <= 30) a loop
+is also faster than the wrapper's call.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+LOGDET, MARGINAL, VARIANCE, NONE = 0, 1, 2, 3
+"""`ControllerConfig.objective` as the kernels' integer codes."""
+
+_jit = njit(cache=True, nogil=True)
+
+
+@_jit
+def _cholesky(A, L):
+    """L = chol(A) for a small SPD matrix A (M, M) in place of L; False where A is not numerically
+    positive definite (a pivot <= 0)."""
+    M = A.shape[0]
+    for j in range(M):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:
+            return False
+        L[j, j] = math.sqrt(s)
+        for i in range(j + 1, M):
+            t = A[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / L[j, j]
+        for i in range(j):
+            L[i, j] = 0.0
+    return True
+
+
+@_jit
+def _spd_inverse(L):
+    """A^-1 from A's Cholesky factor L: L^-T L^-1."""
+    M = L.shape[0]
+    Li = np.zeros((M, M))
+    for j in range(M):
+        Li[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, M):
+            s = 0.0
+            for k in range(j, i):
+                s -= L[i, k] * Li[k, j]
+            Li[i, j] = s / L[i, i]
+    B = np.empty((M, M))
+    for i in range(M):
+        for j in range(i + 1):
+            s = 0.0
+            for k in range(i, M):
+                s += Li[k, i] * Li[k, j]
+            B[i, j] = s
+            B[j, i] = s
+    return B
+
+
+@_jit
+def _gp_query(Xs, inv_l, Zt, c, LinvT, alpha, sf2, noise):
+    """Every GP's posterior at X* (M, d) (`GPStack.linearize`): K(X*, X), V^T = K(X*, X) L^-T,
+    K(X*, X*), the latent covariance and its diagonal, the means, the Cholesky factor of
+    A = cov + sn2 I and log det A; and whether every A was numerically positive definite."""
+    G, d, N = Zt.shape
+    M = Xs.shape[0]
+    Ksx = np.empty((G, M, N))
+    Vt = np.empty((G, M, N))
+    Kss = np.empty((G, M, M))
+    cov = np.empty((G, M, M))
+    LA = np.zeros((G, M, M))
+    var = np.empty((G, M))
+    mean = np.empty((G, M))
+    logdet = np.empty(G)
+    Zs = np.empty((M, d))
+    K = np.empty((M, N))
+    ok = True
+    for g in range(G):
+        for m in range(M):
+            for k in range(d):
+                Zs[m, k] = Xs[m, k] * inv_l[g, k]
+        for m in range(M):
+            zz = 0.0
+            for k in range(d):
+                zz += Zs[m, k] * Zs[m, k]
+            mu = 0.0
+            for n in range(N):
+                s = 0.0
+                for k in range(d):
+                    s += Zs[m, k] * Zt[g, k, n]
+                K[m, n] = math.exp(s - 0.5 * zz + c[g, n])
+                mu += K[m, n] * alpha[g, n]
+            mean[g, m] = mu
+        V = np.dot(K, LinvT[g])
+        A = np.empty((M, M))
+        for i in range(M):
+            for j in range(M):
+                r2 = 0.0
+                for k in range(d):
+                    r2 += (Zs[i, k] - Zs[j, k]) ** 2
+                vv = 0.0
+                for n in range(N):
+                    vv += V[i, n] * V[j, n]
+                Kss[g, i, j] = sf2[g] * math.exp(-0.5 * r2)
+                cov[g, i, j] = Kss[g, i, j] - vv
+                A[i, j] = cov[g, i, j]
+            var[g, i] = cov[g, i, i]
+            A[i, i] += noise[g]
+            for n in range(N):
+                Ksx[g, i, n] = K[i, n]
+                Vt[g, i, n] = V[i, n]
+        L = np.zeros((M, M))
+        if _cholesky(A, L):
+            ld = 0.0
+            for i in range(M):
+                ld += math.log(L[i, i])
+                for j in range(M):
+                    LA[g, i, j] = L[i, j]
+            logdet[g] = 2.0 * ld
+        else:
+            logdet[g] = np.nan
+            ok = False
+    return Ksx, Vt, Kss, cov, LA, var, mean, logdet, ok
+
+
+@_jit
+def _weighted_grad(P, Y, Xs, il2, out, scale):
+    """out += scale * T(P, Y)_i, T(P, Y)_i = sum_n P_in (y_n - x_i) / l^2 (`StackLinearization._weighted_grad`):
+    P (M, R), Y (R, d), Xs (M, d) -> (M, d)."""
+    M, R = P.shape
+    d = Xs.shape[1]
+    for i in range(M):
+        tot = 0.0
+        for n in range(R):
+            tot += P[i, n]
+        for k in range(d):
+            s = 0.0
+            for n in range(R):
+                s += P[i, n] * Y[n, k]
+            out[i, k] += scale * (s - tot * Xs[i, k]) * il2[k]
+
+
+@_jit
+def _mean_grad(Xs, X, Ksx, alpha, il2):
+    """(G, M, d) d mu_i / d x_i of every GP."""
+    G, M, N = Ksx.shape
+    out = np.zeros((G, M, Xs.shape[1]))
+    P = np.empty((M, N))
+    for g in range(G):
+        for m in range(M):
+            for n in range(N):
+                P[m, n] = alpha[g, n] * Ksx[g, m, n]
+        _weighted_grad(P, X, Xs, il2[g], out[g], 1.0)
+    return out
+
+
+@_jit
+def _normal_std(theta, mean_grad, cov, normal):
+    """(error weights (3, H, H), std of n_k . p_{k+1}) of a rollout (`margins.normal_std`)."""
+    H = normal.shape[0]
+    Q = np.zeros((H, 2))
+    qx = qy = 0.0
+    for k in range(H):
+        st, ct = math.sin(theta[k]), math.cos(theta[k])
+        qx += -st * mean_grad[0, k, 0] + ct * mean_grad[0, k, 1]
+        qy += -st * mean_grad[1, k, 0] + ct * mean_grad[1, k, 1]
+        Q[k, 0], Q[k, 1] = qx, qy
+    w = np.zeros((3, H, H))
+    for k in range(H):
+        nqk = normal[k, 0] * Q[k, 0] + normal[k, 1] * Q[k, 1]
+        for j in range(k + 1):
+            w[0, k, j] = normal[k, 0]
+            w[1, k, j] = normal[k, 1]
+            if j < k:
+                w[2, k, j] = nqk - (normal[k, 0] * Q[j, 0] + normal[k, 1] * Q[j, 1])
+    std = np.empty(H)
+    for k in range(H):
+        s = 0.0
+        for g in range(3):
+            for m in range(H):
+                t = 0.0
+                for n in range(H):
+                    t += cov[g, m, n] * w[g, k, n]
+                s += w[g, k, m] * t
+        std[k] = math.sqrt(max(s, 0.0))
+    return w, std
+
+
+@_jit
+def evaluate(U, state, dt, mid_speed, X, inv_l, Zt, c, LinvT, alpha, sf2, noise, il2,
+             objective, info_weight, tracking, q_weight, r_weight, reference,
+             rows, Mv, Mp, e, normal, kappa, cap, penalty):
+    """The GP-mean rollout of the inputs U (H, 2) from `state` and everything `Controller._Eval`
+    holds (`Controller._evaluate`); with `rows` also the penalised rows' values g(U) (with kappa > 0
+    and the margins, `PenalisedRows.value`) and the merit."""
+    H = U.shape[0]
+    G, d, N = Zt.shape
+    v = np.empty(H + 1)
+    v[0] = state[3]
+    for k in range(H):
+        v[k + 1] = v[k] + dt * U[k, 0]
+    Xs = np.zeros((H, d))
+    for k in range(H):
+        Xs[k, 2] = v[k] + 0.5 * dt * U[k, 0] if mid_speed else v[k]
+        Xs[k, 3] = U[k, 1]
+    # GP_theta's means first (it ignores the cos/sin columns): its headings are the others' inputs.
+    theta = np.empty(H + 1)
+    theta[0] = state[2]
+    for k in range(H):
+        zz = 0.0
+        for j in range(2, d):
+            zz += (Xs[k, j] * inv_l[2, j]) ** 2
+        mu = 0.0
+        for n in range(N):
+            s = 0.0
+            for j in range(2, d):
+                s += Xs[k, j] * inv_l[2, j] * Zt[2, j, n]
+            mu += math.exp(s - 0.5 * zz + c[2, n]) * alpha[2, n]
+        theta[k + 1] = theta[k] + mu
+        Xs[k, 0], Xs[k, 1] = math.cos(theta[k]), math.sin(theta[k])
+    Ksx, Vt, Kss, cov, LA, var, mean, logdet, ok = _gp_query(Xs, inv_l, Zt, c, LinvT, alpha, sf2, noise)
+    pos = np.empty((H + 1, 2))
+    pos[0, 0], pos[0, 1] = state[0], state[1]
+    for k in range(H):
+        pos[k + 1, 0] = pos[k, 0] + mean[0, k]
+        pos[k + 1, 1] = pos[k, 1] + mean[1, k]
+    info = 0.0
+    for g in range(G):
+        if objective == LOGDET:
+            info += logdet[g]
+        elif objective == MARGINAL:
+            for k in range(H):
+                info += math.log(var[g, k] + noise[g])
+        elif objective == VARIANCE:
+            for k in range(H):
+                info += var[g, k]
+    cost = 0.0
+    if tracking:
+        for k in range(H):
+            for j in range(2):
+                cost += U[k, j] ** 2 * r_weight[j] + (pos[k + 1, j] - reference[k, j]) ** 2 * q_weight[j]
+    mean_grad = _mean_grad(Xs, X, Ksx, alpha, il2)
+    n_rows = Mv.shape[0] if rows else 0
+    violation = np.empty(n_rows)
+    weights = np.zeros((3, H, H))
+    std = np.zeros(H)
+    tightening = np.zeros(H)
+    merit = np.nan
+    if rows:
+        for r in range(n_rows):
+            s = -e[r]
+            for k in range(H):
+                s += Mv[r, k] * v[k + 1] + Mp[r, 2 * k] * pos[k + 1, 0] + Mp[r, 2 * k + 1] * pos[k + 1, 1]
+            violation[r] = s
+        if kappa > 0:  # the lower border rows, the upper ones, then the excess rows, last
+            weights, std = _normal_std(theta, mean_grad, cov, normal)
+            for k in range(H):
+                tightening[k] = min(kappa * std[k], cap[k])
+                violation[n_rows - 3 * H + k] += tightening[k]
+                violation[n_rows - 2 * H + k] += tightening[k]
+                violation[n_rows - H + k] += kappa * std[k]
+        over = 0.0
+        for r in range(n_rows):
+            over += max(violation[r], 0.0)
+        merit = cost - info_weight * info + penalty * over
+    return (v, theta, Xs, pos, Ksx, Vt, Kss, cov, LA, var, mean, logdet, ok, mean_grad, info, cost,
+            violation, merit, weights, std, tightening)
+
+
+@_jit
+def _second_derivatives(Xs, K, X, il2, LinvT):
+    """One GP's pieces of the input Hessians (`GPStack._second_derivatives`): Rt[i, c, n] =
+    (x_ic - X_nc) / l_c^2 and DKD = D K^-1 D^T as (M d, M d), D = -K(X*, X) o Rt. The columns a GP
+    does not see (1 / l^2 = 0) have D = 0 and are left out of the product."""
+    M, N = K.shape
+    d = Xs.shape[1]
+    Rt = np.empty((M, d, N))
+    for i in range(M):
+        for k in range(d):
+            for n in range(N):
+                Rt[i, k, n] = (Xs[i, k] - X[n, k]) * il2[k]
+    cols = np.empty(d, dtype=np.int64)
+    nc = 0
+    for k in range(d):
+        if il2[k] != 0.0:
+            cols[nc] = k
+            nc += 1
+    D = np.empty((M * nc, N))
+    for i in range(M):
+        for a in range(nc):
+            for n in range(N):
+                D[i * nc + a, n] = -K[i, n] * Rt[i, cols[a], n]
+    E = np.dot(D, LinvT)
+    DKD = np.zeros((M * d, M * d))
+    for p in range(M * nc):
+        for q in range(M * nc):
+            s = 0.0
+            for n in range(N):
+                s += E[p, n] * E[q, n]
+            DKD[(p // nc) * d + cols[p % nc], (q // nc) * d + cols[q % nc]] = s
+    return Rt, DKD
+
+
+@_jit
+def _weighted_d2k(w, K, Rt, il2):
+    """sum_n w_in k(x_i, x_n) (r r^T - diag(1/l^2)),  r = (x_i - x_n) / l^2, shape (M, d, d)."""
+    M, d, N = Rt.shape
+    out = np.zeros((M, d, d))
+    for i in range(M):
+        tot = 0.0
+        for n in range(N):
+            wk = w[i, n] * K[i, n]
+            tot += wk
+            for a in range(d):
+                for b in range(d):
+                    out[i, a, b] += wk * Rt[i, a, n] * Rt[i, b, n]
+        for a in range(d):
+            out[i, a, a] -= tot * il2[a]
+    return out
+
+
+@_jit
+def _add_entropy_hessian(Xs, K, Kss, Wt, B, X, il2, LinvT, out):
+    """out += d^2 log det(Sigma(X*) + sn2 I) / dX*^2 of one GP as (M d, M d) (`GPStack.entropy_hessian`)."""
+    M, N = K.shape
+    d = Xs.shape[1]
+    Rt, DKD = _second_derivatives(Xs, K, X, il2, LinvT)
+    Rs = np.empty((M, M, d))
+    for i in range(M):
+        for j in range(M):
+            for k in range(d):
+                Rs[i, j, k] = (Xs[i, k] - Xs[j, k]) * il2[k]
+    a = np.empty((M * d, M))  # a_(ic)_j = d Kss_ij / d x_ic - D_ic^T K^-1 k_j
+    for i in range(M):
+        for k in range(d):
+            for j in range(M):
+                s = 0.0
+                for n in range(N):
+                    s += K[i, n] * Rt[i, k, n] * Wt[j, n]
+                a[i * d + k, j] = -Kss[i, j] * Rs[i, j, k] + s
+    Ba = np.dot(a, B)  # B is symmetric: (B a_(ic))_j
+    aBa = np.dot(a, Ba.T)
+    for i in range(M):
+        for k in range(d):
+            p = i * d + k
+            for j in range(M):
+                for l in range(d):
+                    q = j * d + l
+                    second = Ba[p, j] * Ba[q, i] + B[i, j] * aBa[p, q]
+                    cross = 0.0
+                    if i != j:
+                        cross = Kss[i, j] * ((il2[k] if k == l else 0.0) - Rs[i, j, k] * Rs[i, j, l])
+                    out[p, q] += 2.0 * B[i, j] * (cross - DKD[p, q]) - 2.0 * second
+    wd2k = _weighted_d2k(np.dot(B, Wt), K, Rt, il2)
+    for i in range(M):
+        tot = 0.0
+        kss = np.zeros((d, d))
+        for j in range(M):
+            if j != i:
+                bk = B[i, j] * Kss[i, j]
+                tot += bk
+                for k in range(d):
+                    for l in range(d):
+                        kss[k, l] += bk * Rs[i, j, k] * Rs[i, j, l]
+        for k in range(d):
+            kss[k, k] -= tot * il2[k]
+            for l in range(d):
+                out[i * d + k, i * d + l] += 2.0 * (kss[k, l] - wd2k[i, k, l])
+
+
+@_jit
+def _var_hessian(Xs, K, Wt, X, il2, LinvT):
+    """d^2 Sigma_ii / dx_i^2 of one GP, shape (M, d, d) (`GPStack.var_hessian`)."""
+    M, d = Xs.shape
+    Rt, DKD = _second_derivatives(Xs, K, X, il2, LinvT)
+    out = _weighted_d2k(Wt, K, Rt, il2)
+    for i in range(M):
+        for k in range(d):
+            for l in range(d):
+                out[i, k, l] = -2.0 * (out[i, k, l] + DKD[i * d + k, i * d + l])
+    return out
+
+
+@_jit
+def linear_model(U, theta, pos, Xs, Ksx, Vt, Kss, LA, var, mean_grad, weights, std, violation,
+                 X, Linv, LinvT, il2, noise, Dv, Dal, Dvf, objective, info_weight, curvature,
+                 tracking, sq, sr, reference, Mv, Mp, kappa, cap):
+    """The QP data at a rollout that do not depend on rho (`Controller._linear_model`, with the
+    curvature rows of `Controller._curvature_rows` appended to W): W, w0, c, T, G and h."""
+    H = U.shape[0]
+    nd = 2 * H
+    G_, M, N = Ksx.shape
+    d = Xs.shape[1]
+    # The rollout's sensitivities (`Controller._sensitivities`): headings, GP inputs, positions.
+    Dth = np.zeros((H + 1, nd))
+    for k in range(H):
+        for n in range(nd):
+            Dth[k + 1, n] = Dth[k, n] + mean_grad[2, k, 2] * Dvf[k, n] + mean_grad[2, k, 3] * Dal[k, n]
+    Dxp = np.empty((H * 4, nd))  # row 4 k + c: GP input c at step k
+    for k in range(H):
+        ct, st = math.cos(theta[k]), math.sin(theta[k])
+        for n in range(nd):
+            Dxp[4 * k, n] = -st * Dth[k, n]
+            Dxp[4 * k + 1, n] = ct * Dth[k, n]
+            Dxp[4 * k + 2, n] = Dvf[k, n]
+            Dxp[4 * k + 3, n] = Dal[k, n]
+    Dp = np.zeros((2 * H, nd))  # rows x_1, y_1, x_2, ...
+    for k in range(H):
+        for g in range(2):
+            for n in range(nd):
+                s = Dp[2 * (k - 1) + g, n] if k > 0 else 0.0
+                for cc in range(4):
+                    s += mean_grad[g, k, cc] * Dxp[4 * k + cc, n]
+                Dp[2 * k + g, n] = s
+    n_ls = 4 * H + nd if curvature else 4 * H
+    W = np.zeros((n_ls, nd))
+    w0 = np.zeros(n_ls)
+    if tracking:  # the tracking cost's least squares
+        for r in range(2 * H):
+            for n in range(nd):
+                W[r, n] = sq[r] * Dp[r, n]
+            w0[r] = sq[r] * (pos[1 + r // 2, r % 2] - reference[r // 2, r % 2])
+            W[2 * H + r, r] = sr[r]
+            w0[2 * H + r] = sr[r] * U[r // 2, r % 2]
+    T = np.empty((3 * H, nd))
+    for k in range(H):
+        for cc in range(3):
+            for n in range(nd):
+                T[3 * k + cc, n] = Dxp[4 * k + cc, n]
+    n_pen = Mv.shape[0]
+    Gm = np.zeros((n_pen, nd))
+    h = np.empty(n_pen)
+    for r in range(n_pen):
+        h[r] = -violation[r]
+        for n in range(nd):
+            s = 0.0
+            for k in range(H):
+                s += Mv[r, k] * Dv[k + 1, n] + Mp[r, 2 * k] * Dp[2 * k, n] + Mp[r, 2 * k + 1] * Dp[2 * k + 1, n]
+            Gm[r, n] = s
+    Wt = np.empty((G_, M, N))
+    B = np.empty((G_, M, M))
+    for g in range(G_):
+        Wg = np.dot(Vt[g], Linv[g])
+        Bg = _spd_inverse(LA[g])
+        for i in range(M):
+            for n in range(N):
+                Wt[g, i, n] = Wg[i, n]
+            for j in range(M):
+                B[g, i, j] = Bg[i, j]
+    if kappa > 0:  # `PenalisedRows.add_jacobian`: d sigma / d du through the GPs' covariances
+        dvar = np.zeros((H, nd))
+        Pss = np.empty((M, M))
+        Psx = np.empty((M, N))
+        for g in range(G_):
+            u = np.dot(weights[g], Wt[g])  # (H, N): the rows of w^T K(X*, X) K^-1
+            for r in range(H):
+                for i in range(M):
+                    for j in range(M):
+                        Pss[i, j] = weights[g, r, i] * weights[g, r, j] * Kss[g, i, j]
+                    for n in range(N):
+                        Psx[i, n] = weights[g, r, i] * u[r, n] * Ksx[g, i, n]
+                grad = np.zeros((M, d))  # `GPStack.quadratic_form_grad`
+                _weighted_grad(Pss, Xs, Xs, il2[g], grad, 2.0)
+                _weighted_grad(Psx, X, Xs, il2[g], grad, -2.0)
+                for n in range(nd):
+                    s = 0.0
+                    for m in range(M):
+                        for cc in range(d):
+                            s += grad[m, cc] * Dxp[4 * m + cc, n]
+                    dvar[r, n] += s
+        for k in range(H):
+            scale = kappa / (2.0 * max(std[k], 1e-12))
+            capped = kappa * std[k] >= cap[k]
+            for n in range(nd):
+                dk = dvar[k, n] * scale
+                Gm[n_pen - H + k, n] += dk
+                if not capped:
+                    Gm[n_pen - 3 * H + k, n] += dk
+                    Gm[n_pen - 2 * H + k, n] += dk
+    c = np.zeros(nd)
+    if info_weight == 0 or objective == NONE:
+        return W, w0, c, T, Gm, h
+    # The information term's gradient in the GP inputs (`_information_grad`), then in du.
+    gx = np.zeros((M, d))
+    vgs = np.zeros((G_, M, d))
+    P = np.empty((M, N))
+    for g in range(G_):
+        if objective == LOGDET:
+            BW = np.dot(B[g], Wt[g])
+            for i in range(M):
+                for n in range(N):
+                    P[i, n] = BW[i, n] * Ksx[g, i, n]
+            BK = np.empty((M, M))
+            for i in range(M):
+                for j in range(M):
+                    BK[i, j] = B[g, i, j] * Kss[g, i, j]
+            _weighted_grad(BK, Xs, Xs, il2[g], gx, 2.0)
+            _weighted_grad(P, X, Xs, il2[g], gx, -2.0)
+        else:
+            for i in range(M):
+                for n in range(N):
+                    P[i, n] = Wt[g, i, n] * Ksx[g, i, n]
+            _weighted_grad(P, X, Xs, il2[g], vgs[g], -2.0)
+            for i in range(M):
+                f = 1.0 / (var[g, i] + noise[g]) if objective == MARGINAL else 1.0
+                for cc in range(d):
+                    gx[i, cc] += vgs[g, i, cc] * f
+    for n in range(nd):
+        s = 0.0
+        for k in range(H):
+            for cc in range(4):
+                s += gx[k, cc] * Dxp[4 * k + cc, n]
+        c[n] = -info_weight * s
+    if not curvature:
+        return W, w0, c, T, Gm, h
+    # The curvature rows (`Controller._curvature_rows`): the Hessian in the GP inputs (M d, M d),
+    # through the rollout's first-order map, PSD-projected and factored (`curvature.psd_factor`).
+    Hx = np.zeros((M * d, M * d))
+    for g in range(G_):
+        if objective == LOGDET:
+            _add_entropy_hessian(Xs, Ksx[g], Kss[g], Wt[g], B[g], X, il2[g], LinvT[g], Hx)
+        else:
+            vh = _var_hessian(Xs, Ksx[g], Wt[g], X, il2[g], LinvT[g])
+            for i in range(M):
+                den = var[g, i] + noise[g] if objective == MARGINAL else 1.0
+                for a_ in range(d):
+                    for b_ in range(d):
+                        hab = vh[i, a_, b_] / den
+                        if objective == MARGINAL:
+                            hab -= vgs[g, i, a_] * vgs[g, i, b_] / den**2
+                        Hx[i * d + a_, i * d + b_] += hab
+    Hd = np.dot(Dxp.T, np.dot(Hx, Dxp))
+    Hn = np.empty((nd, nd))
+    for i in range(nd):
+        for j in range(nd):
+            Hn[i, j] = -0.5 * info_weight * (Hd[i, j] + Hd[j, i])
+    w, V = np.linalg.eigh(Hn)
+    for r in range(nd):
+        f = math.sqrt(0.5 * max(w[r], 0.0))
+        for n in range(nd):
+            W[4 * H + r, n] = V[n, r] * f
+    return W, w0, c, T, Gm, h

@@ -1,0 +1,178 @@
+"""The compiled engine (`control._kernels`) against the numpy reference: each piece of one SCP
+iteration at the same iterate, to 1e-10 relative to each array's own scale, for every mode,
+objective, horizon and margin setting; and whole plans of both engines at the same optimum."""
+
+import dataclasses
+import itertools
+
+import numpy as np
+import pytest
+
+from rhalc_viz.car import CarParams, features_p, true_increments
+from rhalc_viz.control import Controller, ControllerConfig
+from rhalc_viz.control.engine import KernelLinearization, kernels
+from rhalc_viz.models.dynamics import Dataset, DynamicsModels
+
+from test_controller import dense_models, start_state
+
+pytestmark = pytest.mark.skipif(kernels() is None, reason="numba cannot be imported here")
+
+TOL = 1e-10
+
+
+def noisy_models(n: int, noise_std: float, seed: int = 0, input_set: str = "mid-speed") -> DynamicsModels:
+    """GPs on n random samples of the true car, with observation noise of `noise_std`."""
+    rng = np.random.default_rng(seed)
+    v = rng.uniform(0, 2, n)
+    a = rng.uniform(-1, 1, n)
+    xp = features_p(rng.uniform(-np.pi, np.pi, n), v + (0.1 * a if input_set == "mid-speed" else 0.0),
+                    rng.uniform(-0.8, 0.8, n))
+    dx, dy, dth = true_increments(xp, 0.2, CarParams())
+    noise = noise_std * rng.normal(size=(3, n))
+    return DynamicsModels.fit(Dataset(xp, dx + noise[0], dy + noise[1], dth + noise[2], np.zeros(n, bool), input_set))
+
+
+@pytest.fixture(scope="module")
+def models():
+    """Noise of 5 cm on 60 rows: K + sn2 I is well conditioned, so the engines' different orders of
+    summation (loops against BLAS kernels with FMA) give the same sums to 1e-10. With 1 cm on 150
+    rows they differ by up to 4e-9 (the variances, where Kss - V^T V cancels), see the next test."""
+    return noisy_models(60, 5e-2)
+
+
+@pytest.fixture(scope="module")
+def paper_models():
+    """Models on the paper's speed input (v_k, not the step's mid speed)."""
+    return noisy_models(60, 5e-2, seed=3, input_set="paper")
+
+
+def close(a, b, what, tol=TOL):
+    """a equals b to `tol` relative to b's largest entry (1 where b is all zeros)."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    assert a.shape == b.shape, what
+    scale = max(float(np.abs(b).max(initial=0.0)), 1e-300) if np.any(b) else 1.0
+    err = float(np.abs(a - b).max(initial=0.0)) / scale
+    assert err <= tol, f"{what}: relative error {err:.2e}"
+
+
+def iterate(models, track, mode, objective, horizon, kappa, rng):
+    """Both engines' rollout at the same random inputs, prepared on the same rows, and their QP data."""
+    ctrl = Controller()
+    base = ControllerConfig(mode=mode, objective=objective, horizon=horizon, kappa=kappa, gamma=10.0)
+    state = start_state(track, 1.0, 0.7)
+    U = np.column_stack([rng.uniform(-1, 1, horizon), rng.uniform(-0.4, 0.4, horizon)])
+    s = track.project(state[:2]).s
+    reference = None if mode == "oed" else track.reference(s, 1.0, base.dt, horizon)
+    out = {}
+    for engine in ("numpy", "compiled"):
+        cfg = dataclasses.replace(base, engine=engine)
+        timer = {"gp": 0.0, "qp": 0.0}
+        start = ctrl._evaluate(U, state, models, cfg, reference, None, timer)
+        ev, constraints, _ = ctrl._prepare(start, dataclasses.replace(cfg, engine="numpy"), track, s)
+        ev = ctrl._evaluate(U, state, models, cfg, reference, constraints, timer)  # with its rows
+        quad, curved = ctrl._quadratic_model(ev, cfg, reference, constraints, models, timer)
+        out[engine] = ev, quad, curved
+    assert isinstance(out["compiled"][0].lin, KernelLinearization)
+    return out
+
+
+CASES = [
+    *itertools.product(["rhalc"], ["logdet", "marginal", "variance", "none"], [5], [0.0, 4.0]),
+    ("rhalc", "logdet", 10, 4.0),
+    ("rhalc", "logdet", 20, 4.0),
+    ("rhalc", "marginal", 20, 0.0),
+    ("tracking", "logdet", 5, 4.0),
+    ("tracking", "logdet", 20, 0.0),
+    ("oed", "logdet", 5, 0.0),
+    ("oed", "variance", 10, 0.0),
+    ("oed", "logdet", 20, 0.0),
+]
+
+
+@pytest.mark.parametrize("mode, objective, horizon, kappa", CASES)
+def test_each_piece_of_an_iteration_agrees_with_the_numpy_reference(models, ucb, rng, mode, objective, horizon,
+                                                                    kappa):
+    out = iterate(models, ucb, mode, objective, horizon, kappa, rng)
+    (ref, qref, curved_ref), (got, qgot, curved) = out["numpy"], out["compiled"]
+    # The rollout and its GP quantities.
+    for name in ("v", "theta", "pos", "violation"):
+        close(getattr(got, name), getattr(ref, name), name)
+    for name in ("mean", "var", "cov", "entropy", "mean_grad"):
+        close(getattr(got.lin, name), getattr(ref.lin, name), f"lin.{name}")
+    for name in ("info", "cost", "merit"):
+        close(getattr(got, name), getattr(ref, name), name)
+    if kappa > 0:
+        for name in ("normal_std", "tightening", "error_weights"):
+            close(getattr(got, name), getattr(ref, name), name)
+    # The QP data. The curvature rows are a factor L of the PSD part of the Hessian, unique up to an
+    # orthogonal transformation (the eigenvectors' signs): compare W^T W and W^T w0.
+    assert curved == curved_ref == (mode != "tracking" and objective != "none")
+    for name in ("c", "T", "G", "h"):
+        close(qgot[name], qref[name], name)
+    close(qgot["W"].T @ qgot["W"], qref["W"].T @ qref["W"], "W^T W")
+    close(qgot["W"].T @ qgot["w0"], qref["W"].T @ qref["w0"], "W^T w0")
+    close(qgot["w0"] @ qgot["w0"], qref["w0"] @ qref["w0"], "|w0|^2")
+
+
+def test_ill_conditioned_models_agree_to_their_rounding(ucb, rng):
+    """Models like the closed loop's: noise of 1 mm on 150 rows, noise variances of 1e-6 against
+    signal variances of order one. K^-1 y then has entries of both signs up to ~3e3, and a GP mean is
+    a sum of terms up to ~1e5 times its largest value, so the last bit of each kernel value moves it
+    by ~1e-11 relative; the information gradient goes through (Sigma + sn2 I)^-1, of condition ~1e6.
+    Measured: the rollout to 2e-9, the QP data to 8e-7 (c). A wrong formula moves them by O(1)."""
+    out = iterate(dense_models(150), ucb, "rhalc", "logdet", 5, 4.0, rng)
+    (ref, qref, _), (got, qgot, _) = out["numpy"], out["compiled"]
+    for name in ("theta", "pos", "violation"):
+        close(getattr(got, name), getattr(ref, name), name, 1e-7)
+    for name in ("c", "G", "h"):
+        close(qgot[name], qref[name], name, 1e-5)
+    close(qgot["W"].T @ qgot["W"], qref["W"].T @ qref["W"], "W^T W", 1e-5)
+
+
+def test_the_paper_speed_input_agrees_too(paper_models, ucb, rng):
+    out = iterate(paper_models, ucb, "rhalc", "logdet", 5, 4.0, rng)
+    (ref, qref, _), (got, qgot, _) = out["numpy"], out["compiled"]
+    close(got.lin.mean, ref.lin.mean, "mean")
+    close(qgot["G"], qref["G"], "G")
+    close(qgot["c"], qref["c"], "c")
+
+
+@pytest.mark.parametrize("mode, horizon", [("tracking", 5), ("tracking", 10), ("tracking", 20), ("rhalc", 5),
+                                           ("rhalc", 10), ("rhalc", 20), ("oed", 5), ("oed", 10), ("oed", 20)])
+def test_whole_plans_reach_the_same_optimum(models, ucb, mode, horizon):
+    """A planted problem with one optimum: the car on the centre line at the reference speed, the
+    information term weak (gamma 0.3) beside the tracking cost, or in OED strong and alone, from the
+    same start; both engines converge to the same merit to 1e-6."""
+    state = start_state(ucb, 1.0, 1.0)
+    gamma = 10.0 if mode == "oed" else 0.3
+    plans = {}
+    for engine in ("numpy", "compiled"):
+        cfg = ControllerConfig(mode=mode, horizon=horizon, gamma=gamma, kappa=0.0, second_start="never",
+                               engine=engine)
+        plans[engine] = Controller().plan(state, models, cfg, track=ucb, s_hint=1.0,
+                                          guess=np.tile([0.0, 0.0], (horizon, 1)))
+    ref, got = plans["numpy"], plans["compiled"]
+    assert ref.status == got.status == "converged" and ref.iterations == got.iterations
+    assert abs(got.merit - ref.merit) <= 1e-6 * max(1.0, abs(ref.merit))
+
+
+def test_without_numba_the_numpy_engine_runs_with_a_warning(models, ucb, monkeypatch):
+    """Where numba cannot be imported (a Python release it does not support yet), a compiled-engine
+    config plans exactly as the numpy engine, after one warning."""
+    import sys
+
+    from rhalc_viz.control import engine
+
+    state = start_state(ucb, 1.0, 0.7)
+    reference = Controller().plan(state, models, ControllerConfig(engine="numpy"), track=ucb, s_hint=1.0)
+    monkeypatch.setitem(sys.modules, "numba", None)  # `import numba` raises ImportError
+    monkeypatch.delitem(sys.modules, "rhalc_viz.control._kernels")
+    engine.kernels.cache_clear()
+    try:
+        with pytest.warns(RuntimeWarning, match="numba cannot be imported"):
+            assert engine.kernels() is None
+        plan = Controller().plan(state, models, ControllerConfig(engine="compiled"), track=ucb, s_hint=1.0)
+    finally:
+        engine.kernels.cache_clear()
+    np.testing.assert_array_equal(plan.inputs, reference.inputs)
+    assert plan.merit == reference.merit
