@@ -186,6 +186,14 @@ def main(argv: list[str] | None = None) -> None:
         _fail(f"{exc}")
 
 
+def _compile_controller() -> None:
+    """Compile the controller's kernels (or load them from numba's cache) before the command starts,
+    saying so when it compiles (`engine.warm_up`): sweep workers then load them from the cache."""
+    from .control.engine import warm_up
+
+    warm_up(lambda message: print(f"rhalc-viz: {message}", file=sys.stderr, flush=True))
+
+
 def _dispatch(cmd) -> None:
     if isinstance(cmd, Serve):
         config = cmd.sim.config()
@@ -196,6 +204,7 @@ def _dispatch(cmd) -> None:
             raise ValueError(f"--speed must be >= 0 (0 = as fast as possible), got {cmd.speed}")
         from .viewer import serve
 
+        _compile_controller()
         serve(config, host=cmd.host, port=cmd.port, speed=cmd.speed)
     elif isinstance(cmd, Run):
         config = cmd.sim.config()
@@ -203,6 +212,7 @@ def _dispatch(cmd) -> None:
         from .experiments.run import run_scenario
 
         limit_blas_threads(1)  # as in sweep and reproduce: the same seed gives the same run (rhalc_viz/threads.py)
+        _compile_controller()
 
         metrics = run_scenario(config, cmd.out, progress=True, record=cmd.record)
         _print_summary(metrics, cmd.out)
@@ -211,13 +221,16 @@ def _dispatch(cmd) -> None:
             raise ValueError("--seeds and --jobs must be >= 1")
         from .experiments.reproduce import reproduce
 
+        _compile_controller()
         reproduce(cmd.seeds, cmd.jobs, cmd.out, kappas=cmd.kappas, scheduler=cmd.scheduler)
     elif isinstance(cmd, Sweep):
         from .experiments.sweep import Study, sweep
 
         study = Study.from_options(cmd.grid, cmd.fixed, cmd.baseline, cmd.seeds, cmd.grid_file)
+        _compile_controller()
         sweep(study, cmd.out, jobs=cmd.jobs, scheduler=cmd.scheduler)
     elif isinstance(cmd, Bench):
+        _compile_controller()
         if cmd.soak:
             from .experiments.soak import soak
 

@@ -139,26 +139,26 @@ def test_growth_fits_use_each_axis_of_the_rows():
 
 
 def test_targets_report_pass_miss_and_margin():
-    rows = [_row(m, "native", 5, n, 4.0) for m in ("oed", "rhalc") for n in (25, 150)]
-    rows[-1].update(step_ms_median=6.5, step_ms_p90=9.75)  # rhalc N=150: the median 1.5 ms over, p90 inside
+    rows = [_row(m, "native", 5, n, 1.5) for m in ("oed", "rhalc") for n in (25, 150)]
+    rows[-1].update(step_ms_median=2.5, step_ms_p90=3.75)  # rhalc N=150: the median 0.5 ms over, p90 inside
     rows.append(_row("rhalc", "native", 5, 300, 90.0))  # beyond N <= 150: not judged
-    rows += [_row("rhalc", "ipopt", 5, 25, 80.0, objective_gap_median=-0.002, time_ratio_vs_native=4.0),
+    rows += [_row("rhalc", "ipopt", 5, 25, 80.0, objective_gap_median=-0.002, time_ratio_vs_native=19.0),
              _row("rhalc", "ipopt", 10, 75, 900.0, objective_gap_median=0.004, time_ratio_vs_native=30.0),
              _row("rhalc", "ipopt", 30, 75, 9e4, objective_gap_median=0.5, time_ratio_vs_native=50.0)]
     res = {r.target.label: r for r in _bench.evaluate_targets(rows)}
-    median5 = next(r for label, r in res.items() if label.startswith("native median <= 5"))
+    median5 = next(r for label, r in res.items() if label.startswith("native median <= 2"))
     assert median5.passed is False and median5.where == "rhalc H=5 N=150"
-    assert median5.margin == pytest.approx(-1.5) and median5.missing_modes == ("tracking",)
+    assert median5.margin == pytest.approx(-0.5) and median5.missing_modes == ("tracking",)
     p90 = next(r for label, r in res.items() if label.startswith("native p90"))
-    assert p90.passed is True and p90.margin == pytest.approx(10.0 - 9.75)
+    assert p90.passed is True and p90.margin == pytest.approx(4.0 - 3.75)
     gap = next(r for label, r in res.items() if label.startswith("SCP (native) objective"))
     assert gap.passed is True and gap.rows == 2 and gap.worst == pytest.approx(0.004)  # H = 30 not judged
-    faster = next(r for label, r in res.items() if label.startswith("native >= 5x"))
+    faster = next(r for label, r in res.items() if label.startswith("native >= 20x"))
     assert faster.passed is False and faster.margin == pytest.approx(-1.0) and faster.where == "rhalc H=5 N=25"
     h20 = next(r for label, r in res.items() if "H=20" in label)
     assert h20.passed is None and h20.rows == 0
     lines = [_bench.report.format_target(r) for r in res.values()]
-    assert any("MISS" in l and "missed by 1.5 ms" in l for l in lines)
+    assert any("MISS" in l and "missed by 0.5 ms" in l for l in lines)
     assert any("no rows" in l for l in lines)
 
 

@@ -39,16 +39,17 @@ class Target:
 
 
 TARGETS: tuple[Target, ...] = (
-    Target("native median <= 5 ms/step at H=5, N<=150, every mode", "native", "step_ms_median", 5.0, H=(5,), max_N=150),
-    Target("native p90 <= 10 ms/step at H=5, N<=150, every mode", "native", "step_ms_p90", 10.0, H=(5,), max_N=150),
-    Target("native median <= 25 ms/step at H=20, every mode", "native", "step_ms_median", 25.0, H=(20,)),
+    Target("native median <= 2 ms/step at H=5, N<=150, every mode", "native", "step_ms_median", 2.0, H=(5,), max_N=150),
+    Target("native p90 <= 4 ms/step at H=5, N<=150, every mode", "native", "step_ms_p90", 4.0, H=(5,), max_N=150),
+    Target("native median <= 10 ms/step at H=20, every mode", "native", "step_ms_median", 10.0, H=(20,)),
+    Target("native median <= 25 ms/step at H=30, every mode", "native", "step_ms_median", 25.0, H=(30,)),
     Target("cvxpy median <= 20 ms/step at H=5, N<=150, every mode", "cvxpy", "step_ms_median", 20.0, H=(5,), max_N=150),
     Target("SCP (native) objective within 1 % of IPOPT's or better (median gap) at H=5, 10, 20", "ipopt",
            "objective_gap_median", 0.01, H=(5, 10, 20), unit="%"),
-    Target("native >= 5x faster than IPOPT (median wall time) in every IPOPT row", "ipopt", "time_ratio_vs_native",
-           5.0, upper=False, unit="x"),
+    Target("native >= 20x faster than IPOPT (median wall time) in every IPOPT row", "ipopt", "time_ratio_vs_native",
+           20.0, upper=False, unit="x"),
 )
-"""Issue 13's targets on the benchmark (the closed-loop ones are `reproduce`'s)."""
+"""The compiled controller's targets on the benchmark (the closed-loop ones are `reproduce`'s)."""
 
 
 @dataclasses.dataclass(frozen=True)

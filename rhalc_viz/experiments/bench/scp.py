@@ -13,6 +13,7 @@ import numpy as np
 
 from ...control import DEFAULT_KAPPA
 from ...control.config import Backend
+from ...control.engine import Engine
 from ...control.controller import Controller, ControllerConfig, Plan, SCPResult
 from ...control.curvature import Curvature
 from ...control.margins import PenalisedRows
@@ -39,6 +40,8 @@ class SCPSolver:
     """Uncertainty margins instead of the capture's kappa = 0 (None = keep it)."""
     second_order: bool | None = None
     """`SCPParams.second_order` instead of the config's default (None = keep it)."""
+    engine: Engine | None = None
+    """`ControllerConfig.engine` instead of the default, compiled (None = keep it)."""
     track_only: bool = False
     """Only on the track modes (rhalc, tracking)."""
 
@@ -55,11 +58,14 @@ class SCPSolver:
             changes["max_iterations"] = self.max_iterations
         if self.kappa is not None:
             changes["kappa"] = self.kappa
+        if self.engine is not None:
+            changes["engine"] = self.engine
         return dataclasses.replace(config, **changes) if changes else config
 
 
 SCP_SOLVERS: tuple[SCPSolver, ...] = (
     SCPSolver("native", "native"),
+    SCPSolver("native-numpy", "native", engine="numpy"),
     SCPSolver("native-linear", "native", curvature="none"),
     SCPSolver("native-rt1", "native", max_iterations=1),
     SCPSolver("native-rt3", "native", max_iterations=3),
@@ -67,8 +73,8 @@ SCP_SOLVERS: tuple[SCPSolver, ...] = (
     *(SCPSolver(b, b) for b in SCP_BACKENDS if b != "native"),
     *((SCPSolver(KAPPA_SOLVER, "native", kappa=DEFAULT_KAPPA, track_only=True),) if DEFAULT_KAPPA > 0 else ()),
 )
-"""Every SCP row, in the order of the table: the native default (the config's curvature, until
-converged), native-linear (curvature none: the paper's linear model of the information term),
+"""Every SCP row, in the order of the table: the native default (the compiled engine, the config's
+curvature, until converged), native-numpy (the numpy reference engine), native-linear (curvature none: the paper's linear model of the information term),
 native-rt1 / -rt3 (real-time mode, at most 1 / 3 iterations from one start), native-soc (the
 second-order correction; track modes only), the other backends, and native-kappa (the default
 margins; track modes only)."""

@@ -30,14 +30,14 @@ class BenchSettings:
 
     seeds: tuple[int, ...] = (0, 1)
     """Seeds of the capture runs (one online-al and one oed run per seed)."""
-    per_seed: int = 12
+    per_seed: int = 20
     """Problems sampled per mode from each seed's runs (problems per row = seeds x per_seed)."""
     configs: tuple[tuple[int, int], ...] = _CONFIGS
     """(H, N) combinations timed for every mode and SCP backend: H = 5 at every N, every H at N = 75."""
     ipopt_configs: tuple[tuple[int, int], ...] = _CONFIGS
     """(H, N) combinations that also get IPOPT rows."""
-    max_problems: dict = dataclasses.field(default_factory=lambda: {20: 8, 30: 6})
-    """Cap on the problems of a row by H (an SCP step at H = 20-30 takes up to a second or more)."""
+    max_problems: dict = dataclasses.field(default_factory=lambda: {20: 20, 30: 20})
+    """Cap on the problems of a row by H (the numpy engine's step at H = 20-30 takes up to a second)."""
     ipopt_max_problems: dict = dataclasses.field(default_factory=lambda: {20: 4, 30: 1})
     """Cap on IPOPT problems by H (through CasADi's MX virtual machine an exact-Hessian IPOPT
     solve at H = 20 with the entropy terms takes 10-40 s, at H = 30 one to three minutes)."""
@@ -48,9 +48,9 @@ class BenchSettings:
 
     @classmethod
     def quick_settings(cls) -> "BenchSettings":
-        return cls(seeds=(0,), per_seed=5,
+        return cls(seeds=(0,), per_seed=20,
                    ipopt_configs=tuple(c for c in _CONFIGS if c[0] <= 20 and c[1] < RUN_ROWS),
-                   max_problems={20: 2, 30: 2}, ipopt_max_problems={10: 2, 20: 1}, racing_steps=30, quick=True)
+                   ipopt_max_problems={5: 5, 10: 2, 20: 1}, racing_steps=30, quick=True)
 
     @property
     def problems_per_row(self) -> int:
