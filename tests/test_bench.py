@@ -181,19 +181,19 @@ def test_ipopt_peer_solves_the_controllers_problem(problems, mode):
     models = _bench.ModelCache().get(p, 25)
     prepared = _bench.prepared_starts(ctrl.car, p, models, 5)
     config, start = prepared.config, prepared.starts[0]
-    peer = _bench.IpoptPeer(mode, 5, 25, start.constraints.e.size)
-    out = peer.solve(p.state, models, config, start, ctrl.car)
+    peer = _bench.IpoptPeer(mode, 5, 25, start.rows.e.size)
+    out = peer.solve(p.state, models, config, prepared.problem.reference, start, ctrl.car)
     U = out.inputs
     assert U.shape == (5, 2) and np.all(np.isfinite(U))
     assert np.all(U >= ctrl.car.u_min - 1e-12) and np.all(U <= ctrl.car.u_max + 1e-12)
-    merit = _bench.merit_at(ctrl, U, p, models, config, start)
+    merit = _bench.merit_at(ctrl, U, prepared, start)
     # the CasADi problem is the controller's: IPOPT's objective is our merit at its inputs
     assert abs(out.objective - merit) <= 1e-5 * max(1.0, abs(merit)) + 1e-3
     assert merit <= start.rollout.merit + 1e-6 * max(1.0, abs(start.rollout.merit))
     # the SCP's merit is phi with the rows of its start; IPOPT from the same starts is close
     plan = _bench.time_scp(ctrl, p, models, 5).plan
     if len(prepared.starts) == 1:
-        assert _bench.merit_at(ctrl, plan.inputs, p, models, config, start) == pytest.approx(
+        assert _bench.merit_at(ctrl, plan.inputs, prepared, start) == pytest.approx(
             plan.merit, rel=1e-9, abs=1e-9)
     best = _bench.time_ipopt(lambda *key: peer, ctrl.car, p, models, 5)
     assert abs(best.merit - plan.merit) <= 0.5 * max(1.0, abs(plan.merit))

@@ -41,19 +41,19 @@ def test_linearised_rollout_matches_finite_differences(models, rng, ucb):
     cfg = ControllerConfig(mode="rhalc", engine="numpy")  # the reference's own sensitivities (tests/test_engine.py: the kernels')
     state = np.array([0.3, -0.2, 0.4, 0.8])
     U = np.column_stack([rng.uniform(-1, 1, 5), rng.uniform(-0.5, 0.5, 5)])
-    ref = ucb.reference(0.0, 1.0, 0.2, 5)
-    timer = {"gp": 0.0, "qp": 0.0}
-    ev = ctrl._evaluate(U, state, models, cfg, ref, None, timer)
-    constraints = penalised_rows(cfg, ctrl.car, ucb.half_planes(ev.pos[1:], cfg.margin, 0.0))
-    ev.set_constraints(constraints, cfg)
-    base, sens = ctrl._linear_model(ev, cfg, ref, constraints, models, timer)
+    problem = ctrl.problem(state, models, cfg, ucb, 0.0)
+    ev = ctrl.rollout(problem, U)
+    rows = penalised_rows(cfg, ctrl.car, ucb.half_planes(ev.pos[1:], cfg.margin, 0.0))
+    ev = ctrl.rollout(problem, U, rows)
+    base, _ = ctrl.quadratic_model(problem, ev, rows)
+    sens = ctrl.sensitivities(problem, ev)
     Dv, Dth, Dp = sens.Dv, sens.Dth, sens.Dp
     h = 1e-3  # the fitted GPs are ill-conditioned (noise_var ~1e-6): smaller steps drown in roundoff
     for i in range(10):
         dU = np.zeros(10)
         dU[i] = h
-        plus = ctrl._evaluate(U + dU.reshape(5, 2), state, models, cfg, ref, None, timer)
-        minus = ctrl._evaluate(U - dU.reshape(5, 2), state, models, cfg, ref, None, timer)
+        plus = ctrl.rollout(problem, U + dU.reshape(5, 2))
+        minus = ctrl.rollout(problem, U - dU.reshape(5, 2))
         fd_pos = (plus.pos[1:] - minus.pos[1:]) / (2 * h)
         fd_th = (plus.theta - minus.theta) / (2 * h)
         fd_v = (plus.v - minus.v) / (2 * h)

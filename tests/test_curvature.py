@@ -8,7 +8,7 @@ import pytest
 
 from rhalc_viz.car import CarParams, step
 from rhalc_viz.control import Controller, ControllerConfig, SCPParams
-from rhalc_viz.control.controller import information_hessian
+from rhalc_viz.control.information import INFORMATION_TERMS
 from rhalc_viz.control.curvature import psd_factor
 from rhalc_viz.control.pilot import pursuit_inputs
 from rhalc_viz.models.gp import GP, GPParams
@@ -75,9 +75,9 @@ def test_information_hessian_is_the_gauss_newton_map_of_the_input_hessian(sparse
     cfg = ControllerConfig(mode="oed", objective=objective, engine="numpy")  # the kernels': tests/test_engine.py
     state = np.array([0.1, -0.2, 0.3, 0.8])
     U = np.column_stack([rng.uniform(-1, 1, 5), rng.uniform(-0.5, 0.5, 5)])
-    timer = {"gp": 0.0, "qp": 0.0}
-    ev = ctrl._evaluate(U, state, models, cfg, None, None, timer)
-    sens = ctrl._sensitivities(ev, cfg, models)
+    problem = ctrl.problem(state, models, cfg)
+    ev = ctrl.rollout(problem, U)
+    sens = ctrl.sensitivities(problem, ev)
     xp = ev.lin.Xs
     xa = xp[:, 2:]
     maps = (sens.Dxp, sens.Dxp, sens.Dxp[:, 2:])
@@ -92,7 +92,7 @@ def test_information_hessian_is_the_gauss_newton_map_of_the_input_hessian(sparse
             total += np.einsum("kc,kcn->n", g, D)
         return total
 
-    H = information_hessian(objective, models.stack, ev.lin, sens.Dxp)
+    H = INFORMATION_TERMS[objective].hessian(models.stack, ev.lin, sens.Dxp)
     # a step of 1e-4: GP_theta's noise variance is ~1e-7 of its signal variance, so the gradient's
     # round-off swamps smaller steps; the truncation error is then ~1e-5 relative
     H_fd = central_jacobian(gradient, np.zeros(10), h=1e-4)
@@ -150,9 +150,9 @@ def first_step(models, ucb, s, state, second_order: bool):
     tried = []
     original = Controller._corrected_step
 
-    def spy(self, data, sol, ev, cand, *args):
+    def spy(self, problem, rows, data, sol, ev, cand, qp):
         tried.append(float(np.max(np.maximum(cand.violation, 0.0) - sol.s)))
-        return original(self, data, sol, ev, cand, *args)
+        return original(self, problem, rows, data, sol, ev, cand, qp)
 
     state = np.array(state)
     cfg = ControllerConfig(horizon=10, kappa=0.0, second_start="never",

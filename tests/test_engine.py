@@ -62,15 +62,13 @@ def iterate(models, track, mode, objective, horizon, kappa, rng):
     state = start_state(track, 1.0, 0.7)
     U = np.column_stack([rng.uniform(-1, 1, horizon), rng.uniform(-0.4, 0.4, horizon)])
     s = track.project(state[:2]).s
-    reference = None if mode == "oed" else track.reference(s, 1.0, base.dt, horizon)
+    rows = ctrl.start_at(ctrl.problem(state, models, dataclasses.replace(base, engine="numpy"), track, s),
+                         ctrl.rollout(ctrl.problem(state, models, base, track, s), U)).rows
     out = {}
     for engine in ("numpy", "compiled"):
-        cfg = dataclasses.replace(base, engine=engine)
-        timer = {"gp": 0.0, "qp": 0.0}
-        start = ctrl._evaluate(U, state, models, cfg, reference, None, timer)
-        ev, constraints, _ = ctrl._prepare(start, dataclasses.replace(cfg, engine="numpy"), track, s)
-        ev = ctrl._evaluate(U, state, models, cfg, reference, constraints, timer)  # with its rows
-        quad, curved = ctrl._quadratic_model(ev, cfg, reference, constraints, models, timer)
+        problem = ctrl.problem(state, models, dataclasses.replace(base, engine=engine), track, s)
+        ev = ctrl.rollout(problem, U, rows)
+        quad, curved = ctrl.quadratic_model(problem, ev, rows)
         out[engine] = ev, quad, curved
     assert isinstance(out["compiled"][0].lin, KernelLinearization)
     return out
@@ -102,8 +100,8 @@ def test_each_piece_of_an_iteration_agrees_with_the_numpy_reference(models, ucb,
     for name in ("info", "cost", "merit"):
         close(getattr(got, name), getattr(ref, name), name)
     if kappa > 0:
-        for name in ("normal_std", "tightening", "error_weights"):
-            close(getattr(got, name), getattr(ref, name), name)
+        for name in ("std", "tightening", "weights"):
+            close(getattr(got.margins, name), getattr(ref.margins, name), f"margins.{name}")
     # The QP data. The curvature rows are a factor L of the PSD part of the Hessian, unique up to an
     # orthogonal transformation (the eigenvectors' signs): compare W^T W and W^T w0.
     assert curved == curved_ref == (mode != "tracking" and objective != "none")

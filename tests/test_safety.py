@@ -42,15 +42,19 @@ U_TURN = np.column_stack([np.full(5, 0.6), np.linspace(0.2, 0.45, 5)])
 
 
 def prepare(models, track, kappa, U=U_TURN, state=None, config=None):
-    """The controller's start at inputs U: (rollout, constraints, untightened half-planes, tightened ones)."""
+    """The controller's start at inputs U: (rollout, rows, untightened half-planes, tightened ones)."""
+    start, _ = start_and_problem(models, track, kappa, U, state, config)
+    ev, planes = start.rollout, start.planes
+    tight = planes if ev.tightening is None else planes.tightened(ev.tightening)
+    return ev, start.rows, planes, tight
+
+
+def start_and_problem(models, track, kappa, U=U_TURN, state=None, config=None):
     ctrl = Controller()
     cfg = config or ControllerConfig(mode="rhalc", kappa=kappa, engine="numpy")  # the kernels': tests/test_engine.py
     state = start_state(track) if state is None else state
-    s = track.project(state[:2]).s
-    ev = ctrl._evaluate(U, state, models, cfg, track.reference(s, 1.0, 0.2, 5), None, {"gp": 0.0, "qp": 0.0})
-    ev, constraints, planes = ctrl._prepare(ev, cfg, track, s)
-    tight = planes if ev.tightening is None else planes.tightened(ev.tightening)
-    return ev, constraints, planes, tight
+    problem = ctrl.problem(state, models, cfg, track, track.project(state[:2]).s)
+    return ctrl.start_at(problem, ctrl.rollout(problem, U)), problem
 
 
 def test_position_covariance_matches_a_finite_difference_jacobian(models, rng):
@@ -60,7 +64,7 @@ def test_position_covariance_matches_a_finite_difference_jacobian(models, rng):
     cfg = ControllerConfig(mode="oed", engine="numpy")
     state = np.array([0.1, -0.3, 0.7, 0.6])
     U = np.column_stack([rng.uniform(-1, 1, 5), rng.uniform(-0.4, 0.4, 5)])
-    ev = ctrl._evaluate(U, state, models, cfg, None, None, {"gp": 0.0, "qp": 0.0})
+    ev = ctrl.rollout(ctrl.problem(state, models, cfg), U)
     H = 5
     v = feature_speed(ev.v[:-1], U[:, 0], cfg.dt, models.input_set)  # the GPs' speed input
 
@@ -139,15 +143,12 @@ def test_margin_jacobian_matches_finite_differences(models, ucb, scale):
     ctrl = Controller()
     U = scale * U_TURN
     kappa = 1.0
-    ev, constraints, planes, _ = prepare(models, ucb, kappa, U=U)
-    state = start_state(ucb)
-    ref = ucb.reference(ucb.project(state[:2]).s, 1.0, 0.2, 5)
-    timer = {"gp": 0.0, "qp": 0.0}
-    cfg = ControllerConfig(mode="rhalc", kappa=kappa, engine="numpy")
-    with_margin, _ = ctrl._linear_model(ev, cfg, ref, constraints, models, timer)
-    plain, _ = ctrl._linear_model(ev, cfg, ref, penalised_rows(ControllerConfig(kappa=0.0), ctrl.car, planes), models, timer)
+    start, problem = start_and_problem(models, ucb, kappa, U=U)
+    ev, constraints, planes = start.rollout, start.rows, start.planes
+    with_margin, _ = ctrl.quadratic_model(problem, ev, constraints)
+    plain, _ = ctrl.quadratic_model(problem, ev, penalised_rows(ControllerConfig(kappa=0.0), ctrl.car, planes))
     J = with_margin["G"][-5:]
-    active = (kappa * ev.normal_std < constraints.cap)[:, None]
+    active = (kappa * ev.margins.std < constraints.cap)[:, None]
     border = with_margin["G"][:-5] - plain["G"]
     np.testing.assert_allclose(border[-10:], np.tile(np.where(active, J, 0.0), (2, 1)), atol=1e-15)
     assert np.all(border[:-10] == 0)  # the speed rows
@@ -157,8 +158,8 @@ def test_margin_jacobian_matches_finite_differences(models, ucb, scale):
         E = np.zeros(10)
         E[i] = h
         E = E.reshape(5, 2)
-        up = ctrl._evaluate(U + E, state, models, cfg, ref, constraints, timer).normal_std
-        down = ctrl._evaluate(U - E, state, models, cfg, ref, constraints, timer).normal_std
+        up = ctrl.rollout(problem, U + E, constraints).margins.std
+        down = ctrl.rollout(problem, U - E, constraints).margins.std
         F[:, i] = kappa * (up - down) / (2 * h)
     assert np.linalg.norm(J - F) < 0.1 * np.linalg.norm(F)
 

@@ -18,46 +18,88 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import threading
 import time
 from typing import NamedTuple
 
 import numpy as np
 
 from ..car import ACCEL, STEER, CarParams, feature_speed
-from ..models.dynamics import DynamicsModels
-from ..models.stack import GPStack, StackLinearization
+from ..models.dynamics import GP_NAMES, DynamicsModels, random_dataset
+from ..models.gp import GPParams
+from ..models.stack import StackLinearization
 from ..threads import one_blas_thread
-from .config import Backend, ControllerConfig, Objective, Plan, SCPParams
+from .config import Backend, ControllerConfig, Plan, SCPParams
 from .curvature import psd_factor
 from .engine import KernelLinearization, kernels
-from .margins import PenalisedRows, penalised_rows, position_covariance
+from .information import INFORMATION_TERMS, InformationTerm
+from .margins import Margins, PenalisedRows, penalised_rows, position_covariance
 from .pilot import drive_off_inputs, pursuit_inputs
 from .qp import BACKENDS, QPData, model_objective
 
-@dataclasses.dataclass
-class _Eval:
-    """The GP-mean rollout of one input sequence and everything derived from it."""
+@dataclasses.dataclass(frozen=True, eq=False)
+class StepProblem:
+    """One control step's problem, fixed before the SCP runs (`Controller.problem`)."""
+
+    state: np.ndarray
+    """(x, y, theta, v)."""
+    models: DynamicsModels
+    config: ControllerConfig
+    reference: np.ndarray | None
+    """(H, 2) the tracking reference r_1..r_H (None in OED)."""
+    track: object | None = None
+    s_hint: float | None = None
+    timer: dict = dataclasses.field(default_factory=lambda: {"gp": 0.0, "qp": 0.0})
+    """Seconds spent so far in GP work and in QP solves."""
+
+    @property
+    def term(self) -> InformationTerm:
+        return INFORMATION_TERMS[self.config.objective]
+
+    @property
+    def compiled(self):
+        """The compiled kernels where the config asks for them and they run this term, else None."""
+        if self.config.engine != "compiled" or self.term.kernel_code is None:
+            return None
+        return kernels()
+
+
+@dataclasses.dataclass(eq=False)
+class Rollout:
+    """The GP-mean rollout of one input sequence and everything derived from it (`Controller.rollout`)."""
 
     U: np.ndarray
     v: np.ndarray  # (H+1,)
     theta: np.ndarray  # (H+1,)
     pos: np.ndarray  # (H+1, 2)
-    lin: StackLinearization  # of gp_x, gp_y, gp_theta at the GP inputs x_p = lin.Xs (`DynamicsModels.stack`)
+    lin: StackLinearization | KernelLinearization
+    """The three GPs at the GP inputs x_p = lin.Xs (`DynamicsModels.stack`)."""
     info: float
     cost: float  # J
-    violation: np.ndarray  # penalised rows g(U)
+    violation: np.ndarray
+    """The penalised rows g(U) (empty without rows)."""
     merit: float
-    tightening: np.ndarray | None = None  # (H,) uncertainty margin of each horizon row
-    error_weights: np.ndarray | None = None  # (3, H, H), see PenalisedRows.tighten
-    normal_std: np.ndarray | None = None  # (H,) std of n_k . p_{k+1}
+    """phi = J - gamma info + tau sum max(g, 0) (NaN without rows)."""
+    margins: Margins | None = None
+    """The uncertainty margins of its horizon rows (kappa > 0 only)."""
 
-    def set_constraints(self, constraints: "PenalisedRows", config: "ControllerConfig") -> None:
-        self.violation = constraints.value(self)
-        penalty = config.scp.penalty * float(np.maximum(self.violation, 0.0).sum())
-        self.merit = self.cost - config.info_weight * self.info + penalty
+    @property
+    def tightening(self) -> np.ndarray | None:
+        return None if self.margins is None else self.margins.tightening
 
 
-class _Sensitivities(NamedTuple):
+@dataclasses.dataclass(frozen=True, eq=False)
+class Start:
+    """One start of Algorithm 1: its rollout with the penalised rows fixed for the step at its
+    positions, and the track half-planes they came from (`Controller.starts`)."""
+
+    rollout: Rollout
+    rows: PenalisedRows
+    planes: object | None
+    """The track half-planes (None in OED)."""
+
+
+class Sensitivities(NamedTuple):
     """Jacobians of the GP-mean rollout with respect to du (2H: a_0, alpha_0, a_1, ...)."""
 
     Dv: np.ndarray
@@ -74,7 +116,7 @@ class _Sensitivities(NamedTuple):
 class SCPResult(NamedTuple):
     """Where Algorithm 1 ended from one start."""
 
-    ev: _Eval
+    rollout: Rollout
     """The accepted rollout."""
     iterations: int
     accepted: int
@@ -87,7 +129,11 @@ class SCPResult(NamedTuple):
 
 
 class Controller:
-    """RHALC / tracking / OED controller; keeps only the compiled QPs between calls."""
+    """RHALC / tracking / OED controller; keeps only the compiled QPs between calls.
+
+    `plan` is the whole step: `problem`, then `starts`, then `scp` from each, the best kept. The parts
+    are public for the benchmark and the tests: `rollout` gives the merit of any inputs, `start_at`
+    a start at any rollout, `quadratic_model` an iteration's QP data."""
 
     def __init__(self, backend: Backend = "native", car: CarParams = CarParams()) -> None:
         if backend not in BACKENDS:
@@ -114,44 +160,67 @@ class Controller:
         without a track, a `guess` of the wrong shape, a state that is not (x, y, theta, v)) raises
         ValueError; a numerical fault never raises but gives `fallback`'s plan."""
         state = np.asarray(state, dtype=float)
-        if state.shape != (4,):
-            raise ValueError(f"state must be (x, y, theta, v), shape (4,), got shape {state.shape}")
-        if config.mode != "oed" and track is None:
-            raise ValueError(f"mode {config.mode!r} needs a track: pass track=Track.from_name(...), or use mode 'oed'")
-        if guess is not None and np.shape(guess) != (config.horizon, 2):
-            raise ValueError(f"guess must have shape (horizon, 2) = ({config.horizon}, 2), got {np.shape(guess)}")
+        _check_call(state, config, track, guess)
         t_start = time.perf_counter()
         timer = {"gp": 0.0, "qp": 0.0}
         try:
-            if not np.all(np.isfinite(state)):
-                raise FloatingPointError("the state is not finite")
-            starts, pursuit = self._starts(state, config, track, s_hint, previous, guess)
-            reference = None
-            if config.mode != "oed":
-                s_t = track.project(state[:2], s_hint).s
-                reference = track.reference(s_t, config.v_ref, config.dt, config.horizon)
-            rollouts = [self._evaluate(U0, state, models, config, reference, None, timer) for U0 in starts]
-            baseline = None if pursuit is None else rollouts[pursuit]
-            if baseline is not None and config.kappa > 0 and config.allowance_speed < 1:
-                slow = pursuit_inputs(state, track, s_hint, config.allowance_speed * config.v_ref, config.dt,
-                                      config.horizon, self.car)
-                baseline = self._evaluate(slow, state, models, config, reference, None, timer)
-            prepared = [self._prepare(ev, config, track, s_hint, baseline) for ev in rollouts]
-            policy = "best" if config.max_iterations is not None else config.second_start
-            if policy == "auto":
-                policy = "both" if state[3] < 0.5 * config.v_ref else "stalled" if config.mode == "oed" else "best"
-            if policy == "best":
-                prepared = [min(prepared, key=lambda p: p[0].merit)]
-            best = best_planes = None
-            for ev0, constraints, planes in prepared:
-                if policy == "stalled" and best is not None and best.accepted > 0:
+            problem = self.problem(state, models, config, track, s_hint, timer)
+            best = best_start = None
+            starts = self.starts(problem, previous, guess)
+            for start in starts:
+                if self._start_policy(problem) == "stalled" and best is not None and best.accepted > 0:
                     break  # the next start only where the first could not take a single step
-                result = SCPResult(*self._scp(ev0, state, models, config, reference, constraints, timer))
-                if best is None or result.ev.merit < best.ev.merit:
-                    best, best_planes = result, planes
-            return self._make_plan(best, reference, best_planes, timer, t_start)
+                result = self.scp(problem, start)
+                if best is None or result.rollout.merit < best.rollout.merit:
+                    best, best_start = result, start
+            return self._make_plan(best, problem.reference, best_start.planes, timer, t_start)
         except Exception as exc:  # a fault never escapes into the loop
             return self.fallback(state, config, previous, f"{type(exc).__name__}: {exc}", timer, t_start)
+
+    def problem(self, state, models: DynamicsModels, config: ControllerConfig, track=None,
+                s_hint: float | None = None, timer: dict | None = None) -> StepProblem:
+        """The step's problem: the state, the models, the config and (on a track) the reference."""
+        state = np.asarray(state, dtype=float)
+        _check_call(state, config, track, None)
+        if not np.all(np.isfinite(state)):
+            raise FloatingPointError("the state is not finite")
+        reference = None
+        if config.mode != "oed":
+            reference = track.reference(track.project(state[:2], s_hint).s, config.v_ref, config.dt, config.horizon)
+        return StepProblem(state, models, config, reference, track, s_hint,
+                           {"gp": 0.0, "qp": 0.0} if timer is None else timer)
+
+    def starts(self, problem: StepProblem, previous: Plan | None = None,
+               guess: np.ndarray | None = None) -> tuple[Start, ...]:
+        """The starts `plan` runs Algorithm 1 from, as `ControllerConfig.second_start` picks them,
+        each with its penalised rows fixed at its positions."""
+        config = problem.config
+        inputs, pursuit = self._start_inputs(problem, previous, guess)
+        rollouts = [self.rollout(problem, U0) for U0 in inputs]
+        baseline = None if pursuit is None else rollouts[pursuit]
+        if baseline is not None and config.kappa > 0 and config.allowance_speed < 1:
+            slow = pursuit_inputs(problem.state, problem.track, problem.s_hint, config.allowance_speed * config.v_ref,
+                                  config.dt, config.horizon, self.car)
+            baseline = self.rollout(problem, slow)
+        starts = [self.start_at(problem, r, baseline) for r in rollouts]
+        if self._start_policy(problem) == "best":
+            starts = [min(starts, key=lambda st: st.rollout.merit)]
+        return tuple(starts)
+
+    def rollout(self, problem: StepProblem, U, rows: PenalisedRows | None = None) -> Rollout:
+        """The GP-mean rollout of the inputs U (H, 2) (paper eqs. 10-11), its information term, cost
+        and, with the penalised `rows`, their values and the merit phi."""
+        U = np.asarray(U, dtype=float)
+        k = problem.compiled
+        if k is not None:
+            rollout = self._rollout_compiled(k, problem, U, rows)
+            if rollout is not None:
+                return rollout
+        return self._rollout_numpy(problem, U, rows)
+
+    def scp(self, problem: StepProblem, start: Start) -> SCPResult:
+        """Algorithm 1 from `start`."""
+        return self._scp(problem, start.rollout, start.rows)
 
     def fallback(self, state, config: ControllerConfig, previous: Plan | None, reason: str, timer=None, t_start=None) -> Plan:
         """The shifted previous plan, or full braking when there is none."""
@@ -184,7 +253,15 @@ class Controller:
 
     # ------------------------------------------------------------------ SCP
 
-    def _starts(self, state, config, track, s_hint, previous, guess):
+    def _start_policy(self, problem: StepProblem) -> str:
+        config = problem.config
+        policy = "best" if config.max_iterations is not None else config.second_start
+        if policy == "auto":
+            policy = "both" if problem.state[3] < 0.5 * config.v_ref else "stalled" if config.mode == "oed" else "best"
+        return policy
+
+    def _start_inputs(self, problem: StepProblem, previous, guess):
+        config, state, track = problem.config, problem.state, problem.track
         H = config.horizon
         starts = []
         if guess is not None:
@@ -194,7 +271,7 @@ class Controller:
         pursuit = None
         if track is not None and config.mode != "oed" and (config.second_start != "never" or not starts):
             pursuit = len(starts)
-            starts.append(pursuit_inputs(state, track, s_hint, config.v_ref, config.dt, H, self.car))
+            starts.append(pursuit_inputs(state, track, problem.s_hint, config.v_ref, config.dt, H, self.car))
         if config.mode == "oed" and (config.second_start != "never" or not starts):
             # Among its own data the information term can be stationary in the inputs (at rest, or
             # circling at full lock and top speed): no first-order step leaves, and the car would
@@ -202,13 +279,17 @@ class Controller:
             starts.append(drive_off_inputs(state, config.v_ref, config.dt, H, self.car))
         return [np.clip(U, self.car.u_min, self.car.u_max) for U in starts], pursuit
 
-    def _evaluate(self, U, state, models, config, reference, constraints, timer) -> _Eval:
-        """GP-mean rollout (paper eq. 10-11), information term, cost and merit phi (when the
-        penalised rows are known)."""
-        if config.engine == "compiled" and (k := kernels()) is not None:
-            ev = self._evaluate_compiled(k, U, state, models, config, reference, constraints, timer)
-            if ev is not None:
-                return ev
+    def _with_rows(self, problem: StepProblem, rollout: Rollout, rows: PenalisedRows) -> None:
+        """Set the rollout's values of the penalised rows (and their margins) and its merit."""
+        config = problem.config
+        if rows.tightens:
+            rollout.margins = rows.margins(rollout)
+        rollout.violation = rows.value(rollout, rollout.margins)
+        penalty = config.scp.penalty * float(np.maximum(rollout.violation, 0.0).sum())
+        rollout.merit = rollout.cost - config.info_weight * rollout.info + penalty
+
+    def _rollout_numpy(self, problem: StepProblem, U, rows) -> Rollout:
+        config, state, models, timer = problem.config, problem.state, problem.models, problem.timer
         dt = config.dt
         a, alpha = U[:, ACCEL], U[:, STEER]
         v = state[3] + dt * np.concatenate([[0.0], np.cumsum(a)])
@@ -220,101 +301,94 @@ class Controller:
         lin = models.stack.linearize(xp)
         timer["gp"] += time.perf_counter() - t0
         pos = state[:2] + np.vstack([np.zeros((1, 2)), np.cumsum(lin.mean[:2].T, axis=0)])
-        info = _information(config.objective, models.stack, lin)
+        info = problem.term.value(models.stack, lin)
         if config.mode == "oed":
             cost = 0.0
         else:
             q = np.asarray(config.q_weight)
             r = np.asarray(config.r_weight)
-            cost = float(np.sum(U**2 * r) + np.sum((pos[1:] - reference) ** 2 * q))
-        ev = _Eval(U, v, theta, pos, lin, info, cost, np.zeros(0), float("nan"))
-        if constraints is not None:
-            ev.set_constraints(constraints, config)
-        return ev
+            cost = float(np.sum(U**2 * r) + np.sum((pos[1:] - problem.reference) ** 2 * q))
+        rollout = Rollout(U, v, theta, pos, lin, info, cost, np.zeros(0), float("nan"))
+        if rows is not None:
+            self._with_rows(problem, rollout, rows)
+        return rollout
 
-    def _evaluate_compiled(self, k, U, state, models, config, reference, constraints, timer) -> _Eval | None:
-        """`_evaluate` by the compiled kernel, or None where the horizon covariance of a GP is not
-        numerically positive definite (the numpy engine then guards the log det by eigenvalues)."""
+    def _rollout_compiled(self, k, problem: StepProblem, U, rows) -> Rollout | None:
+        """`_rollout_numpy` by the compiled kernel, or None where the horizon covariance of a GP is
+        not numerically positive definite (the numpy engine then guards the log det by eigenvalues)."""
+        config, models = problem.config, problem.models
         H = config.horizon
         a = models.stack.kernel_arrays
-        rows = constraints is not None
-        Mv, Mp, e = (constraints.Mv, constraints.Mp, constraints.e) if rows else (_NO_ROWS[H], _NO_ROWS[2 * H], _NONE)
-        kappa, normal, cap = _margin_arrays(constraints)
-        if reference is None:
-            reference = _NO_REFERENCE[H]
+        has_rows = rows is not None
+        Mv, Mp, e = (rows.Mv, rows.Mp, rows.e) if has_rows else (_NO_ROWS[H], _NO_ROWS[2 * H], _NONE)
+        kappa, normal, cap = _margin_arrays(rows)
+        reference = _NO_REFERENCE[H] if problem.reference is None else problem.reference
         t0 = time.perf_counter()
         (v, theta, Xs, pos, Ksx, Vt, Kss, cov, LA, var, mean, logdet, ok, mean_grad, info, cost, violation,
          merit, weights, std, tightening) = k.evaluate(
-            U, state, config.dt, models.input_set == "mid-speed", a.X, a.inv_l, a.Zt, a.c, a.LinvT, a.alpha, a.sf2,
-            a.noise_var, a.il2, _OBJECTIVE_CODE[config.objective], config.info_weight, config.mode != "oed",
-            _weights(config.q_weight), _weights(config.r_weight), np.ascontiguousarray(reference, dtype=float),
-            rows, Mv, Mp, e, normal, kappa, cap, config.scp.penalty)
-        timer["gp"] += time.perf_counter() - t0
+            U, problem.state, config.dt, models.input_set == "mid-speed", a.X, a.inv_l, a.Zt, a.c, a.LinvT,
+            a.alpha, a.sf2, a.noise_var, a.il2, problem.term.kernel_code, config.info_weight,
+            config.mode != "oed", _weights(config.q_weight), _weights(config.r_weight),
+            np.ascontiguousarray(reference, dtype=float), has_rows, Mv, Mp, e, normal, kappa, cap,
+            config.scp.penalty)
+        problem.timer["gp"] += time.perf_counter() - t0
         if not ok:
             return None
         lin = KernelLinearization(Xs, Ksx, Vt, Kss, cov, LA, var, mean, logdet, mean_grad)
-        ev = _Eval(U, v, theta, pos, lin, info, cost, violation, merit)
-        if kappa > 0:
-            ev.tightening, ev.error_weights, ev.normal_std = tightening, weights, std
-        return ev
+        margins = Margins(weights, std, tightening) if kappa > 0 else None
+        return Rollout(U, v, theta, pos, lin, info, cost, violation, merit, margins)
 
-    def _quadratic_model(self, ev: _Eval, config, reference, constraints, models, timer) -> tuple[dict, bool]:
-        """The QP data at `ev` that do not depend on rho (`_linear_model` with the curvature rows of
-        `_curvature_rows` appended), and whether they carry the curvature of the information term."""
-        if isinstance(ev.lin, KernelLinearization):
-            return self._quadratic_model_compiled(kernels(), ev, config, reference, constraints, models, timer)
-        base, sens = self._linear_model(ev, config, reference, constraints, models, timer)
-        rows = self._curvature_rows(ev, sens, models, config, timer)
-        return _with_rows(base, rows), rows is not None
+    def quadratic_model(self, problem: StepProblem, rollout: Rollout, rows: PenalisedRows) -> tuple[dict, bool]:
+        """The QP data (`QPData`'s W, w0, c, T, G, h) at `rollout` that do not depend on rho, with the
+        curvature rows appended to W, and whether they carry the information term's curvature."""
+        if isinstance(rollout.lin, KernelLinearization):
+            return self._quadratic_model_compiled(problem, rollout, rows)
+        base, sens = self._linear_model(problem, rollout, rows)
+        curvature = self._curvature_rows(problem, rollout, sens)
+        return _with_rows(base, curvature), curvature is not None
 
-    def _quadratic_model_compiled(self, k, ev, config, reference, constraints, models, timer) -> tuple[dict, bool]:
+    def _quadratic_model_compiled(self, problem: StepProblem, rollout: Rollout, rows) -> tuple[dict, bool]:
+        config, models = problem.config, problem.models
         H = config.horizon
         a = models.stack.kernel_arrays
-        lin = ev.lin
+        lin = rollout.lin
         Dv, Dal, Dvf = _input_maps(H, config.dt, models.input_set)
         tracking = config.mode != "oed"
         sq, sr, _ = _tracking_weights(H, tuple(config.q_weight), tuple(config.r_weight))
         curved = config.scp.curvature != "none" and config.info_weight != 0
-        kappa, _, cap = _margin_arrays(constraints)
-        weights = ev.error_weights if kappa > 0 else _NO_WEIGHTS[H]
-        std = ev.normal_std if kappa > 0 else _NONE
+        kappa, _, cap = _margin_arrays(rows)
+        weights, std = (rollout.margins.weights, rollout.margins.std) if kappa > 0 else (_NO_WEIGHTS[H], _NONE)
+        reference = problem.reference if tracking else _NO_REFERENCE[H]
         t0 = time.perf_counter()
-        W, w0, c, T, G, h = k.linear_model(
-            ev.U, ev.theta, ev.pos, lin.Xs, lin.Ksx, lin.Vt, lin.Kss, lin.LA, lin.var, lin.mean_grad,
-            weights, std, ev.violation, a.X, a.Linv, a.LinvT, a.il2, a.noise_var, Dv, Dal, Dvf,
-            _OBJECTIVE_CODE[config.objective], config.info_weight, curved, tracking, sq, sr,
-            np.ascontiguousarray(reference if tracking else _NO_REFERENCE[H], dtype=float),
-            constraints.Mv, constraints.Mp, kappa, cap)
-        timer["gp"] += time.perf_counter() - t0
+        W, w0, c, T, G, h = problem.compiled.linear_model(
+            rollout.U, rollout.theta, rollout.pos, lin.Xs, lin.Ksx, lin.Vt, lin.Kss, lin.LA, lin.var,
+            lin.mean_grad, weights, std, rollout.violation, a.X, a.Linv, a.LinvT, a.il2, a.noise_var, Dv, Dal,
+            Dvf, problem.term.kernel_code, config.info_weight, curved, tracking, sq, sr,
+            np.ascontiguousarray(reference, dtype=float), rows.Mv, rows.Mp, kappa, cap)
+        problem.timer["gp"] += time.perf_counter() - t0
         return dict(W=W, w0=w0, c=c, T=T, G=G, h=h), curved
 
-    def _sensitivities(self, ev: _Eval, config, models) -> _Sensitivities:
-        """Jacobians of the rollout with respect to du (paper eq. 6)."""
+    def sensitivities(self, problem: StepProblem, rollout: Rollout) -> Sensitivities:
+        """Jacobians of the rollout with respect to du (paper eq. 6), by the numpy engine."""
+        config = problem.config
         H = config.horizon
         nd = 2 * H
-        grad = ev.lin.mean_grad  # (3, H, 4); GP_theta's along its inputs x_a = x_p[2:]
-        Dv, Dal, Dvf = _input_maps(H, config.dt, models.input_set)
+        grad = rollout.lin.mean_grad  # (3, H, 4); GP_theta's along its inputs x_a = x_p[2:]
+        Dv, Dal, Dvf = _input_maps(H, config.dt, problem.models.input_set)
         inc_th = grad[2, :, 2:3] * Dvf + grad[2, :, 3:] * Dal
         Dth = np.vstack([np.zeros((1, nd)), np.cumsum(inc_th, axis=0)])
-        c, s = np.cos(ev.theta[:-1])[:, None], np.sin(ev.theta[:-1])[:, None]
+        c, s = np.cos(rollout.theta[:-1])[:, None], np.sin(rollout.theta[:-1])[:, None]
         Dxp = np.stack([-s * Dth[:-1], c * Dth[:-1], Dvf, Dal], axis=1)  # (H, 4, nd)
         inc = np.einsum("gkc,kcn->kgn", grad[:2], Dxp)  # position increments (x, y)
         Dp = np.cumsum(inc, axis=0)  # (H, 2, nd)
-        return _Sensitivities(Dv, Dth, Dxp, Dp)
+        return Sensitivities(Dv, Dth, Dxp, Dp)
 
-    @staticmethod
-    def _info_gradient(ev: _Eval, sens: _Sensitivities, config, stack: GPStack) -> np.ndarray:
-        """Gradient of -gamma * info with respect to du."""
-        if config.info_weight == 0:
-            return np.zeros(sens.Dxp.shape[2])
-        grad = _information_grad(config.objective, stack, ev.lin)
-        return -config.info_weight * np.einsum("kc,kcn->n", grad, sens.Dxp)
-
-    def _linear_model(self, ev: _Eval, config, reference, constraints, models, timer):
-        """The QP data at `ev` that do not depend on rho, and the rollout's sensitivities."""
+    def _linear_model(self, problem: StepProblem, rollout: Rollout, rows: PenalisedRows):
+        """The QP data at `rollout` that do not depend on rho, and the rollout's sensitivities."""
+        config, models = problem.config, problem.models
         H = config.horizon
         nd = 2 * H
-        sens = self._sensitivities(ev, config, models)
+        sens = self.sensitivities(problem, rollout)
         Dp_flat = sens.Dp.reshape(2 * H, nd)
         if config.mode == "oed":
             W = np.zeros((4 * H, nd))
@@ -323,31 +397,50 @@ class Controller:
             sq, sr, W = _tracking_weights(H, tuple(config.q_weight), tuple(config.r_weight))
             W = W.copy()
             W[: 2 * H] = sq[:, None] * Dp_flat
-            w0 = np.concatenate([sq * (ev.pos[1:] - reference).ravel(), sr * ev.U.ravel()])
+            w0 = np.concatenate([sq * (rollout.pos[1:] - problem.reference).ravel(), sr * rollout.U.ravel()])
         T = sens.Dxp[:, :3].reshape(3 * H, nd)
-        G = constraints.Mv @ sens.Dv[1:] + constraints.Mp @ Dp_flat
-        if constraints.tightens:
-            constraints.add_jacobian(G, ev, models, sens.Dxp, timer)
-        h = -ev.violation
-        return dict(W=W, w0=w0, c=self._info_gradient(ev, sens, config, models.stack), T=T, G=G, h=h), sens
+        G = rows.Mv @ sens.Dv[1:] + rows.Mp @ Dp_flat
+        if rows.tightens:
+            rows.add_jacobian(G, rollout, models, sens.Dxp, problem.timer)
+        h = -rollout.violation
+        if config.info_weight == 0:  # the gradient of -gamma * info in du
+            c = np.zeros(nd)
+        else:
+            c = -config.info_weight * np.einsum("kc,kcn->n", problem.term.gradient(models.stack, rollout.lin), sens.Dxp)
+        return dict(W=W, w0=w0, c=c, T=T, G=G, h=h), sens
+
+    def _curvature_rows(self, problem: StepProblem, rollout: Rollout, sens: Sensitivities) -> np.ndarray | None:
+        """The rows L (L^T L = B / 2) that add the curvature model B of -gamma * info to the QP
+        (`curvature`), or None without one."""
+        config = problem.config
+        if config.scp.curvature == "none" or config.info_weight == 0:
+            return None
+        t0 = time.perf_counter()
+        hessian = problem.term.hessian(problem.models.stack, rollout.lin, sens.Dxp)
+        problem.timer["gp"] += time.perf_counter() - t0
+        return psd_factor(-config.info_weight * hessian)
 
     def _qp(self, shape):
         if shape not in self._qps:
             self._qps[shape] = BACKENDS[self.backend](*shape)
         return self._qps[shape]
 
-    def _prepare(self, ev, config, track, s_hint, baseline=None):
-        """Fix the penalised rows for the step at the nominal positions of the start rollout `ev`;
-        `baseline` (the pure-pursuit start's rollout) sets how much uncertainty the track itself asks for."""
-        planes = None if config.mode == "oed" else track.half_planes(ev.pos[1:], config.margin, s_hint)
-        constraints = penalised_rows(config, self.car, planes, baseline)
-        ev.set_constraints(constraints, config)
-        if not np.isfinite(ev.merit):
+    def start_at(self, problem: StepProblem, rollout: Rollout, baseline: Rollout | None = None) -> Start:
+        """The start at a rollout: the penalised rows fixed for the step at its nominal positions
+        (`baseline`, the pure-pursuit start's rollout, sets how much uncertainty the track itself asks
+        for), and its merit with them."""
+        config = problem.config
+        planes = None if config.mode == "oed" else problem.track.half_planes(rollout.pos[1:], config.margin,
+                                                                             problem.s_hint)
+        rows = penalised_rows(config, self.car, planes, baseline)
+        self._with_rows(problem, rollout, rows)
+        if not np.isfinite(rollout.merit):
             raise FloatingPointError("the merit of the initial guess is not finite")
-        return ev, constraints, planes
+        return Start(rollout, rows, planes)
 
-    def _scp(self, ev, state, models, config, reference, constraints, timer):
+    def _scp(self, problem: StepProblem, ev: Rollout, rows: PenalisedRows) -> SCPResult:
         """Algorithm 1 from the prepared start `ev`."""
+        config, timer = problem.config, problem.timer
         p = config.scp
         car = self.car
         H = config.horizon
@@ -355,8 +448,7 @@ class Controller:
         accepted = rejected = 0
         trace = [ev.merit]
         status = "max-iterations"
-        quad, curved = self._quadratic_model(ev, config, reference, constraints, models, timer)  # rebuilt only when
-        # the linearisation point moves
+        quad, curved = self.quadratic_model(problem, ev, rows)  # rebuilt only when the linearisation point moves
         u_star = ev.U.ravel()
         u_min, u_max = np.tile(car.u_min, H), np.tile(car.u_max, H)
         qp = None
@@ -385,13 +477,11 @@ class Controller:
             if abs(pred) <= max(p.eps, rel_tol):
                 status = "converged"
                 break
-            U_new = (u_star + sol.du).reshape(H, 2)
-            cand = self._evaluate(U_new, state, models, config, reference, constraints, timer)
+            cand = self.rollout(problem, (u_star + sol.du).reshape(H, 2), rows)
             actual = ev.merit - cand.merit
             ratio = actual / pred if np.isfinite(cand.merit) else -np.inf
             if ratio < p.r0 and p.second_order:
-                corrected = self._corrected_step(data, sol, ev, cand, qp, state, models, config, reference,
-                                                 constraints, timer)
+                corrected = self._corrected_step(problem, rows, data, sol, ev, cand, qp)
                 if corrected is not None:
                     cand, ratio = corrected
             if ratio < p.r0:
@@ -402,11 +492,11 @@ class Controller:
             ev = cand
             trace.append(ev.merit)
             u_star = ev.U.ravel()
-            quad, curved = self._quadratic_model(ev, config, reference, constraints, models, timer)
+            quad, curved = self.quadratic_model(problem, ev, rows)
             rho = trust_update(rho, ratio, p)
         return SCPResult(ev, j, accepted, rejected, rho, status, tuple(trace))
 
-    def _corrected_step(self, data, sol, ev, cand, qp, state, models, config, reference, constraints, timer):
+    def _corrected_step(self, problem: StepProblem, rows, data, sol, ev, cand, qp):
         """A second-order correction (Nocedal & Wright, Numerical Optimization, Sec. 18.3) of the step
         `sol` that `cand` rejected: where the rollout violates a penalised row by more than the
         subproblem predicted (the row is curved in the inputs), solve the subproblem once more with
@@ -418,30 +508,18 @@ class Controller:
         shifted = dataclasses.replace(data, h=data.h - (cand.violation - ev.violation - data.G @ sol.du))
         t0 = time.perf_counter()
         fix = qp.solve(shifted)
-        timer["qp"] += time.perf_counter() - t0
+        problem.timer["qp"] += time.perf_counter() - t0
         if not fix.ok or not np.all(np.isfinite(fix.du)):
             return None
-        pred = ev.merit - (model_objective(shifted, fix.du, fix.s) - config.info_weight * ev.info)
+        pred = ev.merit - (model_objective(shifted, fix.du, fix.s) - problem.config.info_weight * ev.info)
         if not pred > 0:
             return None
-        corrected = self._evaluate((ev.U.ravel() + fix.du).reshape(ev.U.shape), state, models, config, reference,
-                                   constraints, timer)
+        corrected = self.rollout(problem, (ev.U.ravel() + fix.du).reshape(ev.U.shape), rows)
         ratio = (ev.merit - corrected.merit) / pred if np.isfinite(corrected.merit) else -np.inf
-        return (corrected, ratio) if ratio >= config.scp.r0 else None
-
-    @staticmethod
-    def _curvature_rows(ev, sens, models, config, timer) -> np.ndarray | None:
-        """The rows L (L^T L = B / 2) that add the curvature model B of -gamma * info to the QP
-        (`curvature`), or None without one."""
-        if config.scp.curvature == "none" or config.info_weight == 0:
-            return None
-        t0 = time.perf_counter()
-        hessian = information_hessian(config.objective, models.stack, ev.lin, sens.Dxp)
-        timer["gp"] += time.perf_counter() - t0
-        return psd_factor(-config.info_weight * hessian)
+        return (corrected, ratio) if ratio >= problem.config.scp.r0 else None
 
     def _make_plan(self, result: SCPResult, reference, planes, timer, t_start) -> Plan:
-        ev = result.ev
+        ev = result.rollout
         position_cov = tightening = None
         if planes is not None:
             position_cov = position_covariance(ev.lin, ev.theta)
@@ -478,8 +556,14 @@ class Controller:
         )
 
 
-_OBJECTIVE_CODE = {"logdet": 0, "marginal": 1, "variance": 2, "none": 3}
-"""`ControllerConfig.objective` as the compiled kernels' codes (`_kernels.LOGDET` ...)."""
+def _check_call(state: np.ndarray, config: ControllerConfig, track, guess) -> None:
+    """The configuration errors of a `plan` call, as ValueError."""
+    if state.shape != (4,):
+        raise ValueError(f"state must be (x, y, theta, v), shape (4,), got shape {state.shape}")
+    if config.mode != "oed" and track is None:
+        raise ValueError(f"mode {config.mode!r} needs a track: pass track=Track.from_name(...), or use mode 'oed'")
+    if guess is not None and np.shape(guess) != (config.horizon, 2):
+        raise ValueError(f"guess must have shape (horizon, 2) = ({config.horizon}, 2), got {np.shape(guess)}")
 
 
 class _Empty(dict):
@@ -502,11 +586,11 @@ _NONE = np.zeros(0)
 _NO_NORMAL = np.zeros((0, 2))
 
 
-def _margin_arrays(constraints) -> tuple[float, np.ndarray, np.ndarray]:
+def _margin_arrays(rows: PenalisedRows | None) -> tuple[float, np.ndarray, np.ndarray]:
     """(kappa, normals, caps) of the penalised rows' margins, for the compiled kernels."""
-    if constraints is None or not constraints.tightens:
+    if rows is None or not rows.tightens:
         return 0.0, _NO_NORMAL, _NONE
-    return float(constraints.kappa), np.ascontiguousarray(constraints.normal, dtype=float), constraints.cap
+    return float(rows.kappa), np.ascontiguousarray(rows.normal, dtype=float), rows.cap
 
 
 @functools.lru_cache(maxsize=16)
@@ -577,42 +661,24 @@ def rejected_radius(rho: float, du: np.ndarray, T: np.ndarray, p: SCPParams) -> 
     return p.beta_fail * min(rho, step)
 
 
-def _information(objective: Objective, stack: GPStack, lin: StackLinearization) -> float:
-    """The three GPs' information term at the horizon inputs."""
-    if objective == "logdet":
-        return float(lin.entropy.sum())
-    if objective == "marginal":  # sum_k log(var_k + sn2): Hadamard's upper bound of the log det
-        return float(np.log(lin.var + stack.noise_var[:, None]).sum())
-    if objective == "variance":
-        return float(lin.var.sum())
-    return 0.0
+def warm_up(notify=None, after: float = 1.0) -> float:
+    """Compile the kernels, or load them from numba's cache, with one small OED plan (its types are
+    every mode's and objective's, so nothing compiles later). `notify(message)` is called once if this
+    takes longer than `after` seconds, which only a compile does (a cached load takes well under a
+    second). Returns the seconds taken; 0 where numba cannot be imported."""
+    if kernels() is None:
+        return 0.0
+    params = {name: GPParams.default(2 if name == "gp_theta" else 4) for name in GP_NAMES}
+    models = DynamicsModels.with_params(random_dataset(np.random.default_rng(0), 8), params)
+    timer = threading.Timer(after, notify, ("compiling the controller, first run only (about 20 s)",)) if notify else None
+    t0 = time.perf_counter()
+    if timer is not None:
+        timer.daemon = True
+        timer.start()
+    try:
+        Controller().plan(np.array([0.0, 0.0, 0.0, 0.5]), models, ControllerConfig(mode="oed"))
+    finally:
+        if timer is not None:
+            timer.cancel()
+    return time.perf_counter() - t0
 
-
-def _information_grad(objective: Objective, stack: GPStack, lin: StackLinearization) -> np.ndarray:
-    """The gradient (H, 4) of `_information` in the GP inputs x_p."""
-    if objective == "logdet":
-        return lin.entropy_grad.sum(axis=0)
-    if objective == "marginal":
-        return (lin.var_grad / (lin.var + stack.noise_var[:, None])[..., None]).sum(axis=0)
-    if objective == "variance":
-        return lin.var_grad.sum(axis=0)
-    return np.zeros(lin.Xs.shape)
-
-
-def information_hessian(objective: Objective, stack: GPStack, lin: StackLinearization, Dxp: np.ndarray) -> np.ndarray:
-    """Hessian of the information term of the three GPs with respect to du, D^T (d^2 info / dx_p^2) D
-    through the rollout's first-order map D of the GP inputs (`_Sensitivities.Dxp`): the rollout's
-    own second derivatives are left out."""
-    m, d, n = Dxp.shape
-    if objective == "logdet":
-        Df = Dxp.reshape(m * d, n)
-        return Df.T @ stack.entropy_hessian(lin).sum(axis=0).reshape(m * d, m * d) @ Df
-    if objective == "marginal":
-        denom = (lin.var + stack.noise_var[:, None])[..., None, None]
-        g = lin.var_grad
-        h = (stack.var_hessian(lin) / denom - g[..., :, None] * g[..., None, :] / denom**2).sum(axis=0)
-    elif objective == "variance":
-        h = stack.var_hessian(lin).sum(axis=0)
-    else:
-        return np.zeros((n, n))
-    return np.einsum("icn,ice,iem->nm", Dxp, h, Dxp)

@@ -42,35 +42,3 @@ class KernelLinearization:
         self.var, self.mean, self.entropy, self.mean_grad = var, mean, entropy, mean_grad
         """(G, M) variances and means, (G,) log det(cov + sn2 I), (G, M, d) d mu_i / d x_i."""
 
-
-def warm_up(notify=None, after: float = 1.0) -> float:
-    """Compile the kernels, or load them from numba's cache, with one small OED plan (its types are
-    every mode's and objective's, so nothing compiles later). `notify(message)` is called once if this
-    takes longer than `after` seconds, which only a compile does (a cached load takes well under a
-    second). Returns the seconds taken; 0 where numba cannot be imported."""
-    if kernels() is None:
-        return 0.0
-    import threading
-    import time
-
-    import numpy as np
-
-    from ..models.dynamics import GP_NAMES, DynamicsModels, random_dataset
-    from ..models.gp import GPParams
-    from .config import ControllerConfig
-    from .controller import Controller
-
-    params = {name: GPParams.default(2 if name == "gp_theta" else 4) for name in GP_NAMES}
-    models = DynamicsModels.with_params(random_dataset(np.random.default_rng(0), 8), params)
-    timer = threading.Timer(after, notify, ("compiling the controller, first run only (about 20 s)",)) if notify else None
-    t0 = time.perf_counter()
-    if timer is not None:
-        timer.daemon = True
-        timer.start()
-    try:
-        Controller().plan(np.array([0.0, 0.0, 0.0, 0.5]), models, ControllerConfig(mode="oed"))
-    finally:
-        if timer is not None:
-            timer.cancel()
-    return time.perf_counter() - t0
-

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import functools
 import time
+from typing import NamedTuple
 
 import numpy as np
 
@@ -32,38 +33,48 @@ class PenalisedRows:
     def tightens(self) -> bool:
         return self.kappa > 0
 
-    def tighten(self, ev) -> np.ndarray:
-        """t(U) at the rollout `ev` (stored on it with the error weights and sigma)."""
-        ev.error_weights, ev.normal_std = normal_std(ev, self.normal)
-        ev.tightening = np.minimum(self.kappa * ev.normal_std, self.cap)
-        return ev.tightening
+    def margins(self, rollout) -> "Margins":
+        """The uncertainty margins t(U) at a rollout, with the std and error weights they come from."""
+        weights, std = normal_std(rollout, self.normal)
+        return Margins(weights, std, np.minimum(self.kappa * std, self.cap))
 
-    def value(self, ev) -> np.ndarray:
-        g = self.Mv @ ev.v[1:] + self.Mp @ ev.pos[1:].ravel() - self.e
+    def value(self, rollout, margins: "Margins | None" = None) -> np.ndarray:
+        """g(U) at a rollout; with kappa > 0 its `margins` (computed here when not given)."""
+        g = self.Mv @ rollout.v[1:] + self.Mp @ rollout.pos[1:].ravel() - self.e
         if self.tightens:
-            t = self.tighten(ev)
+            t = margins.tightening
             g[self.lower_rows] += t
             g[self.upper_rows] += t
-            g[self.excess_rows] += self.kappa * ev.normal_std
+            g[self.excess_rows] += self.kappa * margins.std
         return g
 
-    def add_jacobian(self, G: np.ndarray, ev, models, Dxp, timer) -> None:
+    def add_jacobian(self, G: np.ndarray, rollout, models, Dxp, timer) -> None:
         """G += d g / d du of the margin terms (Dxp: the rollout's map of du to the GP inputs)."""
-        d = self.sigma_jacobian(ev, models, Dxp, timer) * self.kappa
+        d = self.sigma_jacobian(rollout, models, Dxp, timer) * self.kappa
         G[self.excess_rows] += d
-        d[self.kappa * ev.normal_std >= self.cap] = 0.0  # a capped margin does not move
+        d[self.kappa * rollout.margins.std >= self.cap] = 0.0  # a capped margin does not move
         G[self.lower_rows] += d
         G[self.upper_rows] += d
 
-    def sigma_jacobian(self, ev, models, Dxp, timer) -> np.ndarray:
+    def sigma_jacobian(self, rollout, models, Dxp, timer) -> np.ndarray:
         """d sigma / d du, (H, 2H). Through the GP covariances at the horizon inputs; the lever of the
         heading error (d mu / d theta) is held at its nominal value (it needs the mean's Hessian)."""
         t0 = time.perf_counter()
-        grads = models.stack.quadratic_form_grad(ev.lin, ev.error_weights)  # (3, H, H, 4)
+        grads = models.stack.quadratic_form_grad(rollout.lin, rollout.margins.weights)  # (3, H, H, 4)
         timer["gp"] += time.perf_counter() - t0
         dvar = np.einsum("gkmc,mcn->kn", grads, Dxp)
-        return dvar / (2.0 * np.maximum(ev.normal_std, 1e-12))[:, None]
+        return dvar / (2.0 * np.maximum(rollout.margins.std, 1e-12))[:, None]
 
+
+class Margins(NamedTuple):
+    """The uncertainty margins of a rollout's horizon rows (`PenalisedRows.margins`)."""
+
+    weights: np.ndarray
+    """(3, H, H) the GP errors' weights in n_k . d p_{k+1} (`normal_error_weights`)."""
+    std: np.ndarray
+    """(H,) std of n_k . p_{k+1}."""
+    tightening: np.ndarray
+    """(H,) how far each row's borders move inwards, min(kappa * std, cap)."""
 
 
 def penalised_rows(config, car, planes, baseline=None) -> PenalisedRows:
@@ -100,10 +111,10 @@ def penalised_rows(config, car, planes, baseline=None) -> PenalisedRows:
                         config.kappa, cap)
 
 
-def normal_std(ev, normal: np.ndarray) -> tuple[tuple, np.ndarray]:
+def normal_std(rollout, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(error weights, std of n_k . p_{k+1}) of a rollout for the normals `normal`."""
-    w = normal_error_weights(theta_lever(ev.lin, ev.theta), normal)
-    var = np.einsum("gkm,gmn,gkn->k", w, ev.lin.cov, w)
+    w = normal_error_weights(theta_lever(rollout.lin, rollout.theta), normal)
+    var = np.einsum("gkm,gmn,gkn->k", w, rollout.lin.cov, w)
     return w, np.sqrt(np.maximum(var, 0.0))
 
 

@@ -20,8 +20,8 @@ How the problems are made (everything seeded; `problems`):
   from exactly the starts the SCP runs from, each with the same penalised rows (speed bounds,
   track half-planes at that start's nominal positions, or the OED box): they are read off
   `Controller.plan` itself with a probe in place of its SCP loop (`scp`), and the lower merit is kept.
-* Objectives are compared through the controller's merit phi (`Controller._evaluate` +
-  `set_constraints`): the SCP's `plan.merit`, and phi at IPOPT's inputs with its start's rows.
+* Objectives are compared through the controller's merit phi (`Controller.rollout` with the
+  start's rows): the SCP's `plan.merit`, and phi at IPOPT's inputs with its start's rows.
 
 Solvers (`scp.SCP_SOLVERS`): the native default (the controller's curvature, until converged),
 `native-linear` (curvature none: the paper's linear model, for the before/after ratio in one run),
@@ -69,7 +69,6 @@ from .scp import (
     SOLVER_NAMES,
     PreparedStarts,
     SCPSolver,
-    Start,
     TimedPlan,
     merit_at,
     prepared_starts,
@@ -145,7 +144,6 @@ __all__ = [
     "SOLVER_NAMES",
     "solver_names",
     "solvers_for",
-    "Start",
     "summarize",
     "Target",
     "TargetResult",

@@ -27,7 +27,7 @@ _DESCRIPTIONS = dict(
                "H != 5); the controller's own start when the run had none; IPOPT runs from the same starts "
                "as the SCP (read off Controller.plan with a probe SCP loop), with the same penalised rows",
     objective_gap="(SCP merit - IPOPT merit) / max(1, |IPOPT merit|), both the controller's merit phi "
-                  "(Controller._evaluate) with the rows of the start each came from, over the problems IPOPT "
+                  "(Controller.rollout) with the rows of the start each came from, over the problems IPOPT "
                   "solved; negative = the SCP found the better point. Each SCP row has its own; the ipopt row "
                   "has the native default's",
     timing="wall time per Controller.plan call (perf_counter); IPOPT: choosing the start, reference and rows "

@@ -14,7 +14,8 @@ from ...control import Controller, ControllerConfig
 from ...models.dynamics import DynamicsModels
 from ...models.gp import se_kernel, sq_dist
 from .problems import Problem
-from .scp import Start, merit_at, prepared_starts
+from ...control.controller import Start
+from .scp import merit_at, prepared_starts
 
 IPOPT_OPTIONS = {
     "ipopt.print_level": 0,
@@ -170,7 +171,7 @@ class IpoptPeer:
     rhalc) minus gamma times the three exact entropies log det(Sigma_g(X_h) + sn2 I) (rhalc, oed),
     plus tau * sum(slacks); the rows g(U) - s <= 0 are the controller's speed bounds, track
     half-planes or OED box. Single shooting: the GP-mean rollout is written out as in
-    `Controller._evaluate`. All data (GP training inputs, alpha, L^-1, hyperparameters, state,
+    `Controller.rollout`. All data (GP training inputs, alpha, L^-1, hyperparameters, state,
     reference, rows) are parameters, so one build serves every problem of that shape.
     """
 
@@ -217,7 +218,7 @@ class IpoptPeer:
         )
 
     def _rollout(self, a, al, gps: dict, step: dict) -> _Rollout:
-        """The GP-mean rollout of `Controller._evaluate` (paper eqs. 10-11) in MX."""
+        """The GP-mean rollout of `Controller.rollout` (paper eqs. 10-11) in MX."""
         import casadi as ca
 
         H, x0, dt = self.H, step["x0"], step["dt"]
@@ -280,14 +281,15 @@ class IpoptPeer:
         self._gp_cache[key] = (models, vals)
         return vals
 
-    def solve(self, state, models: DynamicsModels, config: ControllerConfig, start: Start, car) -> IpoptResult:
+    def solve(self, state, models: DynamicsModels, config: ControllerConfig, reference, start: Start,
+              car) -> IpoptResult:
         """IPOPT from the controller's prepared start (its inputs and violations)."""
         H, n_pen = self.H, self.n_pen
         vals = dict(self._gp_values(models))
-        rows = start.constraints
+        rows = start.rows
         vals.update(
             x0=np.asarray(state, float),
-            ref=np.zeros((H, 2)) if start.reference is None else np.asarray(start.reference, float),
+            ref=np.zeros((H, 2)) if reference is None else np.asarray(reference, float),
             q=np.asarray(config.q_weight, float), r=np.asarray(config.r_weight, float),
             Mv=rows.Mv, Mp=rows.Mp, e=rows.e,
             gamma=config.info_weight, dt=config.dt, mid=float(models.input_set == "mid-speed"), tau=config.scp.penalty,
@@ -331,9 +333,9 @@ def time_ipopt(peer_for, car, problem: Problem, models: DynamicsModels, horizon:
     ctrl = Controller("native", car)
     best, best_merit, iterations, success = None, None, 0, True
     for start in prep.starts:
-        peer = peer_for(prep.config.mode, horizon, models.n_data, start.constraints.e.size)
-        result = peer.solve(problem.state, models, prep.config, start, car)
-        merit = merit_at(ctrl, result.inputs, problem, models, prep.config, start)
+        peer = peer_for(prep.config.mode, horizon, models.n_data, start.rows.e.size)
+        result = peer.solve(problem.state, models, prep.config, prep.problem.reference, start, car)
+        merit = merit_at(ctrl, result.inputs, prep, start)
         iterations += result.iterations
         success &= result.success
         if best is None or merit < best_merit:

@@ -1,6 +1,6 @@
 """The SCP side of the benchmark: the SCP solvers compared (a backend and a change of the captured
-config each), one timed `Controller.plan` call, the starts its SCP loop runs from (read off `plan`
-itself with a probe in place of the loop), and its merit phi at any inputs."""
+config each), one timed `Controller.plan` call, the starts its SCP loop runs from
+(`Controller.starts`), and its merit phi at any inputs (`Controller.rollout`)."""
 
 from __future__ import annotations
 
@@ -14,9 +14,8 @@ import numpy as np
 from ...control import DEFAULT_KAPPA
 from ...control.config import Backend
 from ...control.engine import Engine
-from ...control.controller import Controller, ControllerConfig, Plan, SCPResult
+from ...control.controller import Controller, ControllerConfig, Plan, Start, StepProblem
 from ...control.curvature import Curvature
-from ...control.margins import PenalisedRows
 from ...models.dynamics import DynamicsModels
 from .problems import Problem
 
@@ -88,22 +87,11 @@ def solvers_for(mode: str) -> tuple[SCPSolver, ...]:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class Start:
-    """One start of the controller's SCP loop, as `Controller.plan` prepared it for this step."""
-
-    rollout: object
-    """The start's GP-mean rollout (the controller's `_Eval`: inputs `U`, `violation`, `merit`)."""
-    reference: np.ndarray | None
-    """The tracking reference (None in OED)."""
-    constraints: PenalisedRows
-    """The penalised rows fixed for the step: speed bounds and track half-planes, or the OED box."""
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
 class PreparedStarts:
-    """The config and the starts `Controller.plan` runs its SCP loop from on a problem."""
+    """The config, the step's problem and the starts `Controller.plan` runs its SCP loop from."""
 
     config: ControllerConfig
+    problem: StepProblem
     starts: tuple[Start, ...]
 
 
@@ -118,40 +106,21 @@ class TimedPlan:
     """CPU time of this process (process_time)."""
 
 
-class _StartProbe(Controller):
-    """A controller whose SCP loop only records where it would start: `plan` then yields the
-    starts it would run Algorithm 1 from (the rollout, the reference and the penalised rows
-    fixed for the step), whatever its start policy (`second_start`) decides."""
-
-    def __init__(self, car) -> None:
-        super().__init__("native", car)
-        self.seen: list[Start] = []
-
-    def _scp(self, ev, state, models, config, reference, constraints, timer, *args, **kwargs):
-        self.seen.append(Start(ev, reference, constraints))
-        return SCPResult(ev, 0, 0, 0, config.scp.rho0, "converged", (ev.merit,))
-
-
 def prepared_starts(car, problem: Problem, models: DynamicsModels, horizon: int) -> PreparedStarts:
-    """The config and the starts `Controller.plan` would run its SCP loop from on this problem."""
-    probe = _StartProbe(car)
+    """The config, the step's problem and the starts `Controller.plan` would run its SCP loop from."""
+    ctrl = Controller("native", car)
     args = problem.plan_args(horizon)
-    plan = probe.plan(problem.state, models, args.config, **args.kwargs)
-    if not probe.seen:
-        raise RuntimeError(f"the controller did not reach its SCP loop ({plan.reason})")
-    return PreparedStarts(args.config, tuple(probe.seen))
+    kwargs = dict(args.kwargs)
+    step = ctrl.problem(problem.state, models, args.config, kwargs.pop("track"), kwargs.pop("s_hint"))
+    return PreparedStarts(args.config, step, ctrl.starts(step, **kwargs))
 
 
-def merit_at(ctrl: Controller, U, problem: Problem, models: DynamicsModels, config: ControllerConfig,
-             start: Start) -> float:
+def merit_at(ctrl: Controller, U, prep: PreparedStarts, start: Start) -> float:
     """The controller's penalised nonconvex objective phi at inputs U, with the rows of `start`."""
-    timer = {"gp": 0.0, "qp": 0.0}
     try:
-        ev = ctrl._evaluate(np.asarray(U, dtype=float), problem.state, models, config, start.reference,
-                            start.constraints, timer)
+        return float(ctrl.rollout(prep.problem, np.asarray(U, dtype=float), start.rows).merit)
     except Exception:
         return math.nan
-    return float(ev.merit)
 
 
 def time_scp(ctrl: Controller, problem: Problem, models: DynamicsModels, horizon: int,

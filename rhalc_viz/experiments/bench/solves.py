@@ -215,4 +215,4 @@ def _warm_up(group: RowGroup, cache: ModelCache, ctrls: dict, warm: set, peer_fo
         return None
     prep = prepared_starts(ctrls["native"].car, first, models, group.H)
     # built here, outside the timed solves (a first solve is no slower)
-    return peer_for(group.mode, group.H, group.N, prep.starts[0].constraints.e.size).build_seconds
+    return peer_for(group.mode, group.H, group.N, prep.starts[0].rows.e.size).build_seconds
