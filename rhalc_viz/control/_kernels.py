@@ -108,17 +108,15 @@ def _gp_query(Xs, inv_l, Zt, c, LinvT, alpha, sf2, noise):
                 mu += K[m, n] * alpha[g, n]
             mean[g, m] = mu
         V = np.dot(K, LinvT[g])
+        VV = np.dot(V, V.T)
         A = np.empty((M, M))
         for i in range(M):
             for j in range(M):
                 r2 = 0.0
                 for k in range(d):
                     r2 += (Zs[i, k] - Zs[j, k]) ** 2
-                vv = 0.0
-                for n in range(N):
-                    vv += V[i, n] * V[j, n]
                 Kss[g, i, j] = sf2[g] * math.exp(-0.5 * r2)
-                cov[g, i, j] = Kss[g, i, j] - vv
+                cov[g, i, j] = Kss[g, i, j] - VV[i, j]
                 A[i, j] = cov[g, i, j]
             var[g, i] = cov[g, i, i]
             A[i, i] += noise[g]
@@ -307,13 +305,11 @@ def _second_derivatives(Xs, K, X, il2, LinvT):
             for n in range(N):
                 D[i * nc + a, n] = -K[i, n] * Rt[i, cols[a], n]
     E = np.dot(D, LinvT)
+    EE = np.dot(E, E.T)
     DKD = np.zeros((M * d, M * d))
     for p in range(M * nc):
         for q in range(M * nc):
-            s = 0.0
-            for n in range(N):
-                s += E[p, n] * E[q, n]
-            DKD[(p // nc) * d + cols[p % nc], (q // nc) * d + cols[q % nc]] = s
+            DKD[(p // nc) * d + cols[p % nc], (q // nc) * d + cols[q % nc]] = EE[p, q]
     return Rt, DKD
 
 
@@ -346,14 +342,16 @@ def _add_entropy_hessian(Xs, K, Kss, Wt, B, X, il2, LinvT, out):
         for j in range(M):
             for k in range(d):
                 Rs[i, j, k] = (Xs[i, k] - Xs[j, k]) * il2[k]
-    a = np.empty((M * d, M))  # a_(ic)_j = d Kss_ij / d x_ic - D_ic^T K^-1 k_j
+    KR = np.empty((M * d, N))  # -D: K(X*, X) o Rt
+    for i in range(M):
+        for k in range(d):
+            for n in range(N):
+                KR[i * d + k, n] = K[i, n] * Rt[i, k, n]
+    a = np.dot(KR, Wt.T)  # a_(ic)_j = d Kss_ij / d x_ic - D_ic^T K^-1 k_j
     for i in range(M):
         for k in range(d):
             for j in range(M):
-                s = 0.0
-                for n in range(N):
-                    s += K[i, n] * Rt[i, k, n] * Wt[j, n]
-                a[i * d + k, j] = -Kss[i, j] * Rs[i, j, k] + s
+                a[i * d + k, j] -= Kss[i, j] * Rs[i, j, k]
     Ba = np.dot(a, B)  # B is symmetric: (B a_(ic))_j
     aBa = np.dot(a, Ba.T)
     for i in range(M):
@@ -464,26 +462,32 @@ def linear_model(U, theta, pos, Xs, Ksx, Vt, Kss, LA, var, mean_grad, weights, s
             for j in range(M):
                 B[g, i, j] = Bg[i, j]
     if kappa > 0:  # `PenalisedRows.add_jacobian`: d sigma / d du through the GPs' covariances
-        dvar = np.zeros((H, nd))
-        Pss = np.empty((M, M))
-        Psx = np.empty((M, N))
+        # d var_r / d x_mc = 2 w_rm / l_c^2 [sum_j w_rj Kss_mj (x_jc - x_mc) - sum_n u_rn K_mn (X_nc - x_mc)],
+        # u = w K(X*, X) K^-1 (`GPStack.quadratic_form_grad`), as products of (H, N) and (N, M) matrices.
+        dx = np.zeros((H, M * d))
+        KX = np.empty((M, N))
+        wX = np.empty((H, M))
         for g in range(G_):
-            u = np.dot(weights[g], Wt[g])  # (H, N): the rows of w^T K(X*, X) K^-1
-            for r in range(H):
-                for i in range(M):
-                    for j in range(M):
-                        Pss[i, j] = weights[g, r, i] * weights[g, r, j] * Kss[g, i, j]
+            w = weights[g]
+            u = np.dot(w, Wt[g])
+            uK = np.dot(u, Ksx[g].T)
+            wK = np.dot(w, Kss[g])
+            for cc in range(d):
+                if il2[g, cc] == 0.0:
+                    continue
+                for m in range(M):
                     for n in range(N):
-                        Psx[i, n] = weights[g, r, i] * u[r, n] * Ksx[g, i, n]
-                grad = np.zeros((M, d))  # `GPStack.quadratic_form_grad`
-                _weighted_grad(Pss, Xs, Xs, il2[g], grad, 2.0)
-                _weighted_grad(Psx, X, Xs, il2[g], grad, -2.0)
-                for n in range(nd):
-                    s = 0.0
+                        KX[m, n] = Ksx[g, m, n] * X[n, cc]
+                for r in range(H):
                     for m in range(M):
-                        for cc in range(d):
-                            s += grad[m, cc] * Dxp[4 * m + cc, n]
-                    dvar[r, n] += s
+                        wX[r, m] = w[r, m] * Xs[m, cc]
+                uKX = np.dot(u, KX.T)
+                wKX = np.dot(wX, Kss[g])
+                for r in range(H):
+                    for m in range(M):
+                        dx[r, m * d + cc] += 2.0 * w[r, m] * il2[g, cc] * (
+                            wKX[r, m] - wK[r, m] * Xs[m, cc] - uKX[r, m] + uK[r, m] * Xs[m, cc])
+        dvar = np.dot(dx, Dxp)
         for k in range(H):
             scale = kappa / (2.0 * max(std[k], 1e-12))
             capped = kappa * std[k] >= cap[k]
