@@ -9,6 +9,7 @@ from typing import get_args
 
 from ..car import CarParams, GPInputs
 from ..control import DEFAULT_ALLOWANCE_SPEED, DEFAULT_KAPPA, Backend, Objective, SCPParams
+from ..control.engine import Engine
 from .scenarios import Scenario, ScenarioName, make_scenario
 
 GAMMA_RANGE = (0.0, 100.0)
@@ -60,6 +61,9 @@ class SimConfig:
     (default: iterate until converged). Fewer iterations explore less and leave the track less."""
     backend: Backend = "native"
     """QP backend: native (Clarabel's API) or cvxpy."""
+    engine: Engine = "compiled"
+    """Who runs the controller's SCP iteration: compiled (numba) or numpy, the reference it is tested
+    against (`ControllerConfig.engine`)."""
     recalibrate: bool = True
     """Widen each GP's predictive variances by the prequential scale of its one-step errors
     (`VarianceScale`), so that the margins and the exploration see calibrated uncertainty; False =
@@ -102,7 +106,7 @@ class SimConfig:
 
     def __post_init__(self) -> None:
         for name, choices in (("scenario", ScenarioName), ("objective", Objective), ("backend", Backend),
-                              ("gp_inputs", GPInputs)):
+                              ("gp_inputs", GPInputs), ("engine", Engine)):
             if getattr(self, name) not in get_args(choices):
                 flag = "--" + name.replace("_", "-")
                 raise ValueError(f"{name} ({flag}) must be one of {', '.join(get_args(choices))}, got {getattr(self, name)!r}")

@@ -176,6 +176,7 @@ class Simulation:
             allowance_speed=self.config.allowance_speed,
             area=self.area if phase.track is None else ControllerConfig.area,
             scp=self.config.scp,
+            engine=self.config.engine,
         )
 
     # ------------------------------------------------------------ the parts' values, by their old names
