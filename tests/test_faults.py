@@ -13,6 +13,7 @@ import pytest
 
 from rhalc_viz.models import gp as _gp
 from rhalc_viz.control import qp as _qp
+from rhalc_viz.control.controller import BACKENDS
 from rhalc_viz.sim.config import SimConfig
 from rhalc_viz.sim.simulation import Simulation
 
@@ -42,7 +43,8 @@ def test_solver_faults_give_fallbacks_and_the_run_goes_on(monkeypatch, fault):
     run_to_learning(sim)
     n0 = len(sim.data)
     calls = {"n": 0}
-    solve = _qp.NativeQP.solve
+    backend = BACKENDS[sim.config.backend]
+    solve = backend.solve
 
     def flaky(self, data):
         calls["n"] += 1
@@ -51,7 +53,7 @@ def test_solver_faults_give_fallbacks_and_the_run_goes_on(monkeypatch, fault):
         result = solve(self, data)
         return _qp.QPResult(np.full_like(result.du, np.nan), result.s, "Solved", result.seconds)
 
-    monkeypatch.setattr(_qp.NativeQP, "solve", flaky)
+    monkeypatch.setattr(backend, "solve", flaky)
     controls = []
     for _ in range(4):
         before, v0 = sim.plan, sim.state[3]

@@ -14,7 +14,9 @@ from .engine import Engine
 
 Mode = Literal["rhalc", "tracking", "oed"]
 Objective = Literal["logdet", "marginal", "variance", "none"]
-Backend = Literal["native", "cvxpy"]
+Backend = Literal["dense", "native", "cvxpy"]
+"""The SCP subproblem's solver: dense, DAQP where no row must be violated, else native (`dense_qp`);
+native, Clarabel through its own API; cvxpy, Clarabel through cvxpy (`qp`)."""
 SecondStart = Literal["auto", "best", "both", "never"]
 
 DEFAULT_KAPPA = 4.0

@@ -35,7 +35,8 @@ from .engine import KernelLinearization, kernels
 from .information import INFORMATION_TERMS, InformationTerm
 from .margins import Margins, PenalisedRows, penalised_rows, position_covariance
 from .pilot import drive_off_inputs, pursuit_inputs
-from .qp import BACKENDS, QPData, model_objective
+from .dense_qp import DenseQP
+from .qp import CvxpyQP, NativeQP, QPData, model_objective
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class StepProblem:
@@ -135,7 +136,7 @@ class Controller:
     are public for the benchmark and the tests: `rollout` gives the merit of any inputs, `start_at`
     a start at any rollout, `quadratic_model` an iteration's QP data."""
 
-    def __init__(self, backend: Backend = "native", car: CarParams = CarParams()) -> None:
+    def __init__(self, backend: Backend = "dense", car: CarParams = CarParams()) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {sorted(BACKENDS)}, got {backend!r}")
         self.backend = backend
@@ -554,6 +555,10 @@ class Controller:
             position_cov=position_cov,
             tightening=tightening,
         )
+
+
+BACKENDS = {"dense": DenseQP, "native": NativeQP, "cvxpy": CvxpyQP}
+"""The QP backends by `Backend` name."""
 
 
 def _check_call(state: np.ndarray, config: ControllerConfig, track, guess) -> None:

@@ -1,6 +1,8 @@
-"""The convex SCP subproblem (paper eq. 8) as one small QP, and two ways to solve it.
+"""The convex SCP subproblem (paper eq. 8) as one small QP, and two of the three ways to solve it
+(the default, `dense_qp.DenseQP`, solves the subproblems without violated rows by DAQP and hands the
+others to `NativeQP`).
 
-Both backends solve the same problem in the perturbation du (2H) and the penalty slacks s (n_pen):
+Both backends here solve the same problem in the perturbation du (2H) and the penalty slacks s (n_pen):
 
     minimise   ||W du + w0||^2 + c^T du + tau * 1^T s
     subject to lb <= du <= ub                       (input bounds and input trust region, merged)
@@ -442,5 +444,3 @@ class CvxpyQP:
                 fallback = (du_ipm, s_ipm)
         return polished, fallback, status
 
-
-BACKENDS = {"native": NativeQP, "cvxpy": CvxpyQP}

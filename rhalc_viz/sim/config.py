@@ -59,8 +59,9 @@ class SimConfig:
     max_iterations: int | None = None
     """Real-time mode: at most K SCP iterations per control step, from the shifted previous plan
     (default: iterate until converged). Fewer iterations explore less and leave the track less."""
-    backend: Backend = "native"
-    """QP backend: native (Clarabel's API) or cvxpy."""
+    backend: Backend = "dense"
+    """QP backend: dense (DAQP, and Clarabel where rows must be violated), native (Clarabel's API) or
+    cvxpy (Clarabel through cvxpy)."""
     engine: Engine = "compiled"
     """Who runs the controller's SCP iteration: compiled (numba) or numpy, the reference it is tested
     against (`ControllerConfig.engine`)."""

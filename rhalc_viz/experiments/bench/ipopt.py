@@ -330,7 +330,7 @@ def time_ipopt(peer_for, car, problem: Problem, models: DynamicsModels, horizon:
     `peer_for(mode, H, N, n_pen)` gives the built `IpoptPeer` of that shape."""
     c0, t0 = time.process_time(), time.perf_counter()
     prep = prepared_starts(car, problem, models, horizon)
-    ctrl = Controller("native", car)
+    ctrl = Controller(car=car)
     best, best_merit, iterations, success = None, None, 0, True
     for start in prep.starts:
         peer = peer_for(prep.config.mode, horizon, models.n_data, start.rows.e.size)

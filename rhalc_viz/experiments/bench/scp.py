@@ -63,20 +63,22 @@ class SCPSolver:
 
 
 SCP_SOLVERS: tuple[SCPSolver, ...] = (
-    SCPSolver("native", "native"),
-    SCPSolver("native-numpy", "native", engine="numpy"),
-    SCPSolver("native-linear", "native", curvature="none"),
-    SCPSolver("native-rt1", "native", max_iterations=1),
-    SCPSolver("native-rt3", "native", max_iterations=3),
-    SCPSolver("native-soc", "native", second_order=True, track_only=True),
-    *(SCPSolver(b, b) for b in SCP_BACKENDS if b != "native"),
-    *((SCPSolver(KAPPA_SOLVER, "native", kappa=DEFAULT_KAPPA, track_only=True),) if DEFAULT_KAPPA > 0 else ()),
+    SCPSolver("native", "dense"),
+    SCPSolver("native-numpy", "dense", engine="numpy"),
+    SCPSolver("native-linear", "dense", curvature="none"),
+    SCPSolver("native-rt1", "dense", max_iterations=1),
+    SCPSolver("native-rt3", "dense", max_iterations=3),
+    SCPSolver("native-soc", "dense", second_order=True, track_only=True),
+    SCPSolver("clarabel", "native"),
+    SCPSolver("cvxpy", "cvxpy"),
+    *((SCPSolver(KAPPA_SOLVER, "dense", kappa=DEFAULT_KAPPA, track_only=True),) if DEFAULT_KAPPA > 0 else ()),
 )
-"""Every SCP row, in the order of the table: the native default (the compiled engine, the config's
-curvature, until converged), native-numpy (the numpy reference engine), native-linear (curvature none: the paper's linear model of the information term),
+"""Every SCP row, in the order of the table: native, the controller's default (the compiled engine,
+the dense QP backend, the config's curvature, until converged), native-numpy (the numpy reference
+engine), native-linear (curvature none: the paper's linear model of the information term),
 native-rt1 / -rt3 (real-time mode, at most 1 / 3 iterations from one start), native-soc (the
-second-order correction; track modes only), the other backends, and native-kappa (the default
-margins; track modes only)."""
+second-order correction; track modes only), the other QP backends (clarabel: the native backend,
+Clarabel through its own API; cvxpy), and native-kappa (the default margins; track modes only)."""
 SOLVER_NAMES: tuple[str, ...] = tuple(s.name for s in SCP_SOLVERS) + ("ipopt",)
 """Every solver name of the rows, IPOPT last."""
 
@@ -108,7 +110,7 @@ class TimedPlan:
 
 def prepared_starts(car, problem: Problem, models: DynamicsModels, horizon: int) -> PreparedStarts:
     """The config, the step's problem and the starts `Controller.plan` would run its SCP loop from."""
-    ctrl = Controller("native", car)
+    ctrl = Controller(car=car)
     args = problem.plan_args(horizon)
     kwargs = dict(args.kwargs)
     step = ctrl.problem(problem.state, models, args.config, kwargs.pop("track"), kwargs.pop("s_hint"))
