@@ -321,9 +321,9 @@ class Controller:
         H = config.horizon
         a = models.stack.kernel_arrays
         has_rows = rows is not None
-        Mv, Mp, e = (rows.Mv, rows.Mp, rows.e) if has_rows else (_NO_ROWS[H], _NO_ROWS[2 * H], _NONE)
+        Mv, Mp, e = (rows.Mv, rows.Mp, rows.e) if has_rows else (_zeros(0, H), _zeros(0, 2 * H), _zeros(0))
         kappa, normal, cap = _margin_arrays(rows)
-        reference = _NO_REFERENCE[H] if problem.reference is None else problem.reference
+        reference = _zeros(H, 2) if problem.reference is None else problem.reference
         t0 = time.perf_counter()
         (v, theta, Xs, pos, Ksx, Vt, Kss, cov, LA, var, mean, logdet, ok, mean_grad, info, cost, violation,
          merit, weights, std, tightening) = k.evaluate(
@@ -358,8 +358,8 @@ class Controller:
         sq, sr, _ = _tracking_weights(H, tuple(config.q_weight), tuple(config.r_weight))
         curved = config.scp.curvature != "none" and config.info_weight != 0
         kappa, _, cap = _margin_arrays(rows)
-        weights, std = (rollout.margins.weights, rollout.margins.std) if kappa > 0 else (_NO_WEIGHTS[H], _NONE)
-        reference = problem.reference if tracking else _NO_REFERENCE[H]
+        weights, std = (rollout.margins.weights, rollout.margins.std) if kappa > 0 else (_zeros(3, H, H), _zeros(0))
+        reference = problem.reference if tracking else _zeros(H, 2)
         t0 = time.perf_counter()
         W, w0, c, T, G, h = problem.compiled.linear_model(
             rollout.U, rollout.theta, rollout.pos, lin.Xs, lin.Ksx, lin.Vt, lin.Kss, lin.LA, lin.var,
@@ -571,30 +571,17 @@ def _check_call(state: np.ndarray, config: ControllerConfig, track, guess) -> No
         raise ValueError(f"guess must have shape (horizon, 2) = ({config.horizon}, 2), got {np.shape(guess)}")
 
 
-class _Empty(dict):
-    """Zero arrays of the shapes the compiled kernels take where a part is absent, by H (writable,
-    like the arrays they stand for: numba compiles read-only arrays apart)."""
-
-    def __init__(self, shape) -> None:
-        super().__init__()
-        self._shape = shape
-
-    def __missing__(self, H):
-        self[H] = np.zeros(self._shape(H))
-        return self[H]
-
-
-_NO_ROWS = _Empty(lambda n: (0, n))
-_NO_REFERENCE = _Empty(lambda H: (H, 2))
-_NO_WEIGHTS = _Empty(lambda H: (3, H, H))
-_NONE = np.zeros(0)
-_NO_NORMAL = np.zeros((0, 2))
+@functools.lru_cache(maxsize=64)
+def _zeros(*shape: int) -> np.ndarray:
+    """A zero array the compiled kernels take where a part is absent (writable, like the arrays it
+    stands for: numba compiles read-only arrays apart; the kernels never write to their inputs)."""
+    return np.zeros(shape)
 
 
 def _margin_arrays(rows: PenalisedRows | None) -> tuple[float, np.ndarray, np.ndarray]:
     """(kappa, normals, caps) of the penalised rows' margins, for the compiled kernels."""
     if rows is None or not rows.tightens:
-        return 0.0, _NO_NORMAL, _NONE
+        return 0.0, _zeros(0, 2), _zeros(0)
     return float(rows.kappa), np.ascontiguousarray(rows.normal, dtype=float), rows.cap
 
 
