@@ -1,6 +1,7 @@
 """The controller: RHALC by sequential convex programming (`controller`), what it optimises and
-returns (`config`), the uncertainty-aware track margins (`margins`), the convex subproblem and its
-two QP backends (`qp`), the information term's curvature in it (`curvature`), and the pure-pursuit
+returns (`config`), the information terms (`information`), the uncertainty-aware track margins
+(`margins`), the convex subproblem and its QP backends (`dense_qp`, `qp`), the information term's
+curvature in it (`curvature`), the compiled engine (`engine`, `_kernels`), and the pure-pursuit
 pilot (`pilot`)."""
 
 from .config import (
@@ -14,8 +15,10 @@ from .config import (
     Plan,
     SCPParams,
 )
-from .controller import Controller, trust_update
+from .controller import Controller, Rollout, Start, StepProblem, trust_update, warm_up
 from .curvature import Curvature
+from .engine import Engine
+from .information import INFORMATION_TERMS, InformationTerm
 from .margins import position_covariance
 
 __all__ = [
@@ -26,10 +29,17 @@ __all__ = [
     "Controller",
     "ControllerConfig",
     "Curvature",
+    "Engine",
+    "INFORMATION_TERMS",
+    "InformationTerm",
     "Mode",
     "Objective",
     "Plan",
+    "Rollout",
     "SCPParams",
+    "Start",
+    "StepProblem",
     "position_covariance",
     "trust_update",
+    "warm_up",
 ]

@@ -12,6 +12,11 @@ means and the information terms around the nominal rollout, adds the information
 PSD-projected Hessian (`curvature`), and solves one QP (see `qp`); optionally a rejected step gets a
 second-order correction (`SCPParams.second_order`). `ControllerConfig.max_iterations` caps the
 iterations per step (real-time mode).
+
+A step is one `StepProblem`; `Controller.starts` gives the starts Algorithm 1 runs from and
+`Controller.scp` runs it. `ControllerConfig.engine` picks who computes each iteration's rollout and QP
+data: the compiled kernels (`_kernels`, the default) or the numpy code below, their reference; the
+information terms are one class each (`information`), the QP solvers the backends (`qp`, `dense_qp`).
 """
 
 from __future__ import annotations
@@ -31,11 +36,11 @@ from ..models.stack import StackLinearization
 from ..threads import one_blas_thread
 from .config import Backend, ControllerConfig, Plan, SCPParams
 from .curvature import psd_factor
+from .dense_qp import DenseQP
 from .engine import KernelLinearization, kernels
 from .information import INFORMATION_TERMS, InformationTerm
 from .margins import Margins, PenalisedRows, penalised_rows, position_covariance
 from .pilot import drive_off_inputs, pursuit_inputs
-from .dense_qp import DenseQP
 from .qp import CvxpyQP, NativeQP, QPData, model_objective
 
 @dataclasses.dataclass(frozen=True, eq=False)
