@@ -11,7 +11,7 @@ second process only loads it.
 Written as plain loops, with BLAS (`np.dot`) for the products of size N^2 and LAPACK only for the
 eigendecomposition: numba's front end takes several times longer over array expressions, slice
 assignments and the error handling of its LAPACK wrappers than over loops (a first compile of 37 s
-against 12 s here, docs/speed.md); for the Cholesky factor of an M x M matrix (M = H <= 30) a loop
+against about 20 s here, docs/speed.md); for the Cholesky factor of an M x M matrix (M = H <= 30) a loop
 is also faster than the wrapper's call.
 """
 
