@@ -3,7 +3,8 @@ information term with its gradient and Hessian, the uncertainty margins and the 
 compiled engine (`engine`).
 
 Each kernel writes out once more a formula of the numpy reference, which names it, and is tested
-against it to 1e-10 (tests/test_engine.py). The arrays are a `GPStack`'s (`GPStack.kernel_arrays`),
+against it (tests/test_engine.py: to 1e-10 on well-conditioned models; on ill-conditioned ones to
+their rounding, which the summation order moves). The arrays are a `GPStack`'s (`GPStack.kernel_arrays`),
 C-contiguous float64, with the GP axis first. numba compiles per dtype and rank, not per shape, and
 caches the machine code on disk (`cache=True`), so a refit that changes N compiles nothing and a
 second process only loads it.
@@ -204,8 +205,8 @@ def _normal_std(theta, mean_grad, cov, normal):
 def evaluate(U, state, dt, mid_speed, X, inv_l, Zt, c, LinvT, alpha, sf2, noise, il2,
              objective, info_weight, tracking, q_weight, r_weight, reference,
              rows, Mv, Mp, e, normal, kappa, cap, penalty):
-    """The GP-mean rollout of the inputs U (H, 2) from `state` and everything `Controller._Eval`
-    holds (`Controller._evaluate`); with `rows` also the penalised rows' values g(U) (with kappa > 0
+    """The GP-mean rollout of the inputs U (H, 2) from `state` and everything a `Rollout` holds
+    (`Controller._rollout_numpy`); with `rows` also the penalised rows' values g(U) (with kappa > 0
     and the margins, `PenalisedRows.value`) and the merit."""
     H = U.shape[0]
     G, d, N = Zt.shape
@@ -500,7 +501,7 @@ def linear_model(U, theta, pos, Xs, Ksx, Vt, Kss, LA, var, mean_grad, weights, s
     c = np.zeros(nd)
     if info_weight == 0 or objective == NONE:
         return W, w0, c, T, Gm, h
-    # The information term's gradient in the GP inputs (`_information_grad`), then in du.
+    # The information term's gradient in the GP inputs (`InformationTerm.gradient`), then in du.
     gx = np.zeros((M, d))
     vgs = np.zeros((G_, M, d))
     P = np.empty((M, N))
