@@ -38,12 +38,9 @@ import time
 
 import daqp
 import numpy as np
-from scipy.linalg import get_lapack_funcs
 
 from ._polish import _POLISH_TOL_D, _POLISH_TOL_P, ActiveSetQP, polish, warm_polish
-from .qp import NativeQP, QPData, QPResult, _check_shapes, _expected_shapes, _failed, _finish, _usable
-
-_dpotrf = get_lapack_funcs("potrf", dtype=np.float64)
+from .qp import NativeQP, QPData, QPResult, _check_shapes, _dpotrf, _expected_shapes, _failed, _finish, _usable
 
 _PRIMAL_TOL = 1e-10
 """DAQP's primal tolerance. Its default (1e-6) leaves inactive rows violated by up to 1e-6, which the
