@@ -17,7 +17,7 @@ with the same solver and no certificate. `dense` is `DenseQP` itself (DAQP + KKT
 NativeQP), `native` is NativeQP replayed (its "slack form" column: s > 1e-9 in its solution).
 
     OPENBLAS_NUM_THREADS=1 python scripts/qp_solvers.py [--problems 12] [--horizons 5 20 30]
-        [--cache subproblems.pkl] [--extra /work/qpstudy/qps_rhalc_kappa4_H5.pkl]
+        [--cache subproblems.pkl] [--extra closed_loop_subproblems.pkl]
 
 About 2.5 min to capture (12 problems per mode) and ~10 min to replay on one free core, most of it
 ProxQP's and NativeQP's slack forms at H = 20, 30 (`--horizons 5`: ~1 min in all).
@@ -78,7 +78,9 @@ def capture(per_mode: int, horizons=HORIZONS) -> dict[tuple[str, int], list]:
             try:
                 for problem in group:
                     args = problem.plan_args(H)
-                    Controller().plan(problem.state, cache.get(problem, N_DATA), args.config, **args.kwargs)
+                    # the native backend: every subproblem goes through NativeQP.solve (the dense
+                    # default hands it only the slack forms)
+                    Controller("native").plan(problem.state, cache.get(problem, N_DATA), args.config, **args.kwargs)
             finally:
                 qp.NativeQP.solve = solve
     return out
