@@ -62,8 +62,8 @@ def iterate(models, track, mode, objective, horizon, kappa, rng):
     state = start_state(track, 1.0, 0.7)
     U = np.column_stack([rng.uniform(-1, 1, horizon), rng.uniform(-0.4, 0.4, horizon)])
     s = track.project(state[:2]).s
-    rows = ctrl.start_at(ctrl.problem(state, models, dataclasses.replace(base, engine="numpy"), track, s),
-                         ctrl.rollout(ctrl.problem(state, models, base, track, s), U)).rows
+    reference = ctrl.problem(state, models, dataclasses.replace(base, engine="numpy"), track, s)
+    rows = ctrl.start_at(reference, ctrl.rollout(reference, U)).rows  # the penalised rows both engines use
     out = {}
     for engine in ("numpy", "compiled"):
         problem = ctrl.problem(state, models, dataclasses.replace(base, engine=engine), track, s)
