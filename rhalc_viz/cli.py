@@ -202,8 +202,9 @@ def _dispatch(cmd) -> None:
             raise ValueError(f"--port must be in 1..65535, got {cmd.port}")
         if cmd.speed < 0:
             raise ValueError(f"--speed must be >= 0 (0 = as fast as possible), got {cmd.speed}")
-        from .viewer import serve
+        from .viewer import check_port_free, serve
 
+        check_port_free(cmd.host, cmd.port)  # a port in use fails at once, not after a first compile
         _compile_controller()
         serve(config, host=cmd.host, port=cmd.port, speed=cmd.speed)
     elif isinstance(cmd, Run):

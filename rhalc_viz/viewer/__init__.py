@@ -5,8 +5,8 @@ commands to it; it never computes control itself. The replay app (`ReplayApp`, `
 draws the snapshots a run recorded (rhalc_viz/sim/replay.py) with the same scene and views.
 """
 
-from ._app import ViewerApp, serve
+from ._app import ViewerApp, check_port_free, serve
 from ._export import export_replay
 from ._replay import ReplayApp, serve_replay
 
-__all__ = ["ReplayApp", "ViewerApp", "export_replay", "serve", "serve_replay"]
+__all__ = ["ReplayApp", "ViewerApp", "check_port_free", "export_replay", "serve", "serve_replay"]

@@ -100,7 +100,7 @@ class ServedApp:
             print(f"warning: serving on {self.host}: anyone who can reach this machine can {exposure}",
                   file=sys.stderr)
         if self._port != 0:
-            _check_port_free(self.host, self._port)
+            check_port_free(self.host, self._port)
         server = viser.ViserServer(host=self.host, port=self._port, label=label, verbose=False)
         if self._port != 0 and server.get_port() != self._port:  # taken between the check and the bind
             server.stop()
@@ -301,7 +301,7 @@ class Cameras:
             self.aim(client)
 
 
-def _check_port_free(host: str, port: int) -> None:
+def check_port_free(host: str, port: int) -> None:
     """Fail with a clear message when (host, port) cannot be bound (viser would silently take the next)."""
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     with socket.socket(family, socket.SOCK_STREAM) as sock:
