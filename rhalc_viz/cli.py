@@ -188,7 +188,7 @@ def main(argv: list[str] | None = None) -> None:
 
 def _compile_controller() -> None:
     """Compile the controller's kernels (or load them from numba's cache) before the command starts,
-    saying so when it compiles (`engine.warm_up`): sweep workers then load them from the cache."""
+    saying so when it compiles (`control.warm_up`): sweep workers then load them from the cache."""
     from .control import warm_up
 
     warm_up(lambda message: print(f"rhalc-viz: {message}", file=sys.stderr, flush=True))

@@ -47,8 +47,6 @@ class KernelArrays(NamedTuple):
     """(G,) signal variances."""
     noise_var: np.ndarray
     """(G,) noise variances."""
-    X_l2: np.ndarray
-    """(G, N, d) x_n / l^2."""
     il2: np.ndarray
     """(G, d) 1 / l^2."""
 
@@ -211,7 +209,7 @@ class GPStack:
     def kernel_arrays(self) -> KernelArrays:
         """The stack's arrays for compiled code (`KernelArrays`)."""
         arrays = (self._X, self._inv_l, self._Zt, self._c[:, 0, :], self._Linv, self._LinvT, self._alpha[:, :, 0],
-                  self._sf2[:, 0, 0], self.noise_var, self._X_l2, self._il2)
+                  self._sf2[:, 0, 0], self.noise_var, self._il2)
         return KernelArrays(*(np.ascontiguousarray(a, dtype=float) for a in arrays))
 
     def linearize(self, Xs: np.ndarray) -> StackLinearization:
