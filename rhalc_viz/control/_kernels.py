@@ -23,8 +23,7 @@ import math
 import numpy as np
 from numba import njit
 
-LOGDET, MARGINAL, VARIANCE, NONE = 0, 1, 2, 3
-"""`ControllerConfig.objective` as the kernels' integer codes."""
+from .engine import LOGDET, MARGINAL, NONE, VARIANCE
 
 _jit = njit(cache=True, nogil=True)
 

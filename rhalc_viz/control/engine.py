@@ -16,6 +16,9 @@ from typing import Literal
 
 Engine = Literal["compiled", "numpy"]
 
+LOGDET, MARGINAL, VARIANCE, NONE = 0, 1, 2, 3
+"""The information terms' codes in the compiled kernels (`InformationTerm.kernel_code`)."""
+
 
 @functools.lru_cache(maxsize=1)
 def kernels():

@@ -13,13 +13,14 @@ from typing import Protocol
 import numpy as np
 
 from ..models.stack import GPStack, StackLinearization
+from .engine import LOGDET, MARGINAL, NONE, VARIANCE
 
 
 class InformationTerm(Protocol):
     """What the SCP needs of an information term."""
 
     kernel_code: int | None
-    """Its code in the compiled kernels (`_kernels.LOGDET` ...), or None: numpy engine only."""
+    """Its code in the compiled kernels (`engine.LOGDET` ...), or None: numpy engine only."""
 
     def value(self, stack: GPStack, lin: StackLinearization) -> float:
         """The term at the horizon inputs (summed over the three GPs)."""
@@ -35,7 +36,7 @@ class InformationTerm(Protocol):
 class LogDet:
     """The paper's exact joint entropy: sum over the GPs of log det(Sigma(X*) + sn2 I) (eq. 2b)."""
 
-    kernel_code = 0
+    kernel_code = LOGDET
 
     def value(self, stack, lin):
         return float(lin.entropy.sum())
@@ -52,7 +53,7 @@ class LogDet:
 class Marginal:
     """sum_k log(var_k + sn2): the per-step marginal entropies, Hadamard's upper bound of the log det."""
 
-    kernel_code = 1
+    kernel_code = MARGINAL
 
     def value(self, stack, lin):
         return float(np.log(lin.var + stack.noise_var[:, None]).sum())
@@ -70,7 +71,7 @@ class Marginal:
 class Variance:
     """The sum of the latent predictive variances."""
 
-    kernel_code = 2
+    kernel_code = VARIANCE
 
     def value(self, stack, lin):
         return float(lin.var.sum())
@@ -85,7 +86,7 @@ class Variance:
 class NoInformation:
     """No information term: the controller tracks (or, in OED, holds still)."""
 
-    kernel_code = 3
+    kernel_code = NONE
 
     def value(self, stack, lin):
         return 0.0
