@@ -1,4 +1,5 @@
 import numpy as np
+import scipy.linalg
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -248,11 +249,23 @@ def test_fit_is_deterministic_and_respects_bounds(rng):
     assert a.params.noise_var == pytest.approx(1e-3, rel=1e-6)  # near-noiseless data: at the floor
 
 
-def test_fit_raises_when_every_start_fails(rng, monkeypatch):
-    def always_fails(a):
-        raise np.linalg.LinAlgError("Matrix is not positive definite")
+def _failing_cholesky(monkeypatch, failures: int | None = None) -> list:
+    """Make LAPACK's Cholesky (dpotrf) report "not positive definite" on its first `failures` calls
+    (None: on every call); returns the list of the diagonals it was called with."""
+    original, calls = scipy.linalg.lapack.dpotrf, []
 
-    monkeypatch.setattr(np.linalg, "cholesky", always_fails)
+    def dpotrf(a, lower=0, clean=1):
+        calls.append(np.diagonal(a).copy())
+        if failures is None or len(calls) <= failures:
+            return a, 1  # the leading minor of order 1 is not positive
+        return original(a, lower=lower, clean=clean)
+
+    monkeypatch.setattr(scipy.linalg.lapack, "dpotrf", dpotrf)
+    return calls
+
+
+def test_fit_raises_when_every_start_fails(rng, monkeypatch):
+    _failing_cholesky(monkeypatch)
     with pytest.raises(GPNumericalError, match="noise_var lower bound"):
         GP.fit(rng.normal(size=(10, 2)), rng.normal(size=10), restarts=1)
 
@@ -261,10 +274,7 @@ def test_fit_raises_when_every_start_fails(rng, monkeypatch):
 
 
 def test_cholesky_failure_says_what_to_change(rng, monkeypatch):
-    def always_fails(a):
-        raise np.linalg.LinAlgError("Matrix is not positive definite")
-
-    monkeypatch.setattr(np.linalg, "cholesky", always_fails)
+    _failing_cholesky(monkeypatch)
     with pytest.raises(GPNumericalError) as info:
         GP(rng.normal(size=(5, 2)), rng.normal(size=5), GPParams.default(2))
     message = str(info.value)
@@ -273,18 +283,9 @@ def test_cholesky_failure_says_what_to_change(rng, monkeypatch):
 
 
 def test_jitter_retry_recovers_from_one_failure(rng, monkeypatch):
-    original = np.linalg.cholesky
-    calls = []
-
-    def fails_first(a):
-        calls.append(a.diagonal().copy())
-        if len(calls) == 1:
-            raise np.linalg.LinAlgError("Matrix is not positive definite")
-        return original(a)
-
     X, y = rng.normal(size=(8, 2)), rng.normal(size=8)
     params = GPParams.default(2)
-    monkeypatch.setattr(np.linalg, "cholesky", fails_first)
+    calls = _failing_cholesky(monkeypatch, failures=1)
     gp = GP(X, y, params)
     monkeypatch.undo()
     assert gp.jitter == pytest.approx(1e-10 * params.signal_var)

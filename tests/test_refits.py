@@ -147,3 +147,24 @@ def test_pruning_with_a_pending_refit_keeps_the_models_on_the_data():
         if sim.learner.models is not None:
             assert sim.learner.models.n_data == len(sim.learner.data)
     assert sim.learner.pruned_rows > 0
+
+
+def test_refits_come_at_a_growing_interval_and_try_fresh_starts_only_early(monkeypatch):
+    """Refits every max(refit_every, refit_fraction * N) rows; fresh starts besides the warm one
+    only while the data are below twice the first fit's rows (`learning.FRESH_UNTIL`)."""
+    fit, fits = DynamicsModels.fit, []
+
+    def recording_fit(data, **kwargs):
+        fits.append((len(data), kwargs.get("restarts"), kwargs.get("init") is not None))
+        return fit(data, **kwargs)
+
+    monkeypatch.setattr(DynamicsModels, "fit", staticmethod(recording_fit))
+    config = dataclasses.replace(CONFIG, steps=110, refit_delay=0, refit_fraction=0.25)
+    Simulation(config).run(max_steps=config.steps + 50)
+    rows = [50]  # the first fit, on the random driver's rows
+    while rows[-1] + max(10, -(-rows[-1] // 4)) <= 50 + config.steps:
+        rows.append(rows[-1] + max(10, -(-rows[-1] // 4)))
+    assert rows == [50, 63, 79, 99, 124, 155]
+    assert [n for n, _, _ in fits] == rows
+    assert [restarts for _, restarts, _ in fits] == [3 if n < 100 else 0 for n in rows]
+    assert [warm for _, _, warm in fits] == [False] + [True] * (len(rows) - 1)

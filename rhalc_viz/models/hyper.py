@@ -5,8 +5,10 @@
 
 Hyperparameters live in log space, theta = [log l_1 .. log l_d, log sf2, log sn2], and are fitted
 by maximising the log marginal likelihood (RW2006 eq. 5.8) with its analytic gradient (eq. 5.9).
-Only numpy.linalg is used: alternating calls into numpy's and scipy's separate OpenBLAS thread
-pools (e.g. np.linalg.cholesky then scipy.linalg.solve_triangular) ran ~10-30x slower on 2 cores.
+The factorisations are LAPACK's own triangular routines (`scipy.linalg.lapack`: dpotrf, dpotrs,
+dpotri, dtrtri), which do a third to a half of the work of a general inverse. Calls that mix them
+with numpy's products run under `one_blas_thread`: numpy's and scipy's separate OpenBLAS pools, each
+at two threads, contended 10-30x slower on 2 cores.
 """
 
 from __future__ import annotations
@@ -15,6 +17,9 @@ import dataclasses
 
 import numpy as np
 import scipy.optimize
+from scipy.linalg import lapack
+
+from ..threads import one_blas_thread
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 # Jitter ladder, relative to sf2: exact first, then 1e-10 .. 1e-4 (RW2006 §A.4 / sklearn's "alpha").
@@ -187,8 +192,20 @@ def _sq_dist_direct(Za: np.ndarray, Zb: np.ndarray) -> np.ndarray:
 
 
 def _tril_inv(L: np.ndarray) -> np.ndarray:
-    """L^-1 for lower-triangular L (numpy has no triangular solver; see the module docstring)."""
-    return np.tril(np.linalg.inv(L))
+    """L^-1 for lower-triangular L with a nonzero diagonal (LAPACK dtrtri, N^3/3 flops)."""
+    if L.size == 0:
+        return L.copy()
+    Linv, info = lapack.dtrtri(L, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"triangular inverse failed (dtrtri info {info})")
+    return Linv
+
+
+def _cholesky(A: np.ndarray) -> np.ndarray | None:
+    """The lower Cholesky factor of SPD A (upper triangle zero), or None where A is not numerically
+    positive definite."""
+    L, info = lapack.dpotrf(A, lower=1, clean=1)
+    return L if info == 0 else None
 
 
 def _jittered_cholesky(Kf: np.ndarray, sn2: float, sf2: float) -> tuple[np.ndarray, float]:
@@ -198,10 +215,9 @@ def _jittered_cholesky(Kf: np.ndarray, sn2: float, sf2: float) -> tuple[np.ndarr
         jitter = rel * sf2
         K = Kf.copy()
         K.flat[:: n + 1] += sn2 + jitter
-        try:
-            return np.linalg.cholesky(K), jitter
-        except np.linalg.LinAlgError:
-            continue
+        L = _cholesky(K)
+        if L is not None:
+            return L, jitter
     raise GPNumericalError(
         f"Cholesky of K + noise_var*I failed even with jitter {_JITTER_LADDER[-1]:g}*signal_var "
         f"(N={n}, signal_var={sf2:.3g}, noise_var={sn2:.3g}); {_FIX_HINT}."
@@ -222,6 +238,7 @@ def _logdet_and_inverse(A: np.ndarray) -> tuple[float, np.ndarray]:
 # ----------------------------------------------------------------------------- LML
 
 
+@one_blas_thread
 def log_marginal_likelihood(theta, X, y) -> tuple[float, np.ndarray]:
     """log p(y | X, theta) and its gradient w.r.t. theta = `GPParams.to_log()`.
 
@@ -232,14 +249,22 @@ def log_marginal_likelihood(theta, X, y) -> tuple[float, np.ndarray]:
     """
     params = GPParams.from_log(theta)
     X, y = _check_data(X, y, params.dim)
+    return _lml(params, X, y)
+
+
+def _lml(params: GPParams, X: np.ndarray, y: np.ndarray) -> tuple[float, np.ndarray]:
+    """`log_marginal_likelihood` on checked data: K^-1 from the Cholesky factor (dpotri), no other
+    inverse."""
     n = X.shape[0]
     sf2, sn2 = params.signal_var, params.noise_var
     Z = X / params.length_scales
     Kf = se_kernel(sq_dist(Z, Z), sf2)
     L, _ = _jittered_cholesky(Kf, sn2, sf2)
-    Linv = _tril_inv(L)
-    Kinv = Linv.T @ Linv
-    alpha = Kinv @ y
+    alpha, _ = lapack.dpotrs(L, y, lower=1)
+    Kinv, info = lapack.dpotri(L, lower=1)
+    if info != 0:
+        raise GPNumericalError(f"the inverse of K from its Cholesky factor failed (dpotri info {info}); {_FIX_HINT}.")
+    Kinv += np.tril(Kinv, -1).T  # dpotri fills the lower triangle
     lml = -0.5 * float(y @ alpha) - float(np.log(L.diagonal()).sum()) - 0.5 * n * _LOG_2PI
     R = (np.outer(alpha, alpha) - Kinv) * Kf
     # dKf/dlog l_c = Kf o (z_nc - z_mc)^2; sum_nm R_nm (z_nc - z_mc)^2 = 2 (rs . z_c^2 - z_c . R z_c)
@@ -261,6 +286,7 @@ def _fit_data(X, y) -> tuple[np.ndarray, np.ndarray]:
     return X, y
 
 
+@one_blas_thread
 def fit_params(X, y, *, init: GPParams | None = None, bounds: GPBounds = GPBounds(), restarts: int = 3,
                seed: int = 0) -> GPParams:
     """The hyperparameters of highest LML (RW2006 §5.4.1) found by L-BFGS-B in log space within
@@ -283,7 +309,7 @@ def fit_params(X, y, *, init: GPParams | None = None, bounds: GPBounds = GPBound
 
     def neg_lml(theta):
         try:
-            lml, grad = log_marginal_likelihood(theta, X, y)
+            lml, grad = _lml(GPParams.from_log(theta), X, y)
         except GPNumericalError:
             return np.inf, np.zeros_like(theta)
         return -lml, -grad

@@ -78,6 +78,9 @@ class SimConfig:
     """Std of the observation noise on the increments."""
     refit_every: int = 10
     """Refit the GP hyperparameters after this many new points (re-condition in between)."""
+    refit_fraction: float = 0.1
+    """Once the data are large, refit only when they have grown by this fraction since the last
+    refit: a refit every max(refit_every, refit_fraction * N) new rows (0 = every refit_every)."""
     refit_delay: int = 0
     """Rows between the start of a refit and the step its models take over, at most refit_every.
     0: the loop refits on its own thread and waits. Else the refit runs in a worker thread on the
@@ -125,6 +128,8 @@ class SimConfig:
             raise ValueError(f"kappa (--kappa) must be a finite number >= 0, got {self.kappa}")
         if self.noise_std < 0 or self.refit_every < 1:
             raise ValueError("noise_std must be >= 0 and refit_every >= 1")
+        if not 0 <= self.refit_fraction <= 1:
+            raise ValueError(f"refit_fraction (--refit-fraction) must be in [0, 1], got {self.refit_fraction}")
         if not 0 <= self.refit_delay <= self.refit_every:
             raise ValueError(f"refit_delay (--refit-delay) must be in [0, refit_every = {self.refit_every}], "
                              f"got {self.refit_delay}")

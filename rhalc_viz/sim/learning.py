@@ -21,12 +21,18 @@ import numpy as np
 from ..car import DT, X, Y, CarParams, step as car_step
 from ..control import Plan
 from ..models.calibration import Coverage, VarianceScale, horizon_squared, one_step_squared
-from ..models.dynamics import GP_NAMES, Dataset, DynamicsModels, greedy_logdet_subset
+from ..models.dynamics import FIT_RESTARTS, GP_NAMES, Dataset, DynamicsModels, greedy_logdet_subset
 from .config import SimConfig
 from .drivers import admissible
 
 RESCALE_TOLERANCE = 0.05
 """The models take new variance scales only when one moved by more than this fraction."""
+FRESH_UNTIL = 2.0
+"""A refit tries fresh hyperparameter starts (`FIT_RESTARTS`) besides the warm one only while the
+data have fewer than this many times the rows of the models' first fit; later the warm start alone,
+a quarter of the cost. In 540 in-loop refits (online AL, seeds 0-8, upenn and ucb, a first fit on the
+50 rows of the random driver) a fresh start found a better optimum only at 60 and 70 rows
+(docs/modelling.md, "Hyperparameter fits")."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,6 +84,8 @@ class Learner:
         self.pruned_rows = 0
         """Rows dropped by pruning so far."""
         self._since_refit = 0
+        self._first_fit_rows = 0
+        """Rows of the models' first fit (`FRESH_UNTIL`)."""
         self._pending: _PendingRefit | None = None
         if config.dataset is not None:
             self.data = Dataset.load(config.dataset)
@@ -85,6 +93,7 @@ class Learner:
             if len(self.data) < 3:
                 raise ValueError(f"{config.dataset}: only {len(self.data)} rows; a model needs at least 3")
             self.models = DynamicsModels.fit(self.data, seed=config.seed, car=car)
+            self._first_fit_rows = len(self.data)
 
     # ------------------------------------------------------------ grading the models
 
@@ -138,17 +147,23 @@ class Learner:
             return
         self._since_refit += 1
         pending = self._pending
+        due = self._since_refit >= self._refit_interval()
         if pending is not None and len(self.data) >= pending.due:
             self._take_over()
-        elif self._since_refit < self.config.refit_every or self.config.refit_delay > 0:
+        elif not due or self.config.refit_delay > 0:
             try:
                 self.models = self.models.condition_on(xp, dx, dy, dth)
             except Exception as exc:  # keep the old models; the data stays in the dataset
                 self._report("condition_failures", f"could not condition the GPs ({exc}); refitting")
                 self.refit()
                 return
-        if self._since_refit >= self.config.refit_every:
+        if due:
             self._start_refit()
+
+    def _refit_interval(self) -> int:
+        """New rows between refits: refit_every, or refit_fraction of the data at the last refit."""
+        rows_then = len(self.data) - self._since_refit
+        return max(self.config.refit_every, math.ceil(self.config.refit_fraction * rows_then))
 
     def _prune(self) -> None:
         """Keep the max_data most informative rows (greedy log det), then refit."""
@@ -179,8 +194,8 @@ class Learner:
         self.drop_pending()
         self._since_refit = 0
         data, init = self.data, self.models
-        future = _refit_worker().submit(DynamicsModels.fit, data, init=init, seed=self._fit_seed(data),
-                                        car=self.car)
+        future = _refit_worker().submit(DynamicsModels.fit, data, init=init, restarts=self._restarts(data),
+                                        seed=self._fit_seed(data), car=self.car)
         self._pending = _PendingRefit(future, rows=len(data), due=len(data) + self.config.refit_delay)
 
     def _take_over(self) -> None:
@@ -204,6 +219,12 @@ class Learner:
     def _fit_seed(self, data: Dataset) -> int:
         return self.config.seed * 7919 + len(data)
 
+    def _restarts(self, data: Dataset) -> int:
+        """Fresh starts of a refit on `data` (`FRESH_UNTIL`); the first fit sets the rows it counts from."""
+        if self.models is None:
+            self._first_fit_rows = len(data)
+        return FIT_RESTARTS if len(data) < FRESH_UNTIL * self._first_fit_rows else 0
+
     def refit(self) -> None:
         """Fit the hyperparameters afresh (warm-started from the current ones) and condition on all
         data, at once (a pending refit is dropped)."""
@@ -212,7 +233,9 @@ class Learner:
         if len(self.data) < 3:
             raise ValueError("not enough data to fit the models (need at least 3 rows)")
         data, init = self.data, self.models
-        self._adopt(lambda: DynamicsModels.fit(data, init=init, seed=self._fit_seed(data), car=self.car))
+        restarts = self._restarts(data)
+        self._adopt(lambda: DynamicsModels.fit(data, init=init, restarts=restarts, seed=self._fit_seed(data),
+                                               car=self.car))
 
     def _adopt(self, fitted: Callable[[], DynamicsModels], scale: bool = True) -> None:
         """Take the models `fitted()` gives (with the variance scales when `scale`); if it fails, keep
