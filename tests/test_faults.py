@@ -77,7 +77,7 @@ def test_solver_faults_give_fallbacks_and_the_run_goes_on(monkeypatch, fault):
 
 
 def test_failed_hyperparameter_fit_keeps_the_models(monkeypatch):
-    sim = Simulation(SimConfig(**SHORT, refit_every=2))
+    sim = Simulation(SimConfig(**SHORT, refit_every=2, refit_fraction=0))
     run_to_learning(sim)
     n0 = len(sim.data)
 
