@@ -16,6 +16,7 @@ import time
 import numpy as np
 
 from rhalc_viz.car import DT
+from rhalc_viz.control import warm_up
 from rhalc_viz.experiments.soak import rss_mb
 from rhalc_viz.sim.config import SimConfig
 from rhalc_viz.viewer import ViewerApp
@@ -32,13 +33,14 @@ def main() -> None:
     args = parser.parse_args()
     config = SimConfig(scenario="online-al", track=args.track, endless=True, quality_every=10, steps=args.steps,
                        refit_delay=args.refit_delay)
+    warm_up()  # as `python app.py serve` does before it starts the loop
     app = ViewerApp(config, port=0, speed=args.speed)
-    stepped: list[tuple[float, str]] = []  # (wall time, phase) after every step
+    stepped: list[tuple[float, str, int, int]] = []  # (wall time, phase, step, rows) after every step
     step = app.sim.step
 
     def timed_step():
         snap = step()
-        stepped.append((time.monotonic(), snap.phase))
+        stepped.append((time.monotonic(), snap.phase, snap.step, snap.n_data))
         return snap
 
     app.sim.step = timed_step
@@ -62,12 +64,14 @@ def main() -> None:
         steps = sum(p[1] for p in parts)
         print(f"{phase:9s} {steps:5d} steps in {wall:5.1f} s: {steps / wall:6.1f} steps/s = {steps * DT / wall:5.1f}x real time")
     intervals: dict[str, list] = {}
-    for (t_a, _), (t_b, phase) in zip(stepped, stepped[1:]):
-        intervals.setdefault(phase, []).append(t_b - t_a)
-    for phase, gaps in intervals.items():
+    for (t_a, *_), (t_b, phase, step_b, rows) in zip(stepped, stepped[1:]):
+        intervals.setdefault(phase, []).append((t_b - t_a, step_b, rows))
+    for phase, parts in intervals.items():
+        gaps = [g for g, _, _ in parts]
         p50, p99 = np.percentile(gaps, [50, 99])
+        longest = ", ".join(f"{1e3 * g:.0f} ms at step {k} ({n} rows)" for g, k, n in sorted(parts)[::-1][:3])
         print(f"{phase:9s} interval between control steps: p50 {1e3 * p50:.0f} ms, p99 {1e3 * p99:.0f} ms, "
-              f"max {1e3 * max(gaps):.0f} ms over {len(gaps)} steps")
+              f"max {1e3 * max(gaps):.0f} ms over {len(gaps)} steps; the longest: {longest}")
     rss = [s[3] for s in samples]
     third = max(1, len(rss) // 3)
     print(f"server memory: {rss[0]:.0f} MB at the start, {rss[third]:.0f} MB after a third, {rss[-1]:.0f} MB at the end")

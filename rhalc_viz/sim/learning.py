@@ -166,17 +166,20 @@ class Learner:
         return max(self.config.refit_every, math.ceil(self.config.refit_fraction * rows_then))
 
     def _prune(self) -> None:
-        """Keep the max_data most informative rows (greedy log det), then refit."""
+        """Keep the max_data most informative rows (greedy log det), then refit (unless a refit came
+        within the last refit_every rows: then the models keep its hyperparameters on the rows kept)."""
         keep = greedy_logdet_subset(self.data, self.models, self.config.max_data)
         self.pruned_rows += len(self.data) - len(keep)
         self.data = self.data.subset(keep)
         self.data_xy = self.data_xy[keep]
-        if self.config.refit_delay == 0:
+        recent = self._since_refit < self.config.refit_every and self._pending is None
+        if self.config.refit_delay == 0 and not recent:
             self.refit()
             return
         # The models at once on the rows kept (their hyperparameters as they are), the refit behind.
         self._adopt(lambda: DynamicsModels.with_params(self.data, self.models.params()), scale=False)
-        self._start_refit()
+        if not recent:
+            self._start_refit()
 
     # ------------------------------------------------------------ refits
 
