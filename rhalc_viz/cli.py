@@ -55,7 +55,7 @@ class Serve:
     host: str = "127.0.0.1"
     """Interface to bind; the default is reachable from this machine only."""
     port: int = 8080
-    """Port of the web app."""
+    """Port of the web app (0 = any free port)."""
     speed: float = 1.0
     """Simulated seconds per wall-clock second (0 = as fast as possible)."""
     sim: SimOptions = _SimFields(track="upenn", endless=True, quality_every=10)
@@ -140,7 +140,7 @@ class Replay:
     host: str = "127.0.0.1"
     """Interface to bind; the default is reachable from this machine only."""
     port: int = 8080
-    """Port of the web app."""
+    """Port of the web app (0 = any free port)."""
     speed: float = 1.0
     """Playback speed: simulated seconds per wall-clock second (also of the exported recording)."""
 
@@ -198,8 +198,6 @@ def _dispatch(cmd) -> None:
     if isinstance(cmd, Serve):
         config = cmd.sim.config()
         _check_track(config.track)
-        if not 0 < cmd.port < 65536:
-            raise ValueError(f"--port must be in 1..65535, got {cmd.port}")
         if cmd.speed < 0:
             raise ValueError(f"--speed must be >= 0 (0 = as fast as possible), got {cmd.speed}")
         from .viewer import check_port_free, serve
@@ -248,8 +246,6 @@ def _dispatch(cmd) -> None:
 def _replay(cmd: Replay) -> None:
     if not 1 <= len(cmd.folders) <= 2:
         raise ValueError(f"replay takes one run folder, or two to compare; got {len(cmd.folders)}")
-    if not 0 < cmd.port < 65536:
-        raise ValueError(f"--port must be in 1..65535, got {cmd.port}")
     if not cmd.speed > 0:
         raise ValueError(f"--speed must be > 0, got {cmd.speed}")
     from .sim.replay import Replay as RecordedRun

@@ -146,9 +146,9 @@ def cli(*args: str) -> subprocess.CompletedProcess:
         (["run", "--r0", "0.5"], "(--r0, --r1, --r2)"),
         (["run", "--scenario", "oed", "--dataset", "d.npz"], "--dataset only goes with --scenario race"),
         (["run", "--track", "nowhere"], "nowhere"),
-        (["serve", "--port", "70000"], "--port must be in 1..65535"),
+        (["serve", "--port", "70000"], "--port must be in 0..65535 (0 = any free port)"),
         (["serve", "--speed", "-1"], "--speed must be >= 0"),
-        (["--port", "0"], "--port must be in 1..65535"),  # serve is the default command
+        (["--port", "-1"], "--port must be in 0..65535"),  # serve is the default command
     ],
 )
 def test_bad_cli_values_give_one_clear_line_and_status_2(args, needle):

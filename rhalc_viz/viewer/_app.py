@@ -74,9 +74,7 @@ class ServedApp:
     server: viser.ViserServer | None
 
     def _check_port(self, host: str, port) -> None:
-        if not 0 <= int(port) < 65536:
-            raise ValueError(f"port must be in 0..65535 (0 = any free port), got {port}")
-        self.host, self._port = host, int(port)
+        self.host, self._port = host, check_port_number(port)
 
     @property
     def port(self) -> int:
@@ -301,8 +299,18 @@ class Cameras:
             self.aim(client)
 
 
+def check_port_number(port) -> int:
+    """The port as an int, or ValueError outside 0..65535 (0 = any free port), the one range of every
+    command and of `ViewerApp`."""
+    if isinstance(port, bool) or int(port) != port or not 0 <= port < 65536:
+        raise ValueError(f"--port must be in 0..65535 (0 = any free port), got {port}")
+    return int(port)
+
+
 def check_port_free(host: str, port: int) -> None:
-    """Fail with a clear message when (host, port) cannot be bound (viser would silently take the next)."""
+    """Fail with a clear message when (host, port) is not a port number or cannot be bound (viser
+    would silently take the next)."""
+    port = check_port_number(port)
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     with socket.socket(family, socket.SOCK_STREAM) as sock:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
