@@ -212,16 +212,19 @@ def test_a_runs_one_step_coverage_matches_a_recount_from_its_records(tmp_path, r
     x0 = sim.state.copy()
     sim.run(max_steps=30)
     counts = {g: {"1": 0, "2": 0, "n": 0} for g in ("gp_x", "gp_y", "gp_theta")}
+    put_back = False
     for r in sim.records:
         x1 = np.array([r.x, r.y, r.theta, r.v])
-        if not r.crashed:  # a crash's record holds the state the car was put back to
+        # A crash's record holds the crash point (it is written before the car is put back on the
+        # centre line), so the step after a crash starts from a state no record holds: skip it.
+        if not put_back:
             row = features_p(x0[2], x0[3] + 0.5 * DT * r.a, r.alpha)
             for g, gp, x, y in zip(counts, sim.models, (row, row, row[2:]), x1[:3] - x0[:3]):
                 z = abs(y - gp.mean(x)[0]) / math.sqrt(gp.var(x)[0] + gp.params.noise_var)
                 counts[g]["n"] += 1
                 counts[g]["1"] += z <= 1
                 counts[g]["2"] += z <= 2
-        x0 = x1
+        x0, put_back = x1, r.crashed
     got = sim.calibration_summary()["racing"]["one_step"]
     for g, c in counts.items():
         assert c["n"] == got[g]["n"] == 30

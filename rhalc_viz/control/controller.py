@@ -29,7 +29,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..car import ACCEL, STEER, CarParams, feature_speed
+from ..car import ACCEL, STEER, THETA, V, X, Y, CarParams, feature_speed
 from ..models.dynamics import GP_NAMES, DynamicsModels, random_dataset
 from ..models.gp import GPParams
 from ..models.stack import StackLinearization
@@ -192,7 +192,7 @@ class Controller:
             raise FloatingPointError("the state is not finite")
         reference = None
         if config.mode != "oed":
-            reference = track.reference(track.project(state[:2], s_hint).s, config.v_ref, config.dt, config.horizon)
+            reference = track.reference(track.project(state[[X, Y]], s_hint).s, config.v_ref, config.dt, config.horizon)
         return StepProblem(state, models, config, reference, track, s_hint,
                            {"gp": 0.0, "qp": 0.0} if timer is None else timer)
 
@@ -263,7 +263,7 @@ class Controller:
         config = problem.config
         policy = "best" if config.max_iterations is not None else config.second_start
         if policy == "auto":
-            policy = "both" if problem.state[3] < 0.5 * config.v_ref else "stalled" if config.mode == "oed" else "best"
+            policy = "both" if problem.state[V] < 0.5 * config.v_ref else "stalled" if config.mode == "oed" else "best"
         return policy
 
     def _start_inputs(self, problem: StepProblem, previous, guess):
@@ -298,15 +298,15 @@ class Controller:
         config, state, models, timer = problem.config, problem.state, problem.models, problem.timer
         dt = config.dt
         a, alpha = U[:, ACCEL], U[:, STEER]
-        v = state[3] + dt * np.concatenate([[0.0], np.cumsum(a)])
+        v = state[V] + dt * np.concatenate([[0.0], np.cumsum(a)])
         t0 = time.perf_counter()
         xa = np.column_stack([feature_speed(v[:-1], a, dt, models.input_set), alpha])
         # GP_theta's means first: the headings they give are inputs of all three GPs.
-        theta = state[2] + np.concatenate([[0.0], np.cumsum(models.gp_theta.mean(xa))])
+        theta = state[THETA] + np.concatenate([[0.0], np.cumsum(models.gp_theta.mean(xa))])
         xp = np.column_stack([np.cos(theta[:-1]), np.sin(theta[:-1]), xa])
         lin = models.stack.linearize(xp)
         timer["gp"] += time.perf_counter() - t0
-        pos = state[:2] + np.vstack([np.zeros((1, 2)), np.cumsum(lin.mean[:2].T, axis=0)])
+        pos = state[[X, Y]] + np.vstack([np.zeros((1, 2)), np.cumsum(lin.mean[:2].T, axis=0)])
         info = problem.term.value(models.stack, lin)
         if config.mode == "oed":
             cost = 0.0

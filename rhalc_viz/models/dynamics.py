@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..car import CarParams, GPInputs, feature_speed, features_p
+from ..car import ACCEL, STEER, THETA, V, CarParams, GPInputs, feature_speed, features_p
 from ..threads import one_blas_thread
 from .gp import GP, GPBounds, GPParams, se_kernel, sq_dist
 from .stack import GPStack
@@ -64,7 +64,7 @@ class Dataset:
 
     def features(self, state: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
         """The x_p row of a step from `state` (x, y, theta, v) with input `u` = (a, alpha)."""
-        return features_p(state[2], feature_speed(state[3], u[0], dt, self.input_set), u[1])
+        return features_p(state[THETA], feature_speed(state[V], u[ACCEL], dt, self.input_set), u[STEER])
 
     def append(self, xp, dx, dy, dtheta, collected: bool) -> "Dataset":
         xp = np.atleast_2d(np.asarray(xp, dtype=float))

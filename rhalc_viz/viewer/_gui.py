@@ -20,7 +20,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import Callable, Protocol
 
 import numpy as np
 import viser
@@ -28,15 +28,29 @@ import viser
 from ..files import jsonable
 from ..sim.commands import OBJECTIVES
 from ..sim.config import GAMMA_RANGE, HORIZON_RANGE, KAPPA_RANGE, MAX_ITERATIONS_RANGE, V_REF_RANGE, SimConfig
-from ..sim.loop import SPEED_RANGE, SPEEDS, speed_label
+from ..sim.loop import SPEED_RANGE, SPEEDS, SimLoop, speed_label
 from ..sim.scenarios import SCENARIO_NAMES
 from ..sim.snapshot import Snapshot
 from ..track import Track, TrackFileError, available_tracks
-from ._scene import layer_toggles
+from ._scene import SceneLayers, layer_toggles
 from ._views import LivePlots, ModelPicture, status_table
 
-if TYPE_CHECKING:
-    from ._app import ViewerApp
+
+
+class PanelHost(Protocol):
+    """What the panel needs of its app (`ViewerApp`): the server it draws on, the loop it paces, the
+    scene whose layers it toggles, the snapshots it shows and the commands it posts."""
+
+    server: viser.ViserServer
+    loop: SimLoop
+    scene: SceneLayers
+
+    def snapshot(self) -> Snapshot: ...
+
+    def post(self, name: str, value=None) -> int: ...
+
+    def report_error(self, message: str, client: viser.ClientHandle | None = None,
+                     count: str | None = "callback_errors") -> None: ...
 
 GAMMA_MAX = GAMMA_RANGE[1]
 """Upper end of the gamma input (the paper uses 0 and 10)."""
@@ -109,7 +123,7 @@ def clamp(x: float, lo: float, hi: float) -> float:
 class ControlPanel:
     """Builds the GUI on `app.server` and keeps it in step with the app's snapshots."""
 
-    def __init__(self, app: "ViewerApp") -> None:
+    def __init__(self, app: PanelHost) -> None:
         self.app = app
         server = app.server
         gui = server.gui

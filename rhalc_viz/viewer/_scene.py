@@ -164,8 +164,11 @@ class SceneLayers:
         self.layers[name].visible = bool(visible)
 
     def node_names(self) -> list[str]:
-        """Names of the scene nodes this app made (for tests and debugging)."""
-        return sorted(self.server.scene._handle_from_node_name)
+        """Names of the scene nodes these layers hold (for tests and debugging)."""
+        handles = [*self.layers.values(), self.grid, self.border_left, self.border_right, self.centre,
+                   self.start_line, self.car, self.horizon_line, self.horizon_points, self.sigma, self.reference,
+                   self.constraints, self.data, self.crashes, *self._trail]
+        return sorted(handle.name for handle in handles)
 
     # ------------------------------------------------------------------ update
 

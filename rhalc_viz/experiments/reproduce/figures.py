@@ -43,20 +43,19 @@ class _Path:
     """The crash points."""
 
     @classmethod
-    def from_rows(cls, rows: list[dict], track) -> "_Path":
-        """The row of a crash holds the state after the car was put back on the centre line; the
-        crash point itself is c(s) + lateral * n(s) from the row's s and lateral."""
+    def from_rows(cls, rows: list[dict]) -> "_Path":
+        """The row of a crash holds the crash point (it is written before the car is put back on the
+        centre line); the path breaks after it, so that no line joins it to where the car went on."""
         xs, ys, ph, crash_pts = [], [], [], []
         for r in rows:
-            if r["crashed"] == "True":
-                p = track.lift(float(r["s"]), float(r["lateral"]))
-                crash_pts.append(p)
-                xs += [p[0], np.nan]
-                ys += [p[1], np.nan]
-                ph += [r["phase"], r["phase"]]
             xs.append(float(r["x"]))
             ys.append(float(r["y"]))
             ph.append(r["phase"])
+            if r["crashed"] == "True":
+                crash_pts.append(np.array([xs[-1], ys[-1]]))
+                xs.append(np.nan)
+                ys.append(np.nan)
+                ph.append(r["phase"])
         return cls(np.array(xs), np.array(ys), ph, crash_pts)
 
 
@@ -87,7 +86,7 @@ def _panel(ax, rows: list[dict] | None, track_name: str, title: str, colour_by_p
     if not rows:
         ax.text(0.5, 0.5, "no laps on this track", transform=ax.transAxes, ha="center", va="center", color="red")
         return
-    path = _Path.from_rows(rows, track)
+    path = _Path.from_rows(rows)
     if colour_by_phase:
         _plot_by_phase(ax, path)
     else:
