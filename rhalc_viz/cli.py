@@ -145,14 +145,9 @@ class Replay:
     """Playback speed: simulated seconds per wall-clock second (also of the exported recording)."""
 
 
-Command = Union[
-    Annotated[Serve, tyro.conf.subcommand("serve")],
-    Annotated[Run, tyro.conf.subcommand("run")],
-    Annotated[Reproduce, tyro.conf.subcommand("reproduce")],
-    Annotated[Sweep, tyro.conf.subcommand("sweep")],
-    Annotated[Bench, tyro.conf.subcommand("bench")],
-    Annotated[Replay, tyro.conf.subcommand("replay")],
-]
+COMMANDS = {"serve": Serve, "run": Run, "reproduce": Reproduce, "sweep": Sweep, "bench": Bench, "replay": Replay}
+"""The subcommands, in the order of the help."""
+Command = Union[tuple(Annotated[cls, tyro.conf.subcommand(name)] for name, cls in COMMANDS.items())]
 
 
 def _fail(message: str) -> None:
@@ -168,12 +163,9 @@ def _check_track(name: str | None) -> None:
     Track.from_name(name)  # raises a TrackFileError / ValueError that names the problem
 
 
-SUBCOMMANDS = ("serve", "run", "reproduce", "sweep", "bench", "replay")
-
-
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] not in (*SUBCOMMANDS, "-h", "--help"):
+    if not argv or argv[0] not in (*COMMANDS, "-h", "--help"):
         argv.insert(0, "serve")  # `app.py --port 9000` is `app.py serve --port 9000`
     try:
         _dispatch(tyro.cli(Command, default=Serve(), args=argv, prog="rhalc-viz"))  # tyro builds (and checks) the configs

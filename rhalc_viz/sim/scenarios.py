@@ -5,11 +5,14 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal, get_args
 
+from ..control.config import Mode
+
 ScenarioName = Literal["online-al", "online-noal", "oed", "random", "race"]
 """The scenarios `make_scenario` builds (the CLI's and the app's choices)."""
 SCENARIO_NAMES: tuple[str, ...] = get_args(ScenarioName)
 """The scenario names, in the order the menus list them."""
 PhaseName = Literal["initial", "learning", "racing", "test"]
+PHASE_NAMES: tuple[str, ...] = get_args(PhaseName)
 PHASE_COLOURS: dict[str, str] = {"initial": "#5f5f5f", "learning": "#e67814", "racing": "#1e963c", "test": "#8c3cc8"}
 """Colour of each phase in every picture (grey, orange, green, purple): the app's trail, the run and
 reproduce figures."""
@@ -30,7 +33,7 @@ class Phase:
     """Number of control steps; None = until the lap ends."""
     learning: bool
     """Add the collected data to the models."""
-    mode: Literal["rhalc", "tracking", "oed"] = "tracking"
+    mode: Mode = "tracking"
     """Controller mode (`ControllerConfig.mode`); on a track gamma > 0 makes it rhalc, 0 tracking."""
     gamma: float = 0.0
     """Information weight of the controller."""

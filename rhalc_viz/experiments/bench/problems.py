@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from typing import get_args
 
 import numpy as np
 
 from ...control import Controller, ControllerConfig, Plan
+from ...control.config import Mode
 from ...models.dynamics import Dataset, DynamicsModels
 from ...models.gp import GPParams
 from ...sim.config import SimConfig
@@ -25,7 +27,7 @@ def _initial_points(scenario: str) -> int:
     """Rows a scenario collects before its learning phase."""
     return sum(p.steps for p in make_scenario(scenario).phases if p.name == "initial")
 
-MODES = ("oed", "rhalc", "tracking")
+MODES: tuple[str, ...] = tuple(sorted(get_args(Mode)))
 """The controller modes benchmarked, in the order of the rows."""
 H_CAPTURE = 5
 """Horizon of the capture runs (the other horizons start from their plans, `Problem.warm_start`)."""

@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import get_args
 
 from ...control import DEFAULT_KAPPA
+from ...control.config import Objective
 from ...sim.config import SimConfig
 from ..sweep.engine import Task
 from ..sweep.stats import GPS, METRICS  # noqa: F401  (re-exported: the tables' GPs and errors)
@@ -21,7 +23,7 @@ TABLE_I = {**{label: sc for label, sc in MODEL_TYPES.items()},
 FRESH_FIT_RESTARTS = 20
 """The Table I runs' datasets are refitted from scratch with this many fresh restarts, to compare the
 in-loop models with the best optimum the data support (fresh_fit.json beside metrics.json)."""
-ABLATION = ("logdet", "marginal", "variance", "none")
+ABLATION: tuple[str, ...] = get_args(Objective)
 """Information objectives compared on the online scenario (logdet = online-al itself)."""
 TRACKS = {"oed": ("upenn", "ucb"), "random": ("upenn", "ucb"), "online-al": ("upenn", "ucb"), "online-noal": ("upenn", "ucb")}
 """The race tracks of each scenario."""

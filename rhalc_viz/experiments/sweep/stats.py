@@ -9,6 +9,7 @@ import math
 
 from ...models.calibration import pooled
 from ...models.dynamics import GP_NAMES
+from ...sim.scenarios import PHASE_NAMES
 
 GPS = GP_NAMES
 """The three GPs, in the order of the tables' columns."""
@@ -16,7 +17,8 @@ METRICS = ("rmse", "mae")
 """The Table I errors of each GP: root mean square and maximum absolute error on the grid."""
 
 T_INTERVAL = "95 % t-interval of the mean over seeds: mean +- t(0.975, n-1) * sd / sqrt(n)"
-CALIBRATION_PHASES = ("learning", "racing", "test")
+CALIBRATION_PHASES = tuple(phase for phase in PHASE_NAMES if phase != "initial")
+"""The phases the controller drives (the initial one has no plans to grade)."""
 
 
 def fmt(x, digits: int = 3) -> str:
