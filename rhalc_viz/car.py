@@ -9,6 +9,7 @@ State s = (x, y, theta, v), input u = (a, alpha) held constant over one step of 
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Literal
 
 import numpy as np
@@ -89,12 +90,17 @@ def step(state: np.ndarray, u: np.ndarray, dt: float, params: CarParams, substep
     """Advance the car by dt with u held constant: classical RK4 over `substeps` equal substeps.
 
     The same operations as RK4 on `derivative` (tests/test_car.py checks the bits), done per state
-    component, so that one state is advanced in numpy scalars, ~8x faster than in (4,) arrays; a
-    batch of states (..., 4) works alike."""
+    component: one state is advanced in Python floats (`math`'s sin and cos, which give numpy's bits
+    here; the slip angle by numpy), ~10x faster than in numpy scalars; a batch of states (..., 4)
+    in arrays."""
     if substeps < 1:
         raise ValueError(f"substeps must be >= 1, got {substeps}")
-    x, y, theta, v = np.moveaxis(np.array(state, dtype=float), -1, 0)
-    a, alpha = np.moveaxis(np.asarray(u, dtype=float), -1, 0)
+    state, u = np.asarray(state, dtype=float), np.asarray(u, dtype=float)
+    if state.shape == (4,) and u.shape == (2,):
+        return np.array(_step1(*state.tolist(), float(u[ACCEL]), float(slip_angle(u[STEER], params)), dt,
+                               params.l_r, substeps))
+    x, y, theta, v = np.moveaxis(np.array(state), -1, 0)
+    a, alpha = np.moveaxis(u, -1, 0)
     beta = slip_angle(alpha, params)
     h = dt / substeps
     for _ in range(substeps):
@@ -105,6 +111,25 @@ def step(state: np.ndarray, u: np.ndarray, dt: float, params: CarParams, substep
         x, y, theta, v = (c + h / 6.0 * (r1 + 2.0 * r2 + 2.0 * r3 + r4)
                           for c, r1, r2, r3, r4 in zip((x, y, theta, v), k1, k2, k3, k4))
     return np.stack(np.broadcast_arrays(x, y, theta, v), axis=-1)
+
+
+def _step1(x: float, y: float, theta: float, v: float, a: float, beta: float, dt: float, l_r: float,
+           substeps: int) -> tuple[float, float, float, float]:
+    """`step` of one state in floats, operation for operation as `_rates` and the RK4 stages there."""
+    h = dt / substeps
+    turn = math.sin(beta)
+
+    def rates(theta_: float, v_: float) -> tuple[float, float, float]:
+        return v_ * math.cos(theta_ + beta), v_ * math.sin(theta_ + beta), v_ / l_r * turn
+
+    for _ in range(substeps):
+        k1 = rates(theta, v)
+        k2 = rates(theta + 0.5 * h * k1[2], v + 0.5 * h * a)
+        k3 = rates(theta + 0.5 * h * k2[2], v + 0.5 * h * a)
+        k4 = rates(theta + h * k3[2], v + h * a)
+        x, y, theta, v = (c + h / 6.0 * (r1 + 2.0 * r2 + 2.0 * r3 + r4)
+                          for c, r1, r2, r3, r4 in zip((x, y, theta, v), (*k1, a), (*k2, a), (*k3, a), (*k4, a)))
+    return x, y, theta, v
 
 
 GPInputs = Literal["mid-speed", "paper"]
