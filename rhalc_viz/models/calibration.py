@@ -50,6 +50,13 @@ class Coverage:
         self.inside += squared <= np.square(LEVELS)
         self.sum_sq += squared
 
+    def added(self, squared: float) -> "Coverage":
+        """A copy that has counted one more error (this one may be shared, e.g. by a snapshot)."""
+        new = Coverage.__new__(Coverage)
+        new.dim, new.n, new.inside, new.sum_sq = self.dim, self.n, self.inside.copy(), self.sum_sq
+        new.add(squared)
+        return new
+
     def to_dict(self) -> dict:
         """{"n", "inside": {k: count}, "coverage": {k: share}, "expected": {k: share}, "mean_sq"};
         mean_sq is the mean squared standardised error, `dim` when calibrated."""

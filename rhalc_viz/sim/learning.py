@@ -10,7 +10,6 @@ changed in place, so a snapshot can share it.
 from __future__ import annotations
 
 import concurrent.futures
-import copy
 import dataclasses
 import functools
 import math
@@ -52,13 +51,6 @@ class PhaseCalibration:
         """{"one_step": {gp: coverage}, "horizon": {k: coverage}} (`Coverage.to_dict`)."""
         return {"one_step": {name: c.to_dict() for name, c in self.one_step.items()},
                 "horizon": {str(k): c.to_dict() for k, c in sorted(self.horizon.items())}}
-
-
-def _added(coverage: Coverage, squared: float) -> Coverage:
-    """A copy of `coverage` that has counted one more error (the original may be in a snapshot)."""
-    new = copy.deepcopy(coverage)
-    new.add(squared)
-    return new
 
 
 class Learner:
@@ -107,14 +99,14 @@ class Learner:
         squared = one_step_squared(self.models, xp, observed)
         for (name, sq), scale, estimate in zip(squared.items(), self.variance_scale, self._scale_estimates):
             estimate.add(sq * scale)
-        one_step = {name: _added(cal.one_step[name], sq) for name, sq in squared.items()}
+        one_step = {name: cal.one_step[name].added(sq) for name, sq in squared.items()}
         if self.config.recalibrate:
             self._rescale([e.value for e in self._scale_estimates])
         horizon = cal.horizon
         if plan is not None and plan.position_cov is not None and plan.status != "fallback":
             horizon = dict(horizon)
             for k, sq in enumerate(self._horizon_errors(x0, plan), 1):
-                horizon[k] = _added(horizon.get(k) or Coverage(2), float(sq))
+                horizon[k] = (horizon.get(k) or Coverage(2)).added(float(sq))
         self.calibration = {**self.calibration, phase: PhaseCalibration(one_step, horizon)}
 
     def _horizon_errors(self, x0: np.ndarray, plan: Plan) -> np.ndarray:
