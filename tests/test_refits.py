@@ -168,3 +168,29 @@ def test_refits_come_at_a_growing_interval_and_try_fresh_starts_only_early(monke
     assert [n for n, _, _ in fits] == rows
     assert [restarts for _, restarts, _ in fits] == [3 if n < 100 else 0 for n in rows]
     assert [warm for _, _, warm in fits] == [False] + [True] * (len(rows) - 1)
+
+
+def test_at_the_data_cap_a_refit_and_a_pruning_do_not_both_refit(monkeypatch):
+    """With refit_fraction 0.1 and max_data 100 a refit falls due at 110 rows, the row before the
+    pruning (past 110): that pruning keeps the refit's hyperparameters on the rows kept, so refits
+    stay refit_fraction * N apart, and at every step the models hold exactly the data."""
+    fit, fits = DynamicsModels.fit, []
+
+    def recording_fit(data, **kwargs):
+        fits.append(len(data))
+        return fit(data, **kwargs)
+
+    monkeypatch.setattr(DynamicsModels, "fit", staticmethod(recording_fit))
+    sim = Simulation(dataclasses.replace(CONFIG, steps=130, refit_delay=0, max_data=100))
+    pruned_at = []
+    for _ in range(180):
+        before = sim.learner.pruned_rows
+        sim.step()
+        if sim.learner.pruned_rows > before:
+            pruned_at.append(sim.step_index)
+        if sim.learner.models is not None:
+            assert sim.learner.models.n_data == len(sim.learner.data)
+    assert len(pruned_at) >= 2
+    assert fits[:6] == [50, 60, 70, 80, 90, 100]
+    assert fits[6:] == [110] * (len(fits) - 6)  # at the cap the data stay at 110 rows when refitted
+    assert len(fits) - 6 == len(pruned_at)  # one refit per pruning, not two
