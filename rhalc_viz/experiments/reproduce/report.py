@@ -2,17 +2,9 @@
 
 from __future__ import annotations
 
-from ..sweep.stats import fmt
+from ..sweep.stats import cell_text, fmt, table_text
 from .specs import GPS, METRICS
 from .table import PAPER_TABLE_I, SCP_PHASES
-
-
-def _cell(s: dict, digits: int = 3) -> str:
-    if s["mean"] is None:
-        return "—"
-    if s["lo"] is None:
-        return fmt(s["mean"], digits)
-    return f"{fmt(s['mean'], digits)} [{fmt(s['lo'], digits)}, {fmt(s['hi'], digits)}]"
 
 
 def _n(block: dict) -> int:
@@ -34,7 +26,7 @@ def _quality_rows(blocks: dict, paper: dict | None) -> list[str]:
     head = "| model | source | GP_x RMSE | GP_x MAE | GP_y RMSE | GP_y MAE | GP_θ RMSE | GP_θ MAE |"
     rows = [head, "|" + "---|" * 8]
     for label, block in blocks.items():
-        cells = [_cell(block[gp][m]) for gp in GPS for m in METRICS]
+        cells = [cell_text(block[gp][m]) for gp in GPS for m in METRICS]
         rows.append(f"| {label} | ours (n = {_n(block)}) | " + " | ".join(cells) + " |")
         if paper is not None and label in paper:
             rows.append(f"| {label} | paper | " + " | ".join(f"{v:.3f}" for v in paper[label]) + " |")
@@ -183,7 +175,7 @@ def _kappa_section(t: dict) -> list[str]:
                 sf, q = e[arm]["safety"], e[arm]["quality"]
                 add(f"| {track} | {key} | {arm} | {sf['runs_with_crash']}/{sf['runs']} | {sf['crashes']} | "
                     f"{sf['steps_body_outside']} | {fmt(sf['min_clearance_median'])} / {fmt(sf['min_clearance_min'])} | "
-                    + " | ".join(_cell(q[gp]["rmse"]) for gp in GPS)
+                    + " | ".join(cell_text(q[gp]["rmse"]) for gp in GPS)
                     + f" | {fmt(e[arm]['learning_ms_median'], 1)} | {fmt(e[arm]['learning_iterations_median'], 0)} |")
     add("")
     for track, by_kappa in t["kappa_ablation"].items():
@@ -243,7 +235,7 @@ def _missing_section(t: dict) -> list[str]:
         add("| scenario | variant | seed | reason |")
         add("|---|---|---|---|")
         for m in t["missing"]:
-            reason = str(m["reason"]).replace("|", "\\|").replace("\n", " ")
+            reason = table_text(m["reason"])
             add(f"| {m['scenario']} | {m['objective']}, kappa {m['kappa']:g}{', ' + m['track'] if m['track'] else ''} "
                 f"| {m['seed']} | {reason} |")
         add("")

@@ -4,18 +4,9 @@ race laps) against its baseline, then every metric of sweep.json except the cali
 from __future__ import annotations
 
 from .grid import value_text
-from .stats import GPS, fmt
+from .stats import GPS, cell_text, fmt, table_text
 
 HEADLINE_SCP = ("scp.learning.step_ms_median", "scp.learning.iterations_median")
-
-
-def cell_text(s: dict | None, digits: int = 3) -> str:
-    """mean [lo, hi], or the mean alone with one seed, or '—'."""
-    if s is None or s["mean"] is None:
-        return "—"
-    if s["lo"] is None:
-        return fmt(s["mean"], digits)
-    return f"{fmt(s['mean'], digits)} [{fmt(s['lo'], digits)}, {fmt(s['hi'], digits)}]"
 
 
 def _settings(t: dict, cell: dict) -> str:
@@ -86,7 +77,7 @@ def _missing_section(t: dict) -> list[str]:
     if not t["missing"]:
         return []
     rows = ["## Missing runs\n", "| cell | seed | reason |", "|---|---|---|"]
-    rows += [f"| {m['cell']} | {m['seed']} | {m['reason']} |" for m in t["missing"]]
+    rows += [f"| {m['cell']} | {m['seed']} | {table_text(m['reason'])} |" for m in t["missing"]]
     return rows + [""]
 
 

@@ -26,6 +26,20 @@ def fmt(x, digits: int = 3) -> str:
     return "—" if x is None else f"{x:.{digits}f}"
 
 
+def cell_text(s: dict | None, digits: int = 3) -> str:
+    """A `t_interval` as a table cell: mean [lo, hi], or the mean alone with one seed, or '—'."""
+    if s is None or s["mean"] is None:
+        return "—"
+    if s["lo"] is None:
+        return fmt(s["mean"], digits)
+    return f"{fmt(s['mean'], digits)} [{fmt(s['lo'], digits)}, {fmt(s['hi'], digits)}]"
+
+
+def table_text(text) -> str:
+    """Any text as one markdown table cell: '|' escaped, line breaks as spaces."""
+    return str(text).replace("|", "\\|").replace("\n", " ")
+
+
 def t_interval(values) -> dict:
     """{"mean", "lo", "hi"}: the 95 % t-interval of the mean of the non-missing values
     (lo = hi = None with fewer than two values; all None with none)."""
