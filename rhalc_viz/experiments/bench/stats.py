@@ -9,6 +9,7 @@ import math
 import numpy as np
 
 from ...control import DEFAULT_KAPPA
+from ..sweep.stats import percentile
 from .scp import KAPPA_SOLVER
 
 ROW_KEYS = (
@@ -61,13 +62,11 @@ def _num(v) -> float | None:
 
 
 def _median(x) -> float | None:
-    x = [v for v in x if v is not None and np.isfinite(v)]
-    return float(np.median(x)) if x else None
+    return percentile(x, 50)
 
 
 def _p90(x) -> float | None:
-    x = [v for v in x if v is not None and np.isfinite(v)]
-    return float(np.percentile(x, 90)) if x else None
+    return percentile(x, 90)
 
 
 def _relative_to_native(recs: list[Record], native_phi: dict[int, float], gap) -> list[float]:

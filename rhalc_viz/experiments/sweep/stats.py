@@ -57,9 +57,11 @@ def t_interval(values) -> dict:
     return {"mean": mean, "lo": mean - half, "hi": mean + half}
 
 
-def percentile(xs: list[float], q: float) -> float | None:
+def percentile(xs, q: float) -> float | None:
+    """The q-th percentile of the finite values of xs (None and NaN left out); None without any."""
     import numpy as np
 
+    xs = [float(x) for x in xs if x is not None and math.isfinite(float(x))]
     return float(np.percentile(xs, q)) if xs else None
 
 
