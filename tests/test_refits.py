@@ -151,7 +151,8 @@ def test_pruning_with_a_pending_refit_keeps_the_models_on_the_data():
 
 def test_refits_come_at_a_growing_interval_and_try_fresh_starts_only_early(monkeypatch):
     """Refits every max(refit_every, refit_fraction * N) rows; fresh starts besides the warm one
-    only while the data are below twice the first fit's rows (`learning.FRESH_UNTIL`)."""
+    only while the data are below twice the first fit's rows (`learning.FRESH_UNTIL`), and at the
+    end of learning."""
     fit, fits = DynamicsModels.fit, []
 
     def recording_fit(data, **kwargs):
@@ -165,9 +166,10 @@ def test_refits_come_at_a_growing_interval_and_try_fresh_starts_only_early(monke
     while rows[-1] + max(10, -(-rows[-1] // 4)) <= 50 + config.steps:
         rows.append(rows[-1] + max(10, -(-rows[-1] // 4)))
     assert rows == [50, 63, 79, 99, 124, 155]
-    assert [n for n, _, _ in fits] == rows
-    assert [restarts for _, restarts, _ in fits] == [3 if n < 100 else 0 for n in rows]
-    assert [warm for _, _, warm in fits] == [False] + [True] * (len(rows) - 1)
+    end = 50 + config.steps  # the end of learning refits once more, with the fresh starts
+    assert [n for n, _, _ in fits] == rows + [end]
+    assert [restarts for _, restarts, _ in fits] == [3 if n < 100 else 0 for n in rows] + [3]
+    assert [warm for _, _, warm in fits] == [False] + [True] * len(rows)
 
 
 def test_at_the_data_cap_a_refit_and_a_pruning_do_not_both_refit(monkeypatch):
@@ -183,7 +185,7 @@ def test_at_the_data_cap_a_refit_and_a_pruning_do_not_both_refit(monkeypatch):
     monkeypatch.setattr(DynamicsModels, "fit", staticmethod(recording_fit))
     sim = Simulation(dataclasses.replace(CONFIG, steps=130, refit_delay=0, max_data=100))
     pruned_at = []
-    for _ in range(180):
+    for _ in range(50 + 130 - 1):  # to the last learning step (the end of learning refits once more)
         before = sim.learner.pruned_rows
         sim.step()
         if sim.learner.pruned_rows > before:

@@ -1,4 +1,4 @@
-"""One headless run: a scenario in, four files (and the replay) out (pure: config in, files out)."""
+"""One headless run: a scenario in, its result files out (pure: config in, files out)."""
 
 from __future__ import annotations
 
@@ -73,6 +73,50 @@ def write_trajectory_csv(records: list[StepRecord], path: Path) -> None:
         f.write(buf.getvalue())
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class TrajectoryPath:
+    """A run's path on one track, coloured by phase in the figures of `run` and `reproduce`."""
+
+    x: np.ndarray
+    y: np.ndarray
+    phase: list[str]
+    crashes: np.ndarray
+    """(K, 2) crash points."""
+
+    @classmethod
+    def from_steps(cls, x, y, phase, crashed) -> "TrajectoryPath":
+        """From the per-step columns. The row of a crash holds the crash point (it is recorded before
+        the car is put back on the centre line); the path breaks (NaN) after it, so that no line joins
+        it to where the car went on."""
+        xs, ys, ph, crash_pts = [], [], [], []
+        for xi, yi, name, hit in zip(x, y, phase, crashed):
+            xs.append(float(xi))
+            ys.append(float(yi))
+            ph.append(name)
+            if hit:
+                crash_pts.append((xs[-1], ys[-1]))
+                xs.append(np.nan)
+                ys.append(np.nan)
+                ph.append(name)
+        return cls(np.array(xs), np.array(ys), ph, np.array(crash_pts).reshape(-1, 2))
+
+    def plot(self, ax, colour_by_phase: bool = True) -> None:
+        """The path (each phase in its colour, joined to the next phase's first point, or one colour)
+        and the crashes as crosses."""
+        if colour_by_phase:
+            for name in dict.fromkeys(self.phase):
+                mask = np.array([p == name for p in self.phase])
+                ext = mask.copy()
+                ext[1:] |= mask[:-1]
+                ax.plot(np.where(ext, self.x, np.nan), np.where(ext, self.y, np.nan),
+                        color=PHASE_COLOURS.get(name, "C0"), lw=1.3, label=name)
+        else:
+            ax.plot(self.x, self.y, color="#1f77b4", lw=1.3, label="car")
+        if len(self.crashes):
+            ax.plot(self.crashes[:, 0], self.crashes[:, 1], "x", color="black", ms=9, mew=2,
+                    label=f"crash ({len(self.crashes)})")
+
+
 def plot_trajectory(sim: Simulation, path: Path) -> None:
     """The paper-style picture: one panel per track (or free area), path coloured by phase."""
     import matplotlib
@@ -87,13 +131,8 @@ def plot_trajectory(sim: Simulation, path: Path) -> None:
         track = sim.track_named(name) if name != "free-area" else None
         draw_track(ax, track)
         rows = [r for r in records if r.track == name]
-        for phase, colour in PHASE_COLOURS.items():
-            pts = np.array([(r.x, r.y) if r.phase == phase else (np.nan, np.nan) for r in rows])
-            if pts.size and np.isfinite(pts).any():
-                ax.plot(pts[:, 0], pts[:, 1], color=colour, lw=1.4, label=phase)
-        crashes = np.array([(r.x, r.y) for r in rows if r.crashed]).reshape(-1, 2)
-        if len(crashes):
-            ax.plot(crashes[:, 0], crashes[:, 1], "kx", ms=9, mew=2, label="crash")
+        TrajectoryPath.from_steps([r.x for r in rows], [r.y for r in rows], [r.phase for r in rows],
+                                  [r.crashed for r in rows]).plot(ax)
         # a track file's name, not its path, so that the title fits
         ax.set_title(f"{sim.config.scenario}, seed {sim.config.seed}: {name if track is None else track.name}")
         ax.set_aspect("equal")

@@ -28,10 +28,12 @@ RESCALE_TOLERANCE = 0.05
 """The models take new variance scales only when one moved by more than this fraction."""
 FRESH_UNTIL = 2.0
 """A refit tries fresh hyperparameter starts (`FIT_RESTARTS`) besides the warm one only while the
-data have fewer than this many times the rows of the models' first fit; later the warm start alone,
-a quarter of the cost. In 540 in-loop refits (online AL, seeds 0-8, upenn and ucb, a first fit on the
-50 rows of the random driver) a fresh start found a better optimum only at 60 and 70 rows
-(docs/modelling.md, "Hyperparameter fits")."""
+data have fewer than this many times the rows of the models' first fit, and once more at the end of
+a learning phase (`Learner.end_learning`); the refits between take the warm start alone, a quarter
+of the cost. In 540 in-loop refits (online AL, seeds 0-8, upenn and ucb, a first fit on the 50 rows
+of the random driver) a fresh start found a better optimum only at 60 and 70 rows; without the
+refit at the end, 5 of the 360 final (dataset, GP) models of reproduce's Table I were over 10 % worse
+than a fresh fit (docs/modelling.md, "Hyperparameter fits")."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,6 +80,8 @@ class Learner:
         self._since_refit = 0
         self._first_fit_rows = 0
         """Rows of the models' first fit (`FRESH_UNTIL`)."""
+        self._last_fresh = False
+        """Whether the last refit had the fresh starts."""
         self._pending: _PendingRefit | None = None
         if config.dataset is not None:
             self.data = Dataset.load(config.dataset)
@@ -85,7 +89,7 @@ class Learner:
             if len(self.data) < 3:
                 raise ValueError(f"{config.dataset}: only {len(self.data)} rows; a model needs at least 3")
             self.models = DynamicsModels.fit(self.data, seed=config.seed, car=car)
-            self._first_fit_rows = len(self.data)
+            self._first_fit_rows, self._last_fresh = len(self.data), True
 
     # ------------------------------------------------------------ grading the models
 
@@ -205,6 +209,14 @@ class Learner:
         if self._pending is not None:
             self._take_over()
 
+    def end_learning(self) -> None:
+        """A learning phase ended: take a pending refit over, then refit once more with the fresh
+        starts unless the last refit had them on the same rows, so that the models a learning phase
+        hands on are at the best optimum the data support (`FRESH_UNTIL`), for one refit per phase."""
+        self.finish_pending()
+        if self.models is not None and not (self._since_refit == 0 and self._last_fresh):
+            self.refit(fresh=True)
+
     def drop_pending(self) -> None:
         """Forget the pending refit (a reset, learning switched off); the models stay as they are."""
         if self._pending is not None:
@@ -214,21 +226,25 @@ class Learner:
     def _fit_seed(self, data: Dataset) -> int:
         return self.config.seed * 7919 + len(data)
 
-    def _restarts(self, data: Dataset) -> int:
-        """Fresh starts of a refit on `data` (`FRESH_UNTIL`); the first fit sets the rows it counts from."""
+    def _restarts(self, data: Dataset, fresh: bool = False) -> int:
+        """Fresh starts of a refit on `data` (`FRESH_UNTIL`, or `fresh`); the first fit sets the rows
+        it counts from."""
         if self.models is None:
             self._first_fit_rows = len(data)
-        return FIT_RESTARTS if len(data) < FRESH_UNTIL * self._first_fit_rows else 0
+        restarts = FIT_RESTARTS if fresh or len(data) < FRESH_UNTIL * self._first_fit_rows else 0
+        self._last_fresh = restarts > 0
+        return restarts
 
-    def refit(self) -> None:
-        """Fit the hyperparameters afresh (warm-started from the current ones) and condition on all
-        data, at once (a pending refit is dropped)."""
+    def refit(self, fresh: bool = False) -> None:
+        """Fit the hyperparameters afresh (warm-started from the current ones; with the fresh starts
+        while the data are new, or with `fresh`) and condition on all data, at once (a pending refit
+        is dropped)."""
         self.drop_pending()
         self._since_refit = 0
         if len(self.data) < 3:
             raise ValueError("not enough data to fit the models (need at least 3 rows)")
         data, init = self.data, self.models
-        restarts = self._restarts(data)
+        restarts = self._restarts(data, fresh)
         self._adopt(lambda: DynamicsModels.fit(data, init=init, restarts=restarts, seed=self._fit_seed(data),
                                                car=self.car))
 

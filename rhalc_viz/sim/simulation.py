@@ -216,7 +216,8 @@ class Simulation:
         """Close the current phase and start the next one (or finish)."""
         if self.phase_index >= 0:
             self._close_phase()
-            self.learner.finish_pending()
+            if self.learning:
+                self.learner.end_learning()
         if self.phase_index + 1 >= len(self.scenario.phases):
             if self.config.endless:
                 self._start_phase(self.phase, fresh=True)

@@ -7,10 +7,9 @@ import csv
 import dataclasses
 from pathlib import Path
 
-import numpy as np
 
 from ...track import Track
-from ..run import draw_track, save_figure
+from ..run import TrajectoryPath, draw_track, save_figure
 from ..sweep.engine import load_metrics
 from .specs import GPS, MODEL_TYPES
 
@@ -32,45 +31,6 @@ def read_trajectory(path: Path) -> list[dict] | None:
         return None
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class _Path:
-    """A run's path on one track, broken (NaN) at every crash."""
-
-    x: np.ndarray
-    y: np.ndarray
-    phase: list[str]
-    crashes: list
-    """The crash points."""
-
-    @classmethod
-    def from_rows(cls, rows: list[dict]) -> "_Path":
-        """The row of a crash holds the crash point (it is written before the car is put back on the
-        centre line); the path breaks after it, so that no line joins it to where the car went on."""
-        xs, ys, ph, crash_pts = [], [], [], []
-        for r in rows:
-            xs.append(float(r["x"]))
-            ys.append(float(r["y"]))
-            ph.append(r["phase"])
-            if r["crashed"] == "True":
-                crash_pts.append(np.array([xs[-1], ys[-1]]))
-                xs.append(np.nan)
-                ys.append(np.nan)
-                ph.append(r["phase"])
-        return cls(np.array(xs), np.array(ys), ph, crash_pts)
-
-
-def _plot_by_phase(ax, path: _Path) -> None:
-    from ...sim.scenarios import PHASE_COLOURS
-
-    for name in dict.fromkeys(path.phase):
-        # each phase's points plus the first point of the next phase, so the path stays joined
-        mask = np.array([p == name for p in path.phase])
-        ext = mask.copy()
-        ext[1:] |= mask[:-1]
-        px, py = np.where(ext, path.x, np.nan), np.where(ext, path.y, np.nan)
-        ax.plot(px, py, color=PHASE_COLOURS.get(name, "C0"), lw=1.3, label=name)
-
-
 def _panel(ax, rows: list[dict] | None, track_name: str, title: str, colour_by_phase: bool, phases=None,
            stalled: bool = False) -> None:
     track = Track.from_name(track_name)
@@ -86,14 +46,9 @@ def _panel(ax, rows: list[dict] | None, track_name: str, title: str, colour_by_p
     if not rows:
         ax.text(0.5, 0.5, "no laps on this track", transform=ax.transAxes, ha="center", va="center", color="red")
         return
-    path = _Path.from_rows(rows)
-    if colour_by_phase:
-        _plot_by_phase(ax, path)
-    else:
-        ax.plot(path.x, path.y, color="#1f77b4", lw=1.3, label="car")
-    if path.crashes:
-        c = np.array(path.crashes)
-        ax.plot(c[:, 0], c[:, 1], "x", color="black", ms=9, mew=2, label=f"crash ({len(c)})")
+    path = TrajectoryPath.from_steps([r["x"] for r in rows], [r["y"] for r in rows], [r["phase"] for r in rows],
+                                     [r["crashed"] == "True" for r in rows])  # csv's text of a bool
+    path.plot(ax, colour_by_phase)
     if stalled:
         ax.plot(path.x[-1], path.y[-1], "s", color="#ff7f0e", ms=8, mfc="none", mew=2, label="end (lap not finished)")
     ax.plot([], [], color="#bbbbbb", ls="--", lw=0.8, label="reference (centre line)")
