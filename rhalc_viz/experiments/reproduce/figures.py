@@ -7,7 +7,6 @@ import csv
 import dataclasses
 from pathlib import Path
 
-
 from ...track import Track
 from ..run import TrajectoryPath, draw_track, save_figure
 from ..sweep.engine import load_metrics
