@@ -315,8 +315,8 @@ def test_compare_shows_two_cars(crash_run, second_run, browser):
     app = ReplayApp([a, b], port=0).start()
     try:
         with _page(browser, app.url) as page:
-            names = set(app.scenes[0].node_names())
-            assert {"/car/body", "/b/car/body", "/b/track/left", "/b/trail"} <= names
+            first, second = (set(scene.node_names()) for scene in app.scenes)
+            assert "/car/body" in first and {"/b/car/body", "/b/track/left", "/b/trail"} <= second
             i = min(a.n, b.n) - 5
             app.seek(i)
             wait_for(lambda: app.drawn == i, what="both runs drawn")
