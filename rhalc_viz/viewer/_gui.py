@@ -36,7 +36,6 @@ from ._scene import SceneLayers, layer_toggles
 from ._views import LivePlots, ModelPicture, status_table
 
 
-
 class PanelHost(Protocol):
     """What the panel needs of its app (`ViewerApp`): the server it draws on, the loop it paces, the
     scene whose layers it toggles, the snapshots it shows and the commands it posts."""
@@ -51,6 +50,7 @@ class PanelHost(Protocol):
 
     def report_error(self, message: str, client: viser.ClientHandle | None = None,
                      count: str | None = "callback_errors") -> None: ...
+
 
 GAMMA_MAX = GAMMA_RANGE[1]
 """Upper end of the gamma input (the paper uses 0 and 10)."""
