@@ -5,7 +5,8 @@ Chromium, and reports the time to the first frame, the simulation's speed (steps
 second, as a multiple of real time at dt = 0.2 s) per phase, the wall-clock interval between
 control steps per phase (p50, p99, max), and the server's resident memory over the run.
 
-    python scripts/viewer_bench.py --speed 1 --seconds 60 --refit-delay 10    # the 1x intervals
+    python scripts/viewer_bench.py --seconds 120 --steps 3000          # learning up to the data cap, flat out
+    python scripts/viewer_bench.py --speed 1 --seconds 80 --steps 1000  # the intervals at 1x (docs/speed.md)
 """
 
 from __future__ import annotations
