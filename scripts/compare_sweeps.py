@@ -14,7 +14,8 @@ import argparse
 import json
 from pathlib import Path
 
-from rhalc_viz.experiments.sweep.stats import GPS, METRICS, quality_value, safety_block, t_interval
+from rhalc_viz.experiments.sweep.stats import GPS, METRICS, safety_block
+from rhalc_viz.experiments.sweep.table import metric_block, versus
 
 TOLERANCE = 0.25
 """The paired difference's interval must lie within this fraction of the before mean."""
@@ -39,20 +40,20 @@ def main() -> None:
         print(f"{cell}: {len(keys)} paired seeds")
         print(f"  {'GP':8s} {'error':5s} {'before':>8s} {'after':>8s}  paired difference [95 %]       "
               f"within {TOLERANCE:.0%}  after lower")
+        before_block = metric_block([before[k] for k in keys])
+        after_block = metric_block([after[k] for k in keys])
+        differences = versus(after_block, before_block)
         for gp in GPS:
             for metric in METRICS:
-                a = [quality_value(before[k], gp, metric) for k in keys]
-                b = [quality_value(after[k], gp, metric) for k in keys]
-                pairs = [(x, y) for x, y in zip(a, b) if x is not None and y is not None]
-                mean = t_interval([x for x, _ in pairs])["mean"]
-                d = t_interval([y - x for x, y in pairs])
-                if mean is None or d["lo"] is None:
+                name = f"model_quality.{gp}.{metric}"
+                mean, d = before_block[name]["mean"], differences[name]
+                if mean is None or d["diff"]["lo"] is None:
                     continue
-                within = max(abs(d["lo"]), abs(d["hi"])) <= TOLERANCE * mean
-                lower = sum(y < x for x, y in pairs) / len(pairs)
-                print(f"  {gp:8s} {metric:5s} {mean:8.4f} {t_interval([y for _, y in pairs])['mean']:8.4f}  "
-                      f"{d['mean']:+.4f} [{d['lo']:+.4f}, {d['hi']:+.4f}]  {'yes' if within else 'NO':>9s}  "
-                      f"{lower:10.2f}")
+                lo, hi = d["diff"]["lo"], d["diff"]["hi"]
+                within = max(abs(lo), abs(hi)) <= TOLERANCE * mean
+                print(f"  {gp:8s} {metric:5s} {mean:8.4f} {after_block[name]['mean']:8.4f}  "
+                      f"{d['diff']['mean']:+.4f} [{lo:+.4f}, {hi:+.4f}]  {'yes' if within else 'NO':>9s}  "
+                      f"{d['lower'] / d['pairs']:10.2f}")
         for name, ms in (("before", before), ("after", after)):
             s = safety_block([ms[k] for k in keys])
             print(f"  {name}: learning runs with a crash {s['runs_with_crash']}/{s['runs']}")
