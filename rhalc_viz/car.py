@@ -99,7 +99,7 @@ def step(state: np.ndarray, u: np.ndarray, dt: float, params: CarParams, substep
     if state.shape == (4,) and u.shape == (2,):
         return np.array(_step1(*state.tolist(), float(u[ACCEL]), float(slip_angle(u[STEER], params)), dt,
                                params.l_r, substeps))
-    x, y, theta, v = np.moveaxis(np.array(state), -1, 0)
+    x, y, theta, v = np.moveaxis(state, -1, 0)
     a, alpha = np.moveaxis(u, -1, 0)
     beta = slip_angle(alpha, params)
     h = dt / substeps

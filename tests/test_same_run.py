@@ -4,7 +4,6 @@ beside it) and a `sweep` cell give the same trajectory to the last digit written
 from __future__ import annotations
 
 import csv
-import time
 from pathlib import Path
 
 from rhalc_viz.experiments import sweep as S
@@ -40,7 +39,6 @@ def test_run_the_app_and_a_sweep_give_the_same_trajectory(tmp_path):
     app = ViewerApp(config, port=0, speed=0).start()
     try:
         wait_for(lambda: app.snapshot().done, timeout=120, what="the app's run to end")
-        time.sleep(0.2)  # a render or two after the end
         records = app.snapshot().records
     finally:
         app.stop()

@@ -13,6 +13,7 @@ Two checks, counted per phase of a run (`Simulation`):
 from __future__ import annotations
 
 import collections
+import copy
 import math
 
 import numpy as np
@@ -52,8 +53,8 @@ class Coverage:
 
     def added(self, squared: float) -> "Coverage":
         """A copy that has counted one more error (this one may be shared, e.g. by a snapshot)."""
-        new = Coverage.__new__(Coverage)
-        new.dim, new.n, new.inside, new.sum_sq = self.dim, self.n, self.inside.copy(), self.sum_sq
+        new = copy.copy(self)
+        new.inside = self.inside.copy()
         new.add(squared)
         return new
 

@@ -88,8 +88,7 @@ class Learner:
             self.data_xy = np.full((len(self.data), 2), math.nan)
             if len(self.data) < 3:
                 raise ValueError(f"{config.dataset}: only {len(self.data)} rows; a model needs at least 3")
-            self.models = DynamicsModels.fit(self.data, seed=config.seed, car=car)
-            self._first_fit_rows, self._last_fresh = len(self.data), True
+            self.models = DynamicsModels.fit(self.data, restarts=self._restarts(self.data), seed=config.seed, car=car)
 
     # ------------------------------------------------------------ grading the models
 
