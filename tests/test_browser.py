@@ -83,13 +83,13 @@ def test_gamma_typed_in_the_browser_reaches_the_controller(app, page):
     box = page.get_by_label("gamma", exact=True)
     box.fill("2.5")
     box.press("Tab")
-    wait_for(lambda: app.panel.gamma.value == 2.5, what="the server to get gamma")
+    wait_for(lambda: app.panel.inputs["gamma"].value == 2.5, what="the server to get gamma")
     time.sleep(0.3)  # viser runs the callback (which posts) on its thread pool
     assert app.sim.controller_config().gamma != 2.5  # not before the next step
     step = app.snapshot().step
     click_run(page, "Step")
     wait_for(lambda: app.snapshot().step == step + 1, what="one step")
-    assert app.snapshot().gamma == 2.5
+    assert app.snapshot().settings.gamma == 2.5
     assert app.sim.controller_config().gamma == 2.5
 
 
@@ -115,9 +115,9 @@ def test_unchecking_learning_stops_the_data(app, page):
     wait_for(lambda: app.snapshot().run == run + 1, what="the reset")
     click_run(page, "Play")
     wait_for(lambda: not app.loop.paused, what="the Play click")
-    assert app.snapshot().phase == "initial" and app.snapshot().learning
+    assert app.snapshot().phase == "initial" and app.snapshot().settings.learning
     page.get_by_label("learning", exact=True).uncheck()
-    wait_for(lambda: not app.snapshot().learning, what="learning off in the simulation")
+    wait_for(lambda: not app.snapshot().settings.learning, what="learning off in the simulation")
     n, step = app.snapshot().n_data, app.snapshot().step
     wait_for(lambda: app.snapshot().step >= step + 10, what="ten more steps")
     assert app.snapshot().n_data == n
@@ -138,7 +138,7 @@ def test_scene_has_the_track_and_the_car(app, page):
 
 
 def test_reload_reconnects(app, page):
-    app.panel.gamma.value = 0.75  # as if set from another tab
+    app.panel.inputs["gamma"].value = 0.75  # as if set from another tab
     page.reload()
     box = page.get_by_label("gamma", exact=True)
     box.wait_for(timeout=20000)

@@ -4,7 +4,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rhalc_viz.models import gp as _gp
 from rhalc_viz.models.gp import (
     GP,
     GPBounds,

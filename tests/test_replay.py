@@ -96,8 +96,8 @@ def test_frames_are_the_live_snapshots_pruning_included(tmp_path, rng):
         assert frame.n_data == snap.n_data and np.array_equal(frame.data.xp, snap.data.xp)
         assert np.array_equal(frame.data.collected, snap.data.collected)
         assert np.allclose(frame.data_xy, snap.data_xy, equal_nan=True)
-        assert (frame.message, frame.faults, frame.gamma, frame.learning) == \
-            (snap.message, snap.faults, snap.gamma, snap.learning)
+        assert (frame.message, frame.faults, frame.settings) == \
+            (snap.message, snap.faults, snap.settings)
         assert (frame.plan is None) == (snap.plan is None)
         if snap.plan is not None:
             p, q = frame.plan, snap.plan

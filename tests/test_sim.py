@@ -159,11 +159,11 @@ def test_commands_posted_during_a_step_apply_together_at_the_next():
     worker.join()
     assert gate.is_set()
     during = sim.snapshot()
-    assert during.gamma == 10.0 and during.learning  # not applied half-way through the step
+    assert during.settings.gamma == 10.0 and during.settings.learning  # not applied half-way through the step
     sim.controller.plan = plan
     n = len(sim.data)
     after = sim.step()
-    assert after.gamma == 3.5 and not after.learning and after.v_ref == sim.car.v_max
+    assert after.settings.gamma == 3.5 and not after.settings.learning and after.settings.v_ref == sim.car.v_max
     assert sim.controller_config().gamma == 3.5
     assert len(sim.data) == n
 
@@ -211,15 +211,15 @@ def test_post_returns_ids_and_the_snapshot_says_the_last_applied():
     assert sim.snapshot().applied == 0
     first, second = sim.post("kappa", 1.0), sim.post("v_ref", 0.5)
     assert second > first > 0
-    assert sim.snapshot().applied == 0 and sim.snapshot().kappa != 1.0  # nothing before the next step
+    assert sim.snapshot().applied == 0 and sim.snapshot().settings.kappa != 1.0  # nothing before the next step
     snap = sim.step()
-    assert snap.applied == second and (snap.kappa, snap.v_ref) == (1.0, 0.5)
+    assert snap.applied == second and (snap.settings.kappa, snap.settings.v_ref) == (1.0, 0.5)
     reset = sim.post("reset", None)
     snap = sim.step()
     assert snap.applied == reset and snap.run == 1 and snap.step == 1  # the ids go on across a reset
     bad = sim.post("objective", "entropy")
     snap = sim.step()
-    assert snap.applied == bad and snap.objective == "logdet" and "entropy" in snap.message
+    assert snap.applied == bad and snap.settings.objective == "logdet" and "entropy" in snap.message
     with pytest.raises(ValueError, match="unknown command"):
         sim.post("speed", 2.0)
     with pytest.raises(ValueError, match="unknown fault"):
@@ -252,7 +252,7 @@ def test_names_come_from_one_literal_each():
     import typing
 
     from rhalc_viz.control import Objective
-    from rhalc_viz.sim.commands import OBJECTIVES
+    from rhalc_viz.sim.settings import OBJECTIVES
     from rhalc_viz.sim.scenarios import SCENARIO_NAMES, ScenarioName, make_scenario
 
     assert OBJECTIVES == typing.get_args(Objective)

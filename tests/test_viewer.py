@@ -14,10 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rhalc_viz.sim.config import GAMMA_RANGE, HORIZON_RANGE, KAPPA_RANGE, V_REF_RANGE, SimConfig
+from rhalc_viz.sim.config import SimConfig
+from rhalc_viz.sim.settings import SETTING
 from rhalc_viz.viewer import ViewerApp
 from rhalc_viz.viewer import _geometry as geo
-from rhalc_viz.viewer._gui import gamma_from_scale, round_sig, scale_from_gamma
+from rhalc_viz.viewer._gui import from_log_scale, round_sig, to_log_scale
 from waiting import wait_for
 
 # The pilot drives the first 50 steps (each well under a millisecond), so tests that stay in the
@@ -89,42 +90,44 @@ def test_scene_holds_track_and_car(app):
 
 
 def test_gamma_from_gui_applies_at_next_step(app):
-    before = app.snapshot().gamma
-    app.panel.gamma.value = 2.5
-    assert app.snapshot().gamma == before  # nothing changes between steps
+    before = app.snapshot().settings.gamma
+    app.panel.inputs["gamma"].value = 2.5
+    assert app.snapshot().settings.gamma == before  # nothing changes between steps
     step_once(app)
-    assert app.snapshot().gamma == 2.5
+    assert app.snapshot().settings.gamma == 2.5
     assert app.sim.controller_config().gamma == 2.5
-    assert math.isclose(app.panel.gamma_scale.value, scale_from_gamma(2.5))
+    assert math.isclose(app.panel.log_sliders["gamma"].value, to_log_scale(2.5, 100))
 
 
 def test_kappa_from_gui_applies_at_next_step(app):
-    app.panel.kappa.value = 1.5
+    app.panel.inputs["kappa"].value = 1.5
     step_once(app)
-    assert app.snapshot().kappa == 1.5
+    assert app.snapshot().settings.kappa == 1.5
     assert app.sim.controller_config().kappa == 1.5
-    app.panel.kappa.value = 9.0  # beyond the slider: clamped
+    app.panel.inputs["kappa"].value = 9.0  # beyond the slider: clamped
     step_once(app)
-    assert app.snapshot().kappa == KAPPA_RANGE[1] and app.panel.kappa.value == KAPPA_RANGE[1]
+    top = SETTING["kappa"].range[1]
+    assert app.snapshot().settings.kappa == top == app.panel.inputs["kappa"].value == 5.0
 
 
 def test_gamma_log_slider_sets_gamma(app):
-    app.panel.gamma_scale.value = scale_from_gamma(0.05)
-    assert app.panel.gamma.value == pytest.approx(0.05)
+    app.panel.log_sliders["gamma"].value = to_log_scale(0.05, 100)
+    assert app.panel.inputs["gamma"].value == pytest.approx(0.05)
     step_once(app)
-    assert app.snapshot().gamma == pytest.approx(0.05)
+    assert app.snapshot().settings.gamma == pytest.approx(0.05)
 
 
 def test_gui_values_are_clamped(app):
-    app.panel.gamma.value = -3.0
-    app.panel.v_ref.value = 7.0
-    app.panel.horizon.value = 99
+    app.panel.inputs["gamma"].value = -3.0
+    app.panel.inputs["v_ref"].value = 7.0
+    app.panel.inputs["horizon"].value = 99
     step_once(app)
     snap = app.snapshot()
-    assert (snap.gamma, snap.v_ref, snap.horizon) == (0.0, 2.0, 30) == (GAMMA_RANGE[0], V_REF_RANGE[1], HORIZON_RANGE[1])
-    assert app.panel.gamma.value == 0.0 and app.panel.v_ref.value == 2.0 and app.panel.horizon.value == 30
-    app.panel.v_ref.value = 1.0
-    app.panel.horizon.value = 5
+    ends = (SETTING["gamma"].range[0], SETTING["v_ref"].range[1], SETTING["horizon"].range[1])
+    assert (snap.settings.gamma, snap.settings.v_ref, snap.settings.horizon) == ends == (0.0, 2.0, 30)
+    assert tuple(app.panel.inputs[name].value for name in ("gamma", "v_ref", "horizon")) == ends
+    app.panel.inputs["v_ref"].value = 1.0
+    app.panel.inputs["horizon"].value = 5
     step_once(app)
 
 
@@ -134,14 +137,14 @@ def test_learning_off_stops_the_data(app):
     grew = app.snapshot().n_data
     step_once(app)
     assert app.snapshot().n_data == grew + 1  # learning: one row per step
-    app.panel.learning.value = False
+    app.panel.inputs["learning"].value = False
     step_once(app)
     n = app.snapshot().n_data
     for _ in range(5):
         step_once(app)
     assert app.snapshot().n_data == n
-    assert not app.snapshot().learning
-    app.panel.learning.value = True
+    assert not app.snapshot().settings.learning
+    app.panel.inputs["learning"].value = True
     step_once(app)
 
 
@@ -203,11 +206,11 @@ def test_downloads(app):
 def test_a_change_waits_for_its_command_id(app):
     """The panel holds an input's value until the snapshot says its command was applied."""
     step_once(app)
-    app.panel.kappa.value = 2.0
+    app.panel.inputs["kappa"].value = 2.0
     posted = app.panel._pending["kappa"]
     assert app.snapshot().applied < posted
     step_once(app)
-    assert app.snapshot().applied >= posted and app.snapshot().kappa == 2.0
+    assert app.snapshot().applied >= posted and app.snapshot().settings.kappa == 2.0
     wait_for(lambda: "kappa" not in app.panel._pending, what="the panel to see the kappa applied")
 
 
@@ -227,9 +230,9 @@ def test_the_viewer_reaches_the_simulation_only_by_snapshot_and_post():
 
 def test_gamma_scale_round_trip():
     for u in np.linspace(0, 4, 41):
-        assert scale_from_gamma(gamma_from_scale(u)) == pytest.approx(u, abs=1e-12)
-    assert gamma_from_scale(0) == 0 and gamma_from_scale(4) == pytest.approx(100)
-    assert gamma_from_scale(0.01) < 1e-3  # fine steps near 0
+        assert to_log_scale(from_log_scale(u, 100), 100) == pytest.approx(u, abs=1e-12)
+    assert from_log_scale(0, 100) == 0 and from_log_scale(4, 100) == pytest.approx(100)
+    assert from_log_scale(0.01, 100) < 1e-3  # fine steps near 0
     assert round_sig(0.012345) == 0.0123 and round_sig(0.0) == 0.0
 
 
@@ -286,12 +289,12 @@ def test_a_non_loopback_host_warns(capsys):
 
 
 def test_max_iterations_from_gui_caps_the_scp(app):
-    app.panel.max_iterations.value = 2
+    app.panel.inputs["max_iterations"].value = 2
     step_once(app)
-    assert app.snapshot().max_iterations == 2 == app.sim.controller_config().max_iterations
-    app.panel.max_iterations.value = 0  # until converged
+    assert app.snapshot().settings.max_iterations == 2 == app.sim.controller_config().max_iterations
+    app.panel.inputs["max_iterations"].value = 0  # until converged
     step_once(app)
-    assert app.snapshot().max_iterations is None and app.sim.controller_config().max_iterations is None
+    assert app.snapshot().settings.max_iterations is None and app.sim.controller_config().max_iterations is None
 
 
 def test_an_uploaded_track_is_read_as_the_cli_reads_it(tmp_path, capsys):

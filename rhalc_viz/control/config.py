@@ -143,6 +143,8 @@ class ControllerConfig:
             raise ValueError(f"horizon must be >= 1, got {self.horizon}")
         if self.gamma < 0:
             raise ValueError(f"gamma must be >= 0, got {self.gamma}")
+        if not self.v_ref > 0:
+            raise ValueError(f"v_ref must be > 0, got {self.v_ref}")
         if self.dt <= 0:
             raise ValueError(f"dt must be positive, got {self.dt}")
         if not (np.isfinite(self.kappa) and self.kappa >= 0):

@@ -1,28 +1,15 @@
-"""What defines a run (`SimConfig`), and the ranges the running simulation clamps its commands to."""
+"""What defines a run (`SimConfig`)."""
 
 from __future__ import annotations
 
 import dataclasses
-import math
 from pathlib import Path
 from typing import get_args
 
 from ..car import CarParams, GPInputs
-from ..control import DEFAULT_ALLOWANCE_SPEED, DEFAULT_KAPPA, Backend, Objective, SCPParams
+from ..control import DEFAULT_ALLOWANCE_SPEED, DEFAULT_KAPPA, Backend, ControllerConfig, Objective, SCPParams
 from ..control.engine import Engine
 from .scenarios import Scenario, ScenarioName, make_scenario
-
-GAMMA_RANGE = (0.0, 100.0)
-"""gamma of the `gamma` command (and the app's slider)."""
-KAPPA_RANGE = (0.0, 5.0)
-"""kappa of the `kappa` command."""
-V_REF_RANGE = (0.1, CarParams().v_max)
-"""v_ref of the `v_ref` command (m/s)."""
-HORIZON_RANGE = (1, 30)
-"""H of the `horizon` command."""
-MAX_ITERATIONS_RANGE = (0, 20)
-"""K of the `max_iterations` command (0 = until converged)."""
-
 
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
@@ -109,23 +96,19 @@ class SimConfig:
                              learning_only=self.learning_only)
 
     def __post_init__(self) -> None:
-        for name, choices in (("scenario", ScenarioName), ("objective", Objective), ("backend", Backend),
-                              ("gp_inputs", GPInputs), ("engine", Engine)):
+        for name, choices in (("scenario", ScenarioName), ("backend", Backend), ("gp_inputs", GPInputs)):
             if getattr(self, name) not in get_args(choices):
-                flag = "--" + name.replace("_", "-")
-                raise ValueError(f"{name} ({flag}) must be one of {', '.join(get_args(choices))}, got {getattr(self, name)!r}")
-        if self.horizon < 1:
-            raise ValueError(f"horizon (--horizon) must be >= 1, got {self.horizon}")
-        if self.max_iterations is not None and self.max_iterations < 1:
-            raise ValueError(f"max_iterations (--max-iterations) must be >= 1, got {self.max_iterations}")
-        if self.gamma is not None and self.gamma < 0:
-            raise ValueError(f"gamma (--gamma) must be >= 0, got {self.gamma}")
+                raise ValueError(f"{name} ({_flag(name)}) must be one of {', '.join(get_args(choices))}, "
+                                 f"got {getattr(self, name)!r}")
+        try:  # the controller's fields are checked where they are used
+            ControllerConfig(gamma=self.gamma or 0.0, **{name: getattr(self, name) for name in _CONTROLLER_FIELDS})
+        except ValueError as exc:
+            name, rest = str(exc).split(" ", 1)
+            raise ValueError(f"{name} ({_flag(name)}) {rest}") from None
         if self.steps is not None and self.steps < 0:
             raise ValueError(f"steps (--steps) must be >= 0, got {self.steps}")
-        if not 0 < self.v_ref <= CarParams().v_max:
-            raise ValueError(f"v_ref (--v-ref) must be in (0, {CarParams().v_max}], got {self.v_ref}")
-        if not (math.isfinite(self.kappa) and self.kappa >= 0):
-            raise ValueError(f"kappa (--kappa) must be a finite number >= 0, got {self.kappa}")
+        if not self.v_ref <= CarParams().v_max:
+            raise ValueError(f"v_ref (--v-ref) must be at most the car's top speed {CarParams().v_max}, got {self.v_ref}")
         if self.noise_std < 0 or self.refit_every < 1:
             raise ValueError("noise_std must be >= 0 and refit_every >= 1")
         if not 0 <= self.refit_fraction <= 1:
@@ -141,3 +124,10 @@ class SimConfig:
             raise ValueError("the race scenario needs --dataset FILE (a dataset.npz written by `run`)")
 
 
+_CONTROLLER_FIELDS = ("objective", "v_ref", "kappa", "allowance_speed", "horizon", "max_iterations", "engine", "scp")
+"""The `SimConfig` fields that are `ControllerConfig` fields of the same name (gamma aside: None there
+means the scenario's)."""
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")

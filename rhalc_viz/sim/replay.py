@@ -33,6 +33,7 @@ from ..models.gp import GPParams
 from ..track import HalfPlanes, Track
 from .config import SimConfig
 from .records import RecordTail, StepRecord
+from .settings import SETTING, Settings
 from .snapshot import Snapshot, Tallies
 
 REPLAY_FILE = "replay.npz"
@@ -49,6 +50,8 @@ _PLAN_FLOATS = ("info", "merit", "trust_radius", "time_gp", "time_qp", "time_oth
 _PLAN_INTS = ("iterations", "accepted", "rejected")
 _STEP_FLOATS = ("time", "x", "y", "theta", "v", "a", "alpha", "s", "lateral", "scp_ms", "entropy", "model_rmse")
 """StepRecord fields kept as float32 (the rest are ints, flags or strings)."""
+_SETTING_DTYPES = {float: np.float64, int: np.int32, bool: bool, str: np.int32}
+"""A live setting's column by its kind (`Setting.kind`; a name is kept as its index in `strings`)."""
 
 
 def _rerun(folder: Path) -> str:
@@ -127,12 +130,11 @@ class ReplayRecorder:
         s["area"].append(snap.area if snap.area is not None else (math.nan,) * 4)
         s["snap_s"].append(snap.s)
         s["snap_lateral"].append(snap.lateral)
-        for name in ("gamma", "v_ref", "kappa"):
+        for name in ("lap", "done"):
             s[name].append(getattr(snap, name))
-        for name in ("lap", "horizon", "learning", "done"):
-            s[name].append(getattr(snap, name))
-        s["max_iterations"].append(snap.max_iterations or 0)
-        s["objective"].append(st(snap.objective))
+        for name, spec in SETTING.items():
+            value = getattr(snap.settings, name)
+            s[name].append(st(value) if spec.kind is str else 0 if value is None else value)
         s["crashes"].append(len(snap.crashes))
         s["message"].append(st(snap.message))
         s["faults"].append({self.fault_kinds.setdefault(k, len(self.fault_kinds)): v for k, v in snap.faults.items()})
@@ -224,18 +226,19 @@ class ReplayRecorder:
         s, p = self.steps, self.plans
         n = len(s["time"])
         out: dict[str, np.ndarray] = {"format": np.array(FORMAT)}
-        for name in _STEP_FLOATS + ("snap_s", "snap_lateral", "gamma", "v_ref", "kappa"):
+        for name in _STEP_FLOATS + ("snap_s", "snap_lateral"):
             out[name] = np.asarray(s[name], dtype=np.float32).reshape(n)
         out["state"] = np.asarray(s["state"], dtype=np.float32).reshape(n, 4)
         out["control"] = np.asarray(s["control"], dtype=np.float32).reshape(n, 2)
         out["area"] = np.asarray(s["area"], dtype=np.float32).reshape(n, 4)
         out["variance_scale"] = np.asarray(s["variance_scale"], dtype=np.float32).reshape(n, 3)
-        for name in ("crashed", "learning", "done"):
+        for name in ("crashed", "done"):
             out[name] = np.asarray(s[name], dtype=bool).reshape(n)
         for name in ("iterations", "n_data", "record_phase", "record_track", "record_status", "phase", "track",
-                     "lap", "horizon", "objective", "crashes", "message", "pruned_rows", "epoch", "rows", "model",
-                     "model_rows", "max_iterations"):
+                     "lap", "crashes", "message", "pruned_rows", "epoch", "rows", "model", "model_rows"):
             out[name] = np.asarray(s[name], dtype=np.int32).reshape(n)
+        for name, spec in SETTING.items():  # a name by its index in `strings`, None as 0
+            out[name] = np.asarray(s[name], dtype=_SETTING_DTYPES[spec.kind]).reshape(n)
         faults = np.zeros((n, max(len(self.fault_kinds), 1)), dtype=np.int32)
         for i, counts in enumerate(s["faults"]):
             for k, v in counts.items():
@@ -310,7 +313,7 @@ class Replay:
     """A finished run read back from its folder: `frame(i)` is the snapshot after step i + 1."""
 
     REQUIRED = ("format", "time", "state", "control", "phase", "track", "record_phase", "record_track", "strings",
-                "config", "max_iterations", "log", "epoch_ids", "epoch_sizes", "epoch_start", "rows", "epoch", "model",
+                "config", "log", "epoch_ids", "epoch_sizes", "epoch_start", "rows", "epoch", "model",
                 "model_params", "gp_dims", "has_plan", "plan_states")
 
     def __init__(self, folder: Path, arrays: dict[str, np.ndarray], metrics: dict) -> None:
@@ -330,6 +333,9 @@ class Replay:
             raise ValueError(f"{path}: the run recorded no step; {_rerun(folder)}")
         self.car = CarParams()
         self.scenario = self.config.make_scenario()
+        self._phases = {phase.name: phase for phase in self.scenario.phases}
+        self._start_settings = Settings.from_config(self.config)
+        """The settings of a file written before a setting was added: the run's starting values."""
         self.records = [self._record(i) for i in range(self.n)]
         """The step records, as the simulation made them."""
         self.plan_index = np.cumsum(arrays["has_plan"]) - 1
@@ -464,6 +470,19 @@ class Replay:
             tightening=get("tightening"),
         )
 
+    def settings_at(self, i: int) -> Settings:
+        """The live settings in force at step i + 1."""
+        values = {}
+        for name, spec in SETTING.items():
+            if name not in self.a:
+                continue
+            v = self.a[name][i]
+            values[name] = (self.strings[int(v)] if spec.kind is str else
+                            None if spec.zero_is_none and v == 0 else spec.kind(v))
+        phase = self._phases.get(self._string("phase", i))
+        settings = dataclasses.replace(self._start_settings, **values)
+        return settings if phase is None else settings.resolved(phase)
+
     def frame(self, i: int, run: int = 0, models: bool = True) -> Snapshot:
         """The snapshot after step i + 1 (0 <= i < n); `run` is its `Snapshot.run` (a viewer changes it
         to start its trail and plots again, e.g. after going back). `models=False` leaves
@@ -477,7 +496,6 @@ class Replay:
         data, data_xy = self.data_at(i)
         faults = {k: int(v) for k, v in zip(self.fault_kinds, a["faults"][i]) if k}
         return Snapshot(
-            max_iterations=int(a["max_iterations"][i]) or None,  # recorded as 0 for none
             step=i + 1,
             time=float(a["time"][i]),
             phase=self._string("phase", i),
@@ -491,12 +509,7 @@ class Replay:
             lap=int(a["lap"][i]),
             plan=self.plan_at(i),
             n_data=len(data),
-            learning=bool(a["learning"][i]),
-            gamma=float(a["gamma"][i]),
-            objective=self._string("objective", i),
-            v_ref=float(a["v_ref"][i]),
-            kappa=float(a["kappa"][i]),
-            horizon=int(a["horizon"][i]),
+            settings=self.settings_at(i),
             done=bool(a["done"][i]),
             crashes=tuple(map(tuple, a["crash_xy"][: int(a["crashes"][i])].tolist())),
             faults=faults,

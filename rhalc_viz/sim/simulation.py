@@ -7,7 +7,7 @@ which are applied together at the start of the next step. The parts, one concept
 - `Learner` (learning.py): the dataset, the models, refits, pruning and the calibration counts;
 - `Laps` (laps.py): lap progress, races, crashes, safety counts and the stall watch;
 - `RecordLog` (records.py): the step records and the controller's timings;
-- `CommandQueue` and `Settings` (commands.py): the commands and the values they change;
+- `CommandQueue` (commands.py) and `Settings` (settings.py): the commands and the values they change;
 - `Snapshot` (snapshot.py): what the step leaves for the other threads.
 """
 
@@ -23,13 +23,14 @@ from ..models.dynamics import Dataset, DynamicsModels
 from ..models.quality import model_quality
 from ..threads import one_blas_thread
 from ..track import Track
-from .commands import Command, CommandQueue, Settings
+from .commands import Command, CommandQueue
 from .config import SimConfig
 from .drivers import admissible, pilot_input, pose_on_centre, random_input
 from .laps import Laps, Progress
 from .learning import Learner
 from .records import RECORDS_KEPT_ENDLESS, RecordLog, StepRecord, Timing
-from .scenarios import Phase, Scenario, make_scenario
+from .scenarios import Phase, Scenario
+from .settings import SETTINGS, Settings
 from .snapshot import Area, Snapshot, Tallies
 
 __all__ = ["RECORDS_KEPT_ENDLESS", "RecordLog", "SimConfig", "Simulation", "Snapshot", "StepRecord"]
@@ -38,6 +39,7 @@ FAULT_KINDS = ("fallbacks", "fit_failures", "condition_failures", "callback_erro
 """Faults every run counts from the start (others appear when first counted)."""
 CRASH_RESTART_SPEED = 0.5
 """After a crash the car goes on from the centre line at most this fast (m/s)."""
+_CONTROLLER_FIELDS = {f.name for f in dataclasses.fields(ControllerConfig)}
 
 
 class Simulation:
@@ -151,28 +153,21 @@ class Simulation:
 
     @property
     def learning(self) -> bool:
-        override = self.settings.learning
-        return self.phase.learning if override is None else override
+        return self.settings.resolved(self.phase).learning
 
     @property
     def gamma(self) -> float:
-        override = self.settings.gamma
-        return self.phase.gamma if override is None else override
+        return self.settings.resolved(self.phase).gamma
 
     def controller_config(self) -> ControllerConfig:
-        phase, settings, gamma = self.phase, self.settings, self.gamma
+        phase, settings = self.phase, self.settings.resolved(self.phase)
         mode = phase.mode
         if mode != "oed":
-            mode = "rhalc" if gamma > 0 else "tracking"
+            mode = "rhalc" if settings.gamma > 0 else "tracking"
         return ControllerConfig(
             mode=mode,
-            gamma=gamma if gamma > 0 else 0.0,
-            objective=settings.objective,
-            horizon=settings.horizon,
-            max_iterations=settings.max_iterations,
-            v_ref=settings.v_ref,
+            **{name: getattr(settings, name) for name in SETTINGS if name in _CONTROLLER_FIELDS},
             margin=self.car.width / 2,
-            kappa=settings.kappa,
             allowance_speed=self.config.allowance_speed,
             area=self.area if phase.track is None else ControllerConfig.area,
             scp=self.config.scp,
@@ -387,13 +382,7 @@ class Simulation:
             lap=laps.lap,
             plan=self.plan,
             n_data=len(learner.data),
-            learning=self.learning,
-            gamma=self.gamma,
-            objective=settings.objective,
-            v_ref=settings.v_ref,
-            kappa=settings.kappa,
-            horizon=settings.horizon,
-            max_iterations=settings.max_iterations,
+            settings=settings.resolved(phase),
             done=self.done,
             crashes=laps.crashes,
             faults=dict(self.faults),

@@ -21,6 +21,7 @@ from .config import SimConfig
 from .laps import SafetyCount
 from .learning import PhaseCalibration
 from .scenarios import Scenario
+from .settings import Settings
 from .records import RecordTail, StepRecord, Timing
 
 Area = tuple[float, float, float, float]
@@ -93,20 +94,8 @@ class Snapshot:
     """The controller's last plan (None while the pilot or random inputs drive, or after a crash)."""
     n_data: int
     """Rows in the dataset."""
-    learning: bool
-    """The steps are added to the data."""
-    gamma: float
-    """Information weight of the controller."""
-    objective: str
-    """Information term of the controller."""
-    v_ref: float
-    """Reference speed (m/s)."""
-    kappa: float
-    """Weight of the uncertainty-aware track margins."""
-    horizon: int
-    """Control horizon H."""
-    max_iterations: int | None
-    """Real-time mode's SCP iteration cap (None = until converged)."""
+    settings: Settings
+    """The live settings in force (`Settings.resolved`: gamma and learning are the phase's where not overridden)."""
     done: bool
     """The scenario has ended."""
     crashes: tuple[tuple[float, float], ...]
@@ -148,7 +137,7 @@ class Snapshot:
             "scenario": self.scenario.name,
             "seed": self.config.seed,
             "track": self.config.track,
-            "objective": self.objective,
+            "objective": self.settings.objective,
             "n_data": self.n_data,
             "model_quality": quality,
             "races": dict(t.races),
@@ -157,7 +146,7 @@ class Snapshot:
             "safety": {phase: dataclasses.asdict(st) for phase, st in t.safety.items()},
             "calibration": t.calibration_summary(),
             "variance_scale": dict(zip(GP_NAMES, t.variance_scale.tolist())),
-            "kappa": self.kappa,
+            "kappa": self.settings.kappa,
             "gp_inputs": self.data.input_set,
             "pruned_rows": t.pruned_rows,
             "faults": dict(self.faults),

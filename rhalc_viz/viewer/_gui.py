@@ -22,14 +22,13 @@ import time
 from pathlib import Path
 from typing import Callable, Protocol
 
-import numpy as np
 import viser
 
 from ..files import jsonable
-from ..sim.commands import OBJECTIVES
-from ..sim.config import GAMMA_RANGE, HORIZON_RANGE, KAPPA_RANGE, MAX_ITERATIONS_RANGE, V_REF_RANGE, SimConfig
+from ..sim.config import SimConfig
 from ..sim.loop import SPEED_RANGE, SPEEDS, SimLoop, speed_label
 from ..sim.scenarios import SCENARIO_NAMES
+from ..sim.settings import SETTING, Setting
 from ..sim.snapshot import Snapshot
 from ..track import Track, TrackFileError, available_tracks
 from ._scene import SceneLayers, layer_toggles
@@ -52,26 +51,24 @@ class PanelHost(Protocol):
                      count: str | None = "callback_errors") -> None: ...
 
 
-GAMMA_MAX = GAMMA_RANGE[1]
-"""Upper end of the gamma input (the paper uses 0 and 10)."""
-_GAMMA_DECADES = 4.0
+_DECADES = 4.0
 USER_QUIET = 1.0
 """Seconds after a user's change during which the simulation's value is not shown in that input."""
 
 
-def gamma_from_scale(u: float) -> float:
-    """gamma = G (10^u - 1) / (10^D - 1) for the slider position u in [0, D]: steps near 0 are fine.
+def from_log_scale(u: float, top: float) -> float:
+    """x = top (10^u - 1) / (10^D - 1) for the slider position u in [0, D]: steps near 0 are fine.
 
-    G = 100 and D = 4 decades: u = 1, 2, 3, 4 give gamma ~ 0.09, 0.99, 10, 100.
+    For gamma, top = 100 and D = 4 decades: u = 1, 2, 3, 4 give gamma ~ 0.09, 0.99, 10, 100.
     """
-    u = min(max(float(u), 0.0), _GAMMA_DECADES)
-    return GAMMA_MAX * (10.0**u - 1.0) / (10.0**_GAMMA_DECADES - 1.0)
+    u = min(max(float(u), 0.0), _DECADES)
+    return top * (10.0**u - 1.0) / (10.0**_DECADES - 1.0)
 
 
-def scale_from_gamma(gamma: float) -> float:
-    """The inverse of `gamma_from_scale`."""
-    g = min(max(float(gamma), 0.0), GAMMA_MAX)
-    return math.log10(1.0 + g * (10.0**_GAMMA_DECADES - 1.0) / GAMMA_MAX)
+def to_log_scale(x: float, top: float) -> float:
+    """The inverse of `from_log_scale`."""
+    x = min(max(float(x), 0.0), top)
+    return math.log10(1.0 + x * (10.0**_DECADES - 1.0) / top)
 
 
 def round_sig(x: float, digits: int = 3) -> float:
@@ -111,6 +108,13 @@ def _renamed(exc: TrackFileError, path: Path, name: str) -> TrackFileError:
     return TrackFileError(exc.what.replace(str(path), name), exc.expected.replace(str(path), name),
                           file=None if exc.file is None else exc.file.replace(str(path), name),
                           line=exc.line, field=exc.field)
+
+
+def _same(spec: Setting, shown, value) -> bool:
+    """Whether a control showing `shown` shows `value` (numbers to rounding)."""
+    if spec.kind is float:
+        return math.isclose(shown, value, rel_tol=1e-9, abs_tol=1e-12)
+    return shown == value
 
 
 def clamp(x: float, lo: float, hi: float) -> float:
@@ -168,27 +172,27 @@ class ControlPanel:
         self.track_note = gui.add_markdown("")
 
     def _add_controller_inputs(self, gui: viser.GuiApi, snap: Snapshot) -> None:
-        self.gamma = gui.add_number("gamma", round_sig(snap.gamma), min=GAMMA_RANGE[0], max=GAMMA_MAX, step=0.0001,
-                                    hint="Information weight (0 = tracking only). Applies at the next step.")
-        self.gamma_scale = gui.add_slider(
-            "gamma (log)", 0.0, _GAMMA_DECADES, 0.01, scale_from_gamma(snap.gamma),
-            marks=tuple((scale_from_gamma(g), f"{g:g}") for g in (0, 0.1, 1, 10, 100)),
-            hint="Logarithmic gamma scale: fine steps near 0.",
-        )
-        self.learning = gui.add_checkbox("learning", snap.learning, hint="Add each step's observation to the GP data.")
-        self.objective = gui.add_dropdown("objective", OBJECTIVES, initial_value=snap.objective,
-                                          hint="Information term of the controller.")
-        self.kappa = gui.add_slider(
-            "kappa", *KAPPA_RANGE, 0.05, float(snap.kappa),
-            hint="Uncertainty-aware track margins: the borders move inwards by kappa times the predicted "
-                 "position std along the track normal (0 = the paper's formulation).",
-        )
-        self.v_ref = gui.add_slider("v_ref (m/s)", *V_REF_RANGE, 0.05, float(snap.v_ref))
-        self.horizon = gui.add_slider("horizon H", *HORIZON_RANGE, 1, int(np.clip(snap.horizon, *HORIZON_RANGE)))
-        self.max_iterations = gui.add_slider(
-            "max SCP iterations", *MAX_ITERATIONS_RANGE, 1, snap.max_iterations or 0,
-            hint="Real-time mode: at most this many SCP iterations per step (0 = until converged).",
-        )
+        """One control per live setting (`SETTING`), in the table's order; a log-scale number also
+        gets a logarithmic slider (`self.log_sliders`)."""
+        self.inputs: dict[str, viser.GuiInputHandle] = {}
+        self.log_sliders: dict[str, viser.GuiInputHandle] = {}
+        for name, spec in SETTING.items():
+            value = spec.shown(getattr(snap.settings, name))
+            if spec.kind is bool:
+                handle = gui.add_checkbox(spec.label, value, hint=spec.hint)
+            elif spec.kind is str:
+                handle = gui.add_dropdown(spec.label, spec.choices, initial_value=value, hint=spec.hint)
+            elif spec.log_scale:
+                low, top = spec.range
+                handle = gui.add_number(spec.label, round_sig(value), min=low, max=top, step=0.0001, hint=spec.hint)
+                self.log_sliders[name] = gui.add_slider(
+                    f"{spec.label} (log)", 0.0, _DECADES, 0.01, to_log_scale(value, top),
+                    marks=tuple((to_log_scale(x, top), f"{x:g}") for x in (0, top / 1000, top / 100, top / 10, top)),
+                    hint=f"Logarithmic {spec.label} scale: fine steps near 0.",
+                )
+            else:
+                handle = gui.add_slider(spec.label, *spec.range, spec.step, value, hint=spec.hint)
+            self.inputs[name] = handle
 
     def _add_tabs(self, gui: viser.GuiApi) -> None:
         tabs = gui.add_tab_group()
@@ -239,14 +243,10 @@ class ControlPanel:
         self.scenario.on_update(g(self._on_restart))
         self.track.on_update(g(self._on_restart))
         self.track_upload.on_upload(g(self._on_track_upload))
-        self.gamma.on_update(g(self._on_gamma))
-        self.gamma_scale.on_update(g(self._on_gamma_scale))
-        self.learning.on_update(g(self._on_learning))
-        self.objective.on_update(g(self._on_objective))
-        self.kappa.on_update(g(self._on_kappa))
-        self.v_ref.on_update(g(self._on_v_ref))
-        self.horizon.on_update(g(self._on_horizon))
-        self.max_iterations.on_update(g(self._on_max_iterations))
+        for name, handle in self.inputs.items():
+            handle.on_update(g(functools.partial(self._on_setting, name)))
+        for name, handle in self.log_sliders.items():
+            handle.on_update(g(functools.partial(self._on_log_slider, name)))
         for name, box in self.layers.items():
             box.on_update(g(functools.partial(self._on_layer, name)))
         self.download_data.on_click(g(self._on_download_data))
@@ -319,14 +319,8 @@ class ControlPanel:
                 raise ValueError("the race scenario needs a model: collect some data first (>= 3 points)")
             dataset = Path(self._tmp.name) / f"race-{time.monotonic_ns()}.npz"
             snap.data.save(dataset)
-        return dataclasses.replace(
-            base, scenario=scenario, track=track, gamma=None, dataset=dataset,
-            objective=self.objective.value if self.objective.value in OBJECTIVES else base.objective,
-            v_ref=float(clamp(self.v_ref.value, *V_REF_RANGE)),
-            kappa=float(clamp(self.kappa.value, *KAPPA_RANGE)),
-            horizon=int(clamp(self.horizon.value, *HORIZON_RANGE)),
-            max_iterations=int(clamp(self.max_iterations.value, *MAX_ITERATIONS_RANGE)) or None,
-        )
+        kept = {name: spec.clamp(name, self.inputs[name].value) for name, spec in SETTING.items() if not spec.override}
+        return dataclasses.replace(base, scenario=scenario, track=track, gamma=None, dataset=dataset, **kept)
 
     def _restart(self, config: SimConfig | None) -> None:
         """Post a reset to `config` (None: the same run again)."""
@@ -334,52 +328,26 @@ class ControlPanel:
         if self.app.loop.paused:
             self.app.loop.request_step()  # show the new run's first step
 
-    def _on_gamma(self, event: viser.GuiEvent) -> None:
-        raw = float(self.gamma.value)
-        gamma = clamp(raw, *GAMMA_RANGE)
-        if gamma != raw:
-            self._set(self.gamma, gamma)
-        self._set(self.gamma_scale, scale_from_gamma(gamma))
-        self._post("gamma", gamma)
+    def _on_setting(self, name: str, event: viser.GuiEvent) -> None:
+        """Post the control's value, clamped as the command will clamp it (`Setting.clamp`); a
+        clamped value is shown in the control, a value that cannot be used puts the simulation's back."""
+        spec, handle = SETTING[name], self.inputs[name]
+        try:
+            value = spec.clamp(name, handle.value)
+        except ValueError:
+            self._set(handle, spec.shown(getattr(self.app.snapshot().settings, name)))
+            raise
+        if spec.shown(value) != handle.value:
+            self._set(handle, spec.shown(value))
+        if name in self.log_sliders:
+            self._set(self.log_sliders[name], to_log_scale(value, spec.range[1]))
+        self._post(name, value)
 
-    def _on_gamma_scale(self, event: viser.GuiEvent) -> None:
-        gamma = round_sig(gamma_from_scale(clamp(self.gamma_scale.value, 0.0, _GAMMA_DECADES)))
-        self._set(self.gamma, gamma)
-        self._post("gamma", gamma)
-
-    def _on_learning(self, event: viser.GuiEvent) -> None:
-        self._post("learning", bool(self.learning.value))
-
-    def _on_objective(self, event: viser.GuiEvent) -> None:
-        value = self.objective.value
-        if value not in OBJECTIVES:
-            self._set(self.objective, self.app.snapshot().objective)
-            raise ValueError(f"objective {value!r} is not one of {', '.join(OBJECTIVES)}")
-        self._post("objective", value)
-
-    def _on_kappa(self, event: viser.GuiEvent) -> None:
-        kappa = clamp(self.kappa.value, *KAPPA_RANGE)
-        if kappa != self.kappa.value:
-            self._set(self.kappa, kappa)
-        self._post("kappa", kappa)
-
-    def _on_v_ref(self, event: viser.GuiEvent) -> None:
-        v = clamp(self.v_ref.value, *V_REF_RANGE)
-        if v != self.v_ref.value:
-            self._set(self.v_ref, v)
-        self._post("v_ref", v)
-
-    def _on_horizon(self, event: viser.GuiEvent) -> None:
-        h = int(round(clamp(self.horizon.value, *HORIZON_RANGE)))
-        if h != self.horizon.value:
-            self._set(self.horizon, h)
-        self._post("horizon", h)
-
-    def _on_max_iterations(self, event: viser.GuiEvent) -> None:
-        k = int(round(clamp(self.max_iterations.value, *MAX_ITERATIONS_RANGE)))
-        if k != self.max_iterations.value:
-            self._set(self.max_iterations, k)
-        self._post("max_iterations", k)
+    def _on_log_slider(self, name: str, event: viser.GuiEvent) -> None:
+        top = SETTING[name].range[1]
+        value = round_sig(from_log_scale(clamp(self.log_sliders[name].value, 0.0, _DECADES), top))
+        self._set(self.inputs[name], value)
+        self._post(name, value)
 
     def _on_layer(self, name: str, event: viser.GuiEvent) -> None:
         self.app.scene.set_layer_visible(name, bool(self.layers[name].value))
@@ -418,22 +386,13 @@ class ControlPanel:
         def idle(name: str, *handles) -> bool:
             return name not in pending and all(h.update_timestamp < quiet for h in handles)
 
-        if idle("gamma", self.gamma, self.gamma_scale) and not math.isclose(
-                self.gamma.value, snap.gamma, rel_tol=1e-9, abs_tol=1e-12):
-            self._set(self.gamma, round_sig(snap.gamma, 6))
-            self._set(self.gamma_scale, scale_from_gamma(snap.gamma))
-        if idle("learning", self.learning) and self.learning.value != snap.learning:
-            self._set(self.learning, snap.learning)
-        if idle("objective", self.objective) and self.objective.value != snap.objective:
-            self._set(self.objective, snap.objective)
-        if idle("kappa", self.kappa) and not math.isclose(self.kappa.value, snap.kappa):
-            self._set(self.kappa, float(snap.kappa))
-        if idle("v_ref", self.v_ref) and not math.isclose(self.v_ref.value, snap.v_ref):
-            self._set(self.v_ref, float(snap.v_ref))
-        if idle("horizon", self.horizon) and self.horizon.value != snap.horizon:
-            self._set(self.horizon, int(np.clip(snap.horizon, *HORIZON_RANGE)))
-        if idle("max_iterations", self.max_iterations) and self.max_iterations.value != (snap.max_iterations or 0):
-            self._set(self.max_iterations, snap.max_iterations or 0)
+        for name, spec in SETTING.items():
+            handles = (self.inputs[name], *([self.log_sliders[name]] if name in self.log_sliders else []))
+            value = spec.shown(getattr(snap.settings, name))
+            if idle(name, *handles) and not _same(spec, self.inputs[name].value, value):
+                self._set(self.inputs[name], round_sig(value, 6) if spec.log_scale else value)
+                if name in self.log_sliders:
+                    self._set(self.log_sliders[name], to_log_scale(value, spec.range[1]))
         config = snap.config
         if idle("reset", self.scenario, self.track):
             if self.scenario.value != config.scenario:

@@ -30,14 +30,14 @@ PLOTS = {
 
 def status_table(snap: Snapshot, paused: bool, rate: float | None) -> str:
     """The status panel's markdown: a two-column table of the run, then the last message."""
-    plan = snap.plan
+    plan, settings = snap.plan, snap.settings
     where = snap.track or "free area"
     tightening = None if plan is None or plan.tightening is None or not np.any(plan.tightening) else plan.tightening
     rows = [
         ("step", f"{snap.step} (t = {snap.time:.1f} s)" + ("  **paused**" if paused else "")),
         ("phase", f"{snap.phase} on {where}, lap {snap.lap}" + ("  (done)" if snap.done else "")),
-        ("gamma / learning", f"{snap.gamma:g} / {'on' if snap.learning else 'off'} ({snap.objective})"),
-        ("kappa", f"{snap.kappa:g}" + ("" if tightening is None
+        ("gamma / learning", f"{settings.gamma:g} / {'on' if settings.learning else 'off'} ({settings.objective})"),
+        ("kappa", f"{settings.kappa:g}" + ("" if tightening is None
                                        else f" (borders in by up to {np.max(tightening) * 100:.0f} cm)")),
         ("N data", f"{snap.n_data} ({int(np.sum(snap.data.collected))} collected)"
                    + ("" if snap.refit_due is None else f", refit pending: its models at {snap.refit_due}")),
