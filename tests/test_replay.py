@@ -116,6 +116,29 @@ def test_frames_are_the_live_snapshots_pruning_included(tmp_path, rng):
     assert replay.frame(5).models is replay.frame(5).models  # cached
 
 
+def test_a_replay_of_the_first_format_still_loads():
+    """tests/data/replay_v1: a learning-only run (4 learning steps, v_ref 0.8) written by the
+    format-1 recorder, with the trajectory.csv of the same run: its frames hold what the run wrote."""
+    folder = Path(__file__).parent / "data" / "replay_v1"
+    replay = Replay.load(folder)
+    rows = _trajectory(folder)
+    assert replay.n == len(rows) == 54 and replay.tracks == ("upenn",) and replay.config.v_ref == 0.8
+    for i, row in enumerate(rows):
+        frame = replay.frame(i)
+        record = frame.records[-1]
+        assert record.step == frame.step == int(row["step"]) == i + 1
+        for name in ("x", "y", "theta", "v", "s", "lateral"):
+            assert math.isclose(getattr(record, name), float(row[name]), rel_tol=1e-5, abs_tol=1e-6), (i, name)
+        assert np.allclose(frame.state, [float(row[k]) for k in ("x", "y", "theta", "v")], rtol=1e-5, atol=1e-6)
+        assert (record.phase, record.track, record.status) == (row["phase"], row["track"], row["status"])
+        assert (frame.plan is not None) == (row["status"] != "")
+        assert frame.settings.v_ref == pytest.approx(0.8) and frame.settings.max_iterations is None
+        assert frame.settings.learning and frame.settings.gamma == (10.0 if frame.phase == "learning" else 0.0)
+    last = replay.frame(replay.n - 1)
+    assert last.plan.states.shape == (6, 4) and last.plan.half_planes.normal.shape == (5, 2)
+    assert last.n_data == len(last.data) == 54 and last.models is not None
+
+
 def test_recording_leaves_the_run_unchanged_and_no_record_writes_none(crash_run, tmp_path):
     replay = Replay.load(crash_run)
     config = replay.config

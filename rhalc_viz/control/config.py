@@ -9,6 +9,7 @@ from typing import Literal, get_args
 import numpy as np
 
 from ..car import DT
+from ..track import HalfPlanes
 from .curvature import Curvature
 from .engine import Engine
 
@@ -201,7 +202,7 @@ class Plan:
     """Merit after the start and after every accepted SCP iteration."""
     reference: np.ndarray | None = None
     """(H, 2) reference points r_{k+1} (track modes)."""
-    half_planes: object | None = None
+    half_planes: HalfPlanes | None = None
     """The track half-planes used for this step (track modes), tightened when kappa > 0."""
     position_cov: np.ndarray | None = None
     """(H, 2, 2) first-order covariance of the predicted positions p_1..p_H (`position_covariance`)

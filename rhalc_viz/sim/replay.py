@@ -1,17 +1,21 @@
 """Replays: what a run writes down for the web app to look back at it, and its snapshots read back.
 
-`ReplayRecorder.add(snap)` after every step keeps, in float32 arrays, what the app shows of that
-step: the car, the step record, the status fields, the plan (inputs, predicted states, position
-covariances, tightened half-planes, reference) and the data index; `save()` writes them as one
-`replay.npz`. The data are kept as a log of every row the run ever held (float64, so the models
-come back exactly) plus, per step, which of those rows were the dataset; the hyperparameters are
-kept once per change (a refit or a new variance scale).
+`ReplayRecorder.add(snap)` after every step keeps what the app shows of that step, and `save()`
+writes it as one `replay.npz`. Its layout comes from the dataclasses it records (`_columns.Table`):
+a column per field of the snapshot (`snap.*`: the car, the status, the live settings and the plan
+with its covariances and tightened half-planes) and of its newest step record (`record.*`), each
+with the dtype of its type. Written by hand are only what a snapshot holds beyond values: the data,
+as a log of every row the run ever held (float64, so the models come back exactly) plus, per step,
+which of those rows were the dataset; the hyperparameters, once per change (a refit or a new
+variance scale); the faults; the variance scale and pruned rows of the counts; the config.
 
 `Replay.load(folder)` reads the file back, and `Replay.frame(i)` is the `Snapshot` the app showed
 after step i + 1: the same type the live app draws, so the viewer draws a replay with its live
 code. Its models are the recorded hyperparameters conditioned on the data of that step (cached);
 nothing recorded is recomputed. A replayed frame's `tallies` hold only the variance scale and the
-pruned rows: the run's final counts are in metrics.json (`Replay.metrics`).
+pruned rows: the run's final counts are in metrics.json (`Replay.metrics`). A file of an older
+format is read through `_upgrade_v1`; a live setting the file does not have shows the run's
+starting value.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import json
-import math
+import types
 import zipfile
 from pathlib import Path
 from typing import Literal, get_args
@@ -28,9 +32,11 @@ import numpy as np
 
 from ..car import CarParams
 from ..control import Plan, SCPParams
+from ..files import atomic_write, jsonable
 from ..models.dynamics import GP_NAMES, Dataset, DynamicsModels
 from ..models.gp import GPParams
 from ..track import HalfPlanes, Track
+from ._columns import Strings, Table
 from .config import SimConfig
 from .records import RecordTail, StepRecord
 from .settings import SETTING, Settings
@@ -38,37 +44,31 @@ from .snapshot import Snapshot, Tallies
 
 REPLAY_FILE = "replay.npz"
 """The replay's file in a run folder (beside metrics.json, dataset.npz, trajectory.csv/png)."""
-FORMAT = 1
-"""Version of the replay file's layout; a reader refuses others."""
+FORMAT = 2
+"""Version of the replay file's layout: 2 (the columns of `_columns.Table`); 1 is read through
+`_upgrade_v1`; a reader refuses others."""
 MODEL_CACHE = 32
 """Conditioned models a `Replay` keeps (least recently used dropped)."""
 Jump = Literal["crash", "phase", "lap"]
 """What `Replay.next_event` looks for."""
 JUMPS: tuple[str, ...] = get_args(Jump)
 
-_PLAN_FLOATS = ("info", "merit", "trust_radius", "time_gp", "time_qp", "time_other")
-_PLAN_INTS = ("iterations", "accepted", "rejected")
-_STEP_FLOATS = ("time", "x", "y", "theta", "v", "a", "alpha", "s", "lateral", "scp_ms", "entropy", "model_rmse")
-"""StepRecord fields kept as float32 (the rest are ints, flags or strings)."""
-_SETTING_DTYPES = {float: np.float64, int: np.int32, bool: bool, str: np.int32}
-"""A live setting's column by its kind (`Setting.kind`; a name is kept as its index in `strings`)."""
+_BY_HAND = ("geometry", "faults", "data", "data_xy", "models", "records", "tallies", "config", "scenario", "car",
+            "run", "applied")
+"""Snapshot fields outside its table: written by hand (the data, the models, the faults, the counts,
+the config), derived (geometry, car, scenario) or the reader's own (run, applied)."""
+_HAND_WRITTEN = ("format", "strings", "config", "faults", "fault_kinds", "variance_scale", "pruned_rows", "log",
+                 "epoch_ids", "epoch_sizes", "epoch_start", "input_set", "gp_dims", "model_params", "epoch", "rows",
+                 "model", "model_rows")
+
+
+def _tables() -> tuple[Table, Table]:
+    """(the snapshot's table, the step record's table)."""
+    return Table(Snapshot, "snap", skip=_BY_HAND), Table(StepRecord, "record")
 
 
 def _rerun(folder: Path) -> str:
     return f"record one with `python app.py run --out {folder}`"
-
-
-class _Strings:
-    """Strings by index: phase and track names, statuses, messages."""
-
-    def __init__(self) -> None:
-        self.index: dict[str, int] = {}
-
-    def __call__(self, text: str) -> int:
-        return self.index.setdefault(text, len(self.index))
-
-    def array(self) -> np.ndarray:
-        return np.array(list(self.index) or [""], dtype=str)
 
 
 def _params_vector(models: DynamicsModels) -> np.ndarray:
@@ -92,9 +92,10 @@ class ReplayRecorder:
         """`first`: the snapshot before the first step (the run's initial data)."""
         self.config = first.config
         self.input_set = first.data.input_set
-        self.strings = _Strings()
+        self.strings = Strings()
+        self.snaps, self.records = _tables()
         self.steps: dict[str, list] = collections.defaultdict(list)
-        self.plans: dict[str, list] = collections.defaultdict(list)
+        """The hand-written columns, per step."""
         self.fault_kinds: dict[str, int] = {}
         # The data: every row the run held, in the order it first held it, and per step which.
         self._rows: list[np.ndarray] = []
@@ -106,37 +107,15 @@ class ReplayRecorder:
         self._models = None
         self._model_events: list[np.ndarray] = []
         self._dims = {name: getattr(first.models, name).dim for name in GP_NAMES} if first.models else None
-        self._crash_xy: tuple = ()
         self._track_data(first)
 
     # ------------------------------------------------------------------ per step
 
     def add(self, snap: Snapshot) -> None:
         """Record the step that made `snap` (call once after every step)."""
-        st, s = self.strings, self.steps
-        rec: StepRecord = snap.records[-1]
-        for name in _STEP_FLOATS:
-            s[name].append(getattr(rec, name))
-        s["crashed"].append(rec.crashed)
-        s["iterations"].append(rec.iterations)
-        s["n_data"].append(rec.n_data)
-        s["record_phase"].append(st(rec.phase))
-        s["record_track"].append(st(rec.track))
-        s["record_status"].append(st(rec.status))
-        s["state"].append(snap.state)
-        s["control"].append(snap.control)
-        s["phase"].append(st(snap.phase))
-        s["track"].append(st(snap.track or ""))
-        s["area"].append(snap.area if snap.area is not None else (math.nan,) * 4)
-        s["snap_s"].append(snap.s)
-        s["snap_lateral"].append(snap.lateral)
-        for name in ("lap", "done"):
-            s[name].append(getattr(snap, name))
-        for name, spec in SETTING.items():
-            value = getattr(snap.settings, name)
-            s[name].append(st(value) if spec.kind is str else 0 if value is None else value)
-        s["crashes"].append(len(snap.crashes))
-        s["message"].append(st(snap.message))
+        self.snaps.add(snap)
+        self.records.add(snap.records[-1])
+        s = self.steps
         s["faults"].append({self.fault_kinds.setdefault(k, len(self.fault_kinds)): v for k, v in snap.faults.items()})
         s["variance_scale"].append(snap.tallies.variance_scale)
         s["pruned_rows"].append(snap.tallies.pruned_rows)
@@ -144,31 +123,6 @@ class ReplayRecorder:
         s["epoch"].append(len(self._epochs) - 1)
         s["rows"].append(self._rows_n)
         self._track_models(snap)
-        self._add_plan(snap.plan)
-        self._crash_xy = snap.crashes
-
-    def _add_plan(self, plan: Plan | None) -> None:
-        p = self.plans
-        p["has_plan"].append(plan is not None)
-        if plan is None:
-            return
-        p["horizon"].append(len(plan.inputs))
-        p["inputs"].append(plan.inputs)
-        p["states"].append(plan.states)
-        p["gp_mean"].append(plan.gp_mean)
-        p["gp_std"].append(plan.gp_std)
-        p["entropy"].append(plan.entropy)
-        p["reference"].append(plan.reference)
-        hp = plan.half_planes
-        p["normal"].append(None if hp is None else hp.normal)
-        p["lower"].append(None if hp is None else hp.lower)
-        p["upper"].append(None if hp is None else hp.upper)
-        p["position_cov"].append(plan.position_cov)
-        p["tightening"].append(plan.tightening)
-        for name in _PLAN_FLOATS + _PLAN_INTS:
-            p[name].append(getattr(plan, name))
-        p["status"].append(self.strings(plan.status))
-        p["reason"].append(self.strings(plan.reason))
 
     def _track_data(self, snap: Snapshot) -> None:
         """Follow the dataset: appended rows extend the log; any other change (pruning) starts a
@@ -223,29 +177,20 @@ class ReplayRecorder:
 
     def arrays(self) -> dict[str, np.ndarray]:
         """Everything `save` writes, by array name."""
-        s, p = self.steps, self.plans
-        n = len(s["time"])
+        s = self.steps
+        n = len(s["epoch"])
         out: dict[str, np.ndarray] = {"format": np.array(FORMAT)}
-        for name in _STEP_FLOATS + ("snap_s", "snap_lateral"):
-            out[name] = np.asarray(s[name], dtype=np.float32).reshape(n)
-        out["state"] = np.asarray(s["state"], dtype=np.float32).reshape(n, 4)
-        out["control"] = np.asarray(s["control"], dtype=np.float32).reshape(n, 2)
-        out["area"] = np.asarray(s["area"], dtype=np.float32).reshape(n, 4)
+        out.update(self.snaps.arrays(self.strings))
+        out.update(self.records.arrays(self.strings))
         out["variance_scale"] = np.asarray(s["variance_scale"], dtype=np.float32).reshape(n, 3)
-        for name in ("crashed", "done"):
-            out[name] = np.asarray(s[name], dtype=bool).reshape(n)
-        for name in ("iterations", "n_data", "record_phase", "record_track", "record_status", "phase", "track",
-                     "lap", "crashes", "message", "pruned_rows", "epoch", "rows", "model", "model_rows"):
+        for name in ("pruned_rows", "epoch", "rows", "model", "model_rows"):
             out[name] = np.asarray(s[name], dtype=np.int32).reshape(n)
-        for name, spec in SETTING.items():  # a name by its index in `strings`, None as 0
-            out[name] = np.asarray(s[name], dtype=_SETTING_DTYPES[spec.kind]).reshape(n)
         faults = np.zeros((n, max(len(self.fault_kinds), 1)), dtype=np.int32)
         for i, counts in enumerate(s["faults"]):
             for k, v in counts.items():
                 faults[i, k] = v
         out["faults"] = faults
         out["fault_kinds"] = np.array(list(self.fault_kinds) or [""], dtype=str)
-        out["crash_xy"] = np.asarray(self._crash_xy, dtype=np.float64).reshape(-1, 2)
         # the data log and index
         rows = np.concatenate(self._rows) if self._rows else np.zeros((0, 10))
         out["log"] = rows.astype(np.float64)
@@ -257,35 +202,12 @@ class ReplayRecorder:
         out["gp_dims"] = np.array([dims[name] for name in GP_NAMES], dtype=np.int32)
         out["model_params"] = (np.array(self._model_events, dtype=np.float64) if self._model_events
                                else np.zeros((0, 0)))
-        # the plans, padded to the longest horizon
-        out["has_plan"] = np.asarray(p["has_plan"], dtype=bool).reshape(n)
-        m = len(p["horizon"])
-        h = max(p["horizon"], default=1)
-        shapes = {"inputs": (h, 2), "states": (h + 1, 4), "gp_mean": (h, 3), "gp_std": (h, 3), "reference": (h, 2),
-                  "normal": (h, 2), "lower": (h,), "upper": (h,), "position_cov": (h, 2, 2), "tightening": (h,)}
-        for name, shape in shapes.items():
-            a = np.full((m,) + shape, np.nan, dtype=np.float32)
-            for i, value in enumerate(p[name]):
-                if value is not None:
-                    value = np.asarray(value)
-                    a[(i,) + tuple(slice(0, k) for k in value.shape)] = value
-            out[f"plan_{name}"] = a
-        out["plan_horizon"] = np.asarray(p["horizon"], dtype=np.int32).reshape(m)
-        out["plan_entropy"] = np.asarray(p["entropy"], dtype=np.float32).reshape(m, 3)
-        for name in _PLAN_FLOATS:
-            out[f"plan_{name}"] = np.asarray(p[name], dtype=np.float32).reshape(m)
-        for name in _PLAN_INTS + ("status", "reason"):
-            out[f"plan_{name}"] = np.asarray(p[name], dtype=np.int32).reshape(m)
         out["strings"] = self.strings.array()
-        from ..files import jsonable
-
         out["config"] = np.array(json.dumps(jsonable(dataclasses.asdict(self.config))))
         return out
 
     def save(self, path: str | Path) -> None:
         """Write replay.npz (compressed, atomically)."""
-        from ..files import atomic_write
-
         with atomic_write(path, "wb") as f:
             np.savez_compressed(f, **self.arrays())
 
@@ -312,10 +234,6 @@ def config_from_json(values: dict) -> SimConfig:
 class Replay:
     """A finished run read back from its folder: `frame(i)` is the snapshot after step i + 1."""
 
-    REQUIRED = ("format", "time", "state", "control", "phase", "track", "record_phase", "record_track", "strings",
-                "config", "log", "epoch_ids", "epoch_sizes", "epoch_start", "rows", "epoch", "model",
-                "model_params", "gp_dims", "has_plan", "plan_states")
-
     def __init__(self, folder: Path, arrays: dict[str, np.ndarray], metrics: dict) -> None:
         self.folder = folder
         self.a = arrays
@@ -327,18 +245,20 @@ class Replay:
         except (ValueError, TypeError) as exc:
             raise ValueError(f"{path}: its recorded config does not load ({exc}); {_rerun(folder)}") from None
         self.strings = [str(s) for s in arrays["strings"]]
-        self.n = len(arrays["time"])
+        self.n = len(arrays["snap.step"])
         """Steps recorded."""
         if self.n == 0:
             raise ValueError(f"{path}: the run recorded no step; {_rerun(folder)}")
         self.car = CarParams()
         self.scenario = self.config.make_scenario()
-        self._phases = {phase.name: phase for phase in self.scenario.phases}
-        self._start_settings = Settings.from_config(self.config)
-        """The settings of a file written before a setting was added: the run's starting values."""
-        self.records = [self._record(i) for i in range(self.n)]
+        start = Settings.from_config(self.config)
+        for name in SETTING:  # a setting added after the file was written: the run's starting value
+            arrays.setdefault(f"snap.settings.{name}", _column_of(getattr(start, name), self.n, self.strings))
+        snaps, records = _tables()
+        self._snapshot = snaps.reader(arrays, self.strings)
+        read_record = records.reader(arrays, self.strings)
+        self.records = [read_record(i) for i in range(self.n)]
         """The step records, as the simulation made them."""
-        self.plan_index = np.cumsum(arrays["has_plan"]) - 1
         epoch_sizes = arrays["epoch_sizes"]
         self._epoch_offsets = np.concatenate([[0], np.cumsum(epoch_sizes)])
         self.dims = dict(zip(GP_NAMES, (int(d) for d in arrays["gp_dims"])))
@@ -346,8 +266,7 @@ class Replay:
         self._tracks: dict[str, Track] = {}
         self._data: collections.OrderedDict = collections.OrderedDict()
         self._models: collections.OrderedDict = collections.OrderedDict()
-        names = [self.strings[i] for i in arrays["record_track"]]
-        self.tracks = tuple(t for t in dict.fromkeys(names))
+        self.tracks = tuple(dict.fromkeys(r.track for r in self.records))
         """The tracks the run drove on, in order ("free-area" for the free area)."""
         for name in self.tracks:
             if name != "free-area":
@@ -377,13 +296,13 @@ class Replay:
                 arrays = {k: z[k] for k in z.files}
         except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
             raise ValueError(f"{path}: not a readable replay ({type(exc).__name__}: {exc}); {_rerun(folder)}") from None
-        missing = [k for k in cls.REQUIRED if k not in arrays]
+        version = int(arrays["format"]) if "format" in arrays else FORMAT
+        if version not in (1, FORMAT):
+            raise ValueError(f"{path}: replay format {version}, this version reads 1 and {FORMAT}; {_rerun(folder)}")
+        missing = [k for k in (_V1_REQUIRED if version == 1 else _required()) if k not in arrays]
         if missing:
             raise ValueError(f"{path}: missing array(s) {', '.join(missing)}; {_rerun(folder)}")
-        if int(arrays["format"]) != FORMAT:
-            raise ValueError(f"{path}: replay format {int(arrays['format'])}, this version reads {FORMAT}; "
-                             f"{_rerun(folder)}")
-        return cls(folder, arrays, metrics)
+        return cls(folder, _upgrade_v1(arrays) if version == 1 else arrays, metrics)
 
     def track_named(self, name: str) -> Track:
         if name not in self._tracks:
@@ -391,22 +310,6 @@ class Replay:
         return self._tracks[name]
 
     # ------------------------------------------------------------------ frames
-
-    def _string(self, key: str, i: int) -> str:
-        return self.strings[int(self.a[key][i])]
-
-    def _record(self, i: int) -> StepRecord:
-        a = self.a
-        return StepRecord(
-            step=i + 1,
-            **{name: float(a[name][i]) for name in _STEP_FLOATS},
-            phase=self._string("record_phase", i),
-            track=self._string("record_track", i),
-            crashed=bool(a["crashed"][i]),
-            iterations=int(a["iterations"][i]),
-            status=self._string("record_status", i),
-            n_data=int(a["n_data"][i]),
-        )
 
     def data_at(self, i: int) -> tuple[Dataset, np.ndarray]:
         """(the dataset, where each row was collected) after step i + 1 (cached)."""
@@ -445,44 +348,6 @@ class Replay:
             self._models.popitem(last=False)
         return models
 
-    def plan_at(self, i: int) -> Plan | None:
-        """The plan the app showed after step i + 1 (None while the pilot or random inputs drove)."""
-        a = self.a
-        if not a["has_plan"][i]:
-            return None
-        j = int(self.plan_index[i])
-        h = int(a["plan_horizon"][j])
-
-        def get(name: str, rows: int | None = None):
-            v = a[f"plan_{name}"][j]
-            v = v[: h if rows is None else rows].astype(np.float64)
-            return None if np.all(np.isnan(v)) else v
-
-        normal = get("normal")
-        half_planes = None if normal is None else HalfPlanes(normal, get("lower"), get("upper"))
-        return Plan(
-            inputs=get("inputs"), states=get("states", h + 1), gp_mean=get("gp_mean"), gp_std=get("gp_std"),
-            entropy=a["plan_entropy"][j].astype(np.float64),
-            **{name: float(a[f"plan_{name}"][j]) for name in _PLAN_FLOATS},
-            **{name: int(a[f"plan_{name}"][j]) for name in _PLAN_INTS},
-            status=self.strings[int(a["plan_status"][j])], reason=self.strings[int(a["plan_reason"][j])],
-            reference=get("reference"), half_planes=half_planes, position_cov=get("position_cov"),
-            tightening=get("tightening"),
-        )
-
-    def settings_at(self, i: int) -> Settings:
-        """The live settings in force at step i + 1."""
-        values = {}
-        for name, spec in SETTING.items():
-            if name not in self.a:
-                continue
-            v = self.a[name][i]
-            values[name] = (self.strings[int(v)] if spec.kind is str else
-                            None if spec.zero_is_none and v == 0 else spec.kind(v))
-        phase = self._phases.get(self._string("phase", i))
-        settings = dataclasses.replace(self._start_settings, **values)
-        return settings if phase is None else settings.resolved(phase)
-
     def frame(self, i: int, run: int = 0, models: bool = True) -> Snapshot:
         """The snapshot after step i + 1 (0 <= i < n); `run` is its `Snapshot.run` (a viewer changes it
         to start its trail and plots again, e.g. after going back). `models=False` leaves
@@ -491,28 +356,12 @@ class Replay:
         if not 0 <= i < self.n:
             raise IndexError(f"step index {i} is outside the {self.n} recorded steps")
         a = self.a
-        track = self._string("track", i) or None
-        area = a["area"][i]
+        track = self.strings[a["snap.track"][i]] if a["snap.track"][i] >= 0 else None
         data, data_xy = self.data_at(i)
-        faults = {k: int(v) for k, v in zip(self.fault_kinds, a["faults"][i]) if k}
-        return Snapshot(
-            step=i + 1,
-            time=float(a["time"][i]),
-            phase=self._string("phase", i),
-            track=track,
+        return self._snapshot(
+            i,
             geometry=None if track is None else self.track_named(track),
-            area=None if np.isnan(area).any() else tuple(float(v) for v in area),
-            state=a["state"][i].astype(np.float64),
-            control=a["control"][i].astype(np.float64),
-            s=float(a["snap_s"][i]),
-            lateral=float(a["snap_lateral"][i]),
-            lap=int(a["lap"][i]),
-            plan=self.plan_at(i),
-            n_data=len(data),
-            settings=self.settings_at(i),
-            done=bool(a["done"][i]),
-            crashes=tuple(map(tuple, a["crash_xy"][: int(a["crashes"][i])].tolist())),
-            faults=faults,
+            faults={k: int(v) for k, v in zip(self.fault_kinds, a["faults"][i]) if k},
             data=data,
             data_xy=data_xy,
             models=self.models_at(i) if models else None,
@@ -523,7 +372,6 @@ class Replay:
             car=self.car,
             run=run,
             applied=0,
-            message=self._string("message", i),
         )
 
     # ------------------------------------------------------------------ events
@@ -532,12 +380,12 @@ class Replay:
         """Step indices (0-based) where a `kind` happens: a crash, a new phase (or track), a lap done."""
         a = self.a
         if kind == "crash":
-            return np.flatnonzero(a["crashed"])
+            return np.flatnonzero(a["record.crashed"])
         if kind == "phase":
-            key = a["phase"].astype(np.int64) * 100003 + a["track"]
+            key = a["snap.phase"].astype(np.int64) * 100003 + a["snap.track"]
             return np.flatnonzero(np.diff(key) != 0) + 1
         if kind == "lap":
-            return np.flatnonzero(np.diff(a["lap"]) > 0) + 1
+            return np.flatnonzero(np.diff(a["snap.lap"]) > 0) + 1
         raise ValueError(f"unknown event {kind!r}; expected one of {', '.join(JUMPS)}")
 
     def next_event(self, i: int, kind: Jump) -> int | None:
@@ -545,3 +393,93 @@ class Replay:
         later = self.events(kind)
         later = later[later > i]
         return int(later[0]) if len(later) else None
+
+
+def _required() -> list[str]:
+    """The arrays of a file of this format (a live setting aside: it may be newer than the file)."""
+    snaps, records = _tables()
+    return [k for k in (*snaps.columns(), *records.columns(), *_HAND_WRITTEN) if not k.startswith("snap.settings.")]
+
+
+def _column_of(value, n: int, strings: list[str]) -> np.ndarray:
+    """A settings column holding `value` at every step, as `_columns.Table` writes it."""
+    if isinstance(value, str):
+        strings.append(value)
+        return np.full(n, len(strings) - 1, dtype=np.int32)
+    return np.full(n, np.nan if value is None else value)
+
+
+# ---------------------------------------------------------------------------- format 1
+
+_V1_STEP_FLOATS = ("time", "x", "y", "theta", "v", "a", "alpha", "s", "lateral", "scp_ms", "entropy", "model_rmse")
+_V1_SETTINGS = ("gamma", "learning", "objective", "kappa", "v_ref", "horizon", "max_iterations")
+_V1_REQUIRED = ("format", "time", "state", "control", "phase", "track", "record_phase", "record_track", "strings",
+                "config", "max_iterations", "log", "epoch_ids", "epoch_sizes", "epoch_start", "rows", "epoch", "model",
+                "model_params", "gp_dims", "has_plan", "plan_states")
+
+
+def _upgrade_v1(a: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """A format-1 file's arrays in this format: its steps read as format 1 laid them out (a column per
+    value, the plans only on the steps that had one, names by index, None as "" or 0), written again
+    through the tables."""
+    strings = [str(t) for t in a["strings"]]
+    n = len(a["time"])
+    plan_index = np.cumsum(a["has_plan"]) - 1
+
+    def text(key: str, i: int) -> str:
+        return strings[int(a[key][i])]
+
+    def plan(i: int) -> Plan | None:
+        if not a["has_plan"][i]:
+            return None
+        j = int(plan_index[i])
+        h = int(a["plan_horizon"][j])
+
+        def get(name: str, rows: int = h):
+            v = a[f"plan_{name}"][j][:rows].astype(np.float64)
+            return None if np.all(np.isnan(v)) else v
+
+        normal = get("normal")
+        return Plan(
+            inputs=get("inputs"), states=get("states", h + 1), gp_mean=get("gp_mean"), gp_std=get("gp_std"),
+            entropy=a["plan_entropy"][j].astype(np.float64),
+            **{k: float(a[f"plan_{k}"][j]) for k in ("info", "merit", "trust_radius", "time_gp", "time_qp", "time_other")},
+            **{k: int(a[f"plan_{k}"][j]) for k in ("iterations", "accepted", "rejected")},
+            status=strings[int(a["plan_status"][j])], reason=strings[int(a["plan_reason"][j])],
+            reference=get("reference"), half_planes=None if normal is None else HalfPlanes(normal, get("lower"), get("upper")),
+            position_cov=get("position_cov"), tightening=get("tightening"),
+        )
+
+    def settings(i: int) -> Settings:
+        values = {name: a[name][i] for name in _V1_SETTINGS}
+        return Settings(gamma=float(values["gamma"]), learning=bool(values["learning"]),
+                        objective=strings[int(values["objective"])], kappa=float(values["kappa"]),
+                        v_ref=float(values["v_ref"]), horizon=int(values["horizon"]),
+                        max_iterations=int(values["max_iterations"]) or None)
+
+    snaps, records = _tables()
+    for i in range(n):
+        area = a["area"][i]
+        snaps.add(_V1Step(
+            step=i + 1, time=float(a["time"][i]), phase=text("phase", i), track=text("track", i) or None,
+            area=None if np.isnan(area).any() else tuple(area.tolist()), state=a["state"][i], control=a["control"][i],
+            s=float(a["snap_s"][i]), lateral=float(a["snap_lateral"][i]), lap=int(a["lap"][i]), plan=plan(i),
+            n_data=int(a["n_data"][i]), settings=settings(i), done=bool(a["done"][i]),
+            crashes=tuple(map(tuple, a["crash_xy"][: int(a["crashes"][i])].tolist())), message=text("message", i),
+            refit_due=None))
+        records.add(StepRecord(
+            step=i + 1, **{k: float(a[k][i]) for k in _V1_STEP_FLOATS}, phase=text("record_phase", i),
+            track=text("record_track", i), crashed=bool(a["crashed"][i]), iterations=int(a["iterations"][i]),
+            status=text("record_status", i), n_data=int(a["n_data"][i])))
+    table_strings = Strings()
+    out = {k: a[k] for k in _HAND_WRITTEN if k in a}
+    out.update(snaps.arrays(table_strings))
+    out.update(records.arrays(table_strings))
+    out["strings"] = table_strings.array()
+    out["format"] = np.array(FORMAT)
+    return out
+
+
+class _V1Step(types.SimpleNamespace):
+    """The snapshot fields of one step of a format-1 file (those the snapshot's table lays out)."""
+
