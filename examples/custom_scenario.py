@@ -13,7 +13,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from rhalc_viz import Phase, Scenario, SimConfig, Simulation, model_quality  # noqa: E402
+from rhalc_viz import Phase, Scenario, SimConfig, Simulation  # noqa: E402
 from rhalc_viz.sim import PHASE_COLOURS  # noqa: E402
 
 scenario = Scenario(
@@ -28,9 +28,11 @@ scenario = Scenario(
 )
 sim = Simulation(SimConfig(seed=1), scenario=scenario)
 sim.run()
-for name, q in model_quality(sim.models).items():
-    print(f"{name}: RMSE {q['rmse']:.4f} on the Table I grid")
-print("race:", sim.metrics()["races"])
+metrics = sim.metrics()
+for name, q in metrics.model_quality.items():
+    print(f"{name}: RMSE {q.rmse:.4f} on the Table I grid")
+for track, race in metrics.races.items():
+    print(f"race on {track}: {race.verdict} in {race.steps} steps")
 
 fig, axes = plt.subplots(1, 2, figsize=(11, 5))
 for ax, track in zip(axes, ("ucb", "upenn")):

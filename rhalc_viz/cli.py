@@ -14,6 +14,7 @@ import tyro
 
 from .control import SCPParams
 from .sim.config import SimConfig
+from .sim.metrics import RunMetrics
 from .threads import limit_blas_threads
 
 @dataclasses.dataclass(frozen=True)
@@ -251,17 +252,15 @@ def _replay(cmd: Replay) -> None:
     serve_replay(runs, host=cmd.host, port=cmd.port, speed=cmd.speed)
 
 
-def _print_summary(metrics: dict, out: Path) -> None:
-    q = metrics["model_quality"]
-    print(f"{metrics['scenario']} seed {metrics['seed']}: {metrics['n_data']} data points, results in {out}/")
-    for name, m in q.items():
-        print(f"  {name:9s} RMSE {m['rmse']:.4f}  MAE {m['mae']:.4f}")
-    for track, r in metrics["races"].items():
-        verdict = "completed" if r["completed"] else ("crashed" if r["crashed"] else "not finished")
-        print(f"  race {track}: {verdict} in {r['steps']} steps, tracking RMSE {r['tracking_rmse']:.3f} m")
-    for phase, st in metrics["safety"].items():
-        print(f"  on track, {phase}: {st['crashes']} crashes, {st['steps_body_outside']} of {st['steps']} steps with "
-              f"the body over a border, worst clearance {st['min_clearance']:.3f} m")
-    for phase, s in metrics["scp"].items():
-        print(f"  SCP {phase}: median {s['step_ms_median']:.1f} ms/step, p90 {s['step_ms_p90']:.1f}, "
-              f"{s['iterations_median']:.0f} iterations, {s['fallbacks']} fallbacks")
+def _print_summary(metrics: RunMetrics, out: Path) -> None:
+    print(f"{metrics.scenario} seed {metrics.seed}: {metrics.n_data} data points, results in {out}/")
+    for name, m in metrics.model_quality.items():
+        print(f"  {name:9s} RMSE {m.rmse:.4f}  MAE {m.mae:.4f}")
+    for track, r in metrics.races.items():
+        print(f"  race {track}: {r.verdict} in {r.steps} steps, tracking RMSE {r.tracking_rmse:.3f} m")
+    for phase, st in metrics.safety.items():
+        print(f"  on track, {phase}: {st.crashes} crashes, {st.steps_body_outside} of {st.steps} steps with "
+              f"the body over a border, worst clearance {st.min_clearance:.3f} m")
+    for phase, s in metrics.scp.items():
+        print(f"  SCP {phase}: median {s.step_ms_median:.1f} ms/step, p90 {s.step_ms_p90:.1f}, "
+              f"{s.iterations_median:.0f} iterations, {s.fallbacks} fallbacks")

@@ -28,7 +28,7 @@ def test_fit_and_plan(tmp_path, rng):
 @pytest.mark.slow
 def test_custom_scenario(tmp_path):
     out = run_example("custom_scenario.py", tmp_path / "custom.png", cwd=tmp_path)
-    assert "gp_theta: RMSE" in out and "'upenn'" in out and "figure written" in out
+    assert "gp_theta: RMSE" in out and "race on upenn: completed" in out and "figure written" in out
     assert (tmp_path / "custom.png").stat().st_size > 10_000
 
 

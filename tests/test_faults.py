@@ -91,7 +91,7 @@ def test_failed_hyperparameter_fit_keeps_the_models(monkeypatch):
     assert sim.faults["fit_failures"] == 3
     assert sim.models.n_data == len(sim.data)  # conditioned on every row despite the failed fits
     assert "hyperparameter fit failed" in sim.snapshot().message
-    assert sim.metrics()["faults"]["fit_failures"] == 3
+    assert sim.metrics().faults["fit_failures"] == 3
     check_data_intact(sim, n0, 6)
 
 

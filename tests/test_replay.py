@@ -67,7 +67,7 @@ def _record(folder: Path, config: SimConfig, steps: int) -> list:
         recorder.add(snaps[-1])
     folder.mkdir(parents=True, exist_ok=True)
     recorder.save(folder / REPLAY_FILE)
-    write_json(folder / "metrics.json", sim.metrics())
+    write_json(folder / "metrics.json", sim.metrics().to_dict())
     return snaps
 
 
@@ -147,7 +147,7 @@ def test_recording_leaves_the_run_unchanged_and_no_record_writes_none(crash_run,
     assert sorted(p.name for p in tmp_path.iterdir()) == ["dataset.npz", "metrics.json", "trajectory.csv",
                                                            "trajectory.png"]
     assert [r["x"] for r in _trajectory(tmp_path)] == [r["x"] for r in _trajectory(crash_run)]
-    assert metrics["n_data"] == replay.metrics["n_data"]
+    assert metrics.n_data == replay.metrics.n_data
     assert len(_trajectory(crash_run)) == replay.n
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import types
 from pathlib import Path
 
 import pytest
@@ -177,10 +178,15 @@ def test_schema_statistics_and_claims(env):
 
 
 def test_fresh_fit_block_compares_in_loop_with_fresh_models():
-    def m(rmse):
-        return {"model_quality": {gp: {"rmse": rmse, "mae": rmse} for gp in R.GPS}}
+    from rhalc_viz.sim.metrics import ModelError
 
-    block = R.fresh_fit_block([m(0.010), m(0.020), None, m(0.5)], [m(0.0095), m(0.010), m(0.1), None])
+    def quality(rmse):
+        return {gp: ModelError(rmse, rmse) for gp in R.GPS}
+
+    def m(rmse):
+        return types.SimpleNamespace(model_quality=quality(rmse))
+
+    block = R.fresh_fit_block([m(0.010), m(0.020), None, m(0.5)], [quality(0.0095), quality(0.010), quality(0.1), None])
     assert block["gp_x"]["datasets"] == 2 and block["gp_x"]["within_10pct"] == 1
     assert block["gp_x"]["worse_seeds"] == {1: pytest.approx(2.0)}
     assert block["gp_theta"]["in_loop_mean"] == pytest.approx(0.015)

@@ -223,7 +223,7 @@ def test_safety_counts_match_the_trajectory(ucb):
         assert {k: got[k] for k in ("steps", "crashes", "steps_body_outside")} == {
             k: st[k] for k in ("steps", "crashes", "steps_body_outside")}
         assert got["min_clearance"] == pytest.approx(st["min_clearance"], abs=1e-12)
-    assert sim.metrics()["learning_crashes"] == counted["learning"]["crashes"]
+    assert sim.metrics().learning_crashes == counted["learning"]["crashes"]
 
 
 def test_the_margins_allow_the_uncertainty_of_a_slower_pilot(models, ucb, monkeypatch):

@@ -33,7 +33,7 @@ def test_short_run_writes_the_documented_files(tmp_path, scenario):
     on_disk = json.loads((tmp_path / "metrics.json").read_text())
     assert on_disk["scenario"] == scenario and on_disk["seed"] == 0 and on_disk["objective"] == "logdet"
     initial = 25 if scenario in ("oed", "random") else 50
-    assert on_disk["n_data"] == initial + 3 == metrics["n_data"]
+    assert on_disk["n_data"] == initial + 3 == metrics.n_data
     for gp in ("gp_x", "gp_y", "gp_theta"):
         q = on_disk["model_quality"][gp]
         assert set(q) == {"rmse", "mae"} and 0 < q["rmse"] <= q["mae"]
@@ -236,16 +236,16 @@ def test_a_snapshot_stays_as_it_was_while_the_run_goes_on():
     sim.run(max_steps=55)
     old = sim.snapshot()
     tail = [(r.step, r.x) for r in old.records]
-    metrics = json.dumps(old.metrics(), sort_keys=True, default=str)
+    metrics = json.dumps(old.metrics().to_dict(), sort_keys=True, default=str)
     n, xa = old.n_data, old.data.xa.copy()
-    assert metrics == json.dumps(sim.metrics(), sort_keys=True, default=str)
+    assert metrics == json.dumps(sim.metrics().to_dict(), sort_keys=True, default=str)
     sim.run(max_steps=12)
     assert len(old.records) == 55 and [(r.step, r.x) for r in old.records] == tail
     assert old.records[-1].step == 55 and old.records[54:] == [old.records[-1]]
     assert len(sim.snapshot().records) == 67 and sim.snapshot().records[-1].step == 67
     assert old.n_data == n == len(old.data) and np.array_equal(old.data.xa, xa)
-    assert json.dumps(old.metrics(), sort_keys=True, default=str) == metrics
-    assert sim.snapshot().metrics()["safety"]["racing"]["steps"] == old.metrics()["safety"]["racing"]["steps"] + 12
+    assert json.dumps(old.metrics().to_dict(), sort_keys=True, default=str) == metrics
+    assert sim.snapshot().metrics().safety["racing"].steps == old.metrics().safety["racing"].steps + 12
 
 
 def test_names_come_from_one_literal_each():
@@ -269,7 +269,7 @@ def test_a_scenario_of_your_own_runs_and_a_plain_reset_keeps_it():
     mine = Scenario("mine", "20 pilot steps on ucb", (Phase("initial", "pilot", "ucb", 20, True, fresh_start=True),), "")
     sim = Simulation(SimConfig(), scenario=mine)
     sim.run()
-    assert sim.done and len(sim.records) == 20 and sim.metrics()["scenario"] == "mine"
+    assert sim.done and len(sim.records) == 20 and sim.metrics().scenario == "mine"
     sim.post("reset")
     snap = sim.step()
     assert snap.run == 1 and snap.scenario is mine and snap.step == 1 and not snap.done
@@ -293,4 +293,4 @@ def test_learning_only_ends_after_the_learning_phase_with_the_same_steps(scenari
     np.testing.assert_array_equal([(r.x, r.y, r.a, r.alpha) for r in short.records],
                                   [(r.x, r.y, r.a, r.alpha) for r in full.records])
     metrics = short.metrics()
-    assert metrics["races"] == {} and set(metrics["safety"]) <= {"initial", "learning"}
+    assert metrics.races == {} and set(metrics.safety) <= {"initial", "learning"}

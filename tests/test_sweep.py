@@ -21,7 +21,9 @@ import pytest
 
 from rhalc_viz import cli
 from rhalc_viz.experiments import sweep as S
-from rhalc_viz.files import write_json
+from rhalc_viz.files import jsonable, write_json
+from rhalc_viz.sim.laps import SafetyCount
+from rhalc_viz.sim.metrics import ModelError, PlanStats, RaceResult, RunMetrics
 from rhalc_viz.sim.config import SimConfig
 
 from waiting import wait_for
@@ -52,18 +54,21 @@ def fake_run(config, out: Path, sleep: float = 0.0) -> None:
     if os.environ.get("RHALC_FAKE_FAIL") == key(config):
         raise RuntimeError("injected failure")
     crashes = int(config.kappa == 0 and config.seed % 2 == 0)
-    metrics = {
-        "scenario": config.scenario, "seed": config.seed, "objective": config.objective, "kappa": config.kappa,
-        "track": config.track, "gp_inputs": config.gp_inputs, "n_data": 53,
-        "model_quality": {gp: {"rmse": _rmse(config, i), "mae": 10 * _rmse(config, i)} for i, gp in enumerate(S.stats.GPS)},
-        "races": {"upenn": {"completed": config.seed != 1, "crashed": False, "steps": 40 + config.seed}},
-        "scp": {"learning": {"step_ms_median": 20.0 + config.seed, "iterations_median": 5.0}},
-        "safety": {"learning": {"steps": 3, "crashes": crashes, "steps_body_outside": 0,
-                                "min_clearance": -0.1 if crashes else 0.2}},
-        "config": dataclasses.asdict(config),
-    }
+    metrics = RunMetrics(
+        scenario=config.scenario, seed=config.seed, objective=config.objective, kappa=config.kappa,
+        track=config.track, gp_inputs=config.gp_inputs, n_data=53,
+        model_quality={gp: ModelError(_rmse(config, i), 10 * _rmse(config, i)) for i, gp in enumerate(S.stats.GPS)},
+        races={"upenn": RaceResult(completed=config.seed != 1, crashed=False, crash_step=None, crash_s=None,
+                                   steps=40 + config.seed, tracking_rmse=0.05, max_lateral=0.1)},
+        scp={"learning": PlanStats(step_ms_median=20.0 + config.seed, step_ms_p90=30.0, iterations_median=5.0,
+                                   fallbacks=0)},
+        learning_crashes=crashes,
+        safety={"learning": SafetyCount(steps=3, crashes=crashes, steps_body_outside=0,
+                                        min_clearance=-0.1 if crashes else 0.2)},
+        config=jsonable(dataclasses.asdict(config)),
+    )
     (out / "trajectory.csv").write_text("step,x\n0,0.0\n")
-    write_json(out / "metrics.json", metrics)
+    write_json(out / "metrics.json", metrics.to_dict())
 
 
 @pytest.fixture

@@ -159,7 +159,7 @@ def test_callback_error_is_counted_and_the_loop_goes_on(app):
     assert app.panel.scenario.value == "online-al"  # reverted
     step_once(app)
     assert app.snapshot().faults["callback_errors"] == errors + 1
-    assert app.snapshot().metrics()["faults"]["callback_errors"] == errors + 1
+    assert app.snapshot().metrics().faults["callback_errors"] == errors + 1
     assert app.loop.alive
 
 

@@ -11,6 +11,7 @@ import numpy as np
 
 from ..files import atomic_write, jsonable, write_json
 from ..sim.config import SimConfig
+from ..sim.metrics import RunMetrics
 from ..sim.replay import REPLAY_FILE, ReplayRecorder
 from ..sim.scenarios import PHASE_COLOURS
 from ..sim.simulation import Simulation, StepRecord
@@ -21,7 +22,7 @@ TRAJECTORY_COLUMNS = (
 )
 
 
-def run_scenario(config: SimConfig, out: str | Path, progress: bool = False, *, record: bool = True) -> dict:
+def run_scenario(config: SimConfig, out: str | Path, progress: bool = False, *, record: bool = True) -> RunMetrics:
     """Run `config` to the end and write metrics.json, dataset.npz, trajectory.csv, trajectory.png,
     and with `record` replay.npz (`sim.replay`: what `python app.py replay` shows of every step).
 
@@ -51,14 +52,13 @@ def run_scenario(config: SimConfig, out: str | Path, progress: bool = False, *, 
     finally:
         if bar is not None:
             bar.close()
-    metrics = sim.metrics()
-    metrics["config"] = jsonable(dataclasses.asdict(config))
+    metrics = dataclasses.replace(sim.metrics(), config=jsonable(dataclasses.asdict(config)))
     sim.data.save(out / "dataset.npz")
     write_trajectory_csv(sim.records, out / "trajectory.csv")
     plot_trajectory(sim, out / "trajectory.png")
     if recorder is not None:
         recorder.save(out / REPLAY_FILE)
-    write_json(out / "metrics.json", metrics)
+    write_json(out / "metrics.json", metrics.to_dict())
     return metrics
 
 

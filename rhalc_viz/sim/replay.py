@@ -38,6 +38,7 @@ from ..models.gp import GPParams
 from ..track import HalfPlanes, Track
 from ._columns import Strings, Table
 from .config import SimConfig
+from .metrics import RunMetrics
 from .records import RecordTail, StepRecord
 from .settings import SETTING, Settings
 from .snapshot import Snapshot, Tallies
@@ -234,7 +235,7 @@ def config_from_json(values: dict) -> SimConfig:
 class Replay:
     """A finished run read back from its folder: `frame(i)` is the snapshot after step i + 1."""
 
-    def __init__(self, folder: Path, arrays: dict[str, np.ndarray], metrics: dict) -> None:
+    def __init__(self, folder: Path, arrays: dict[str, np.ndarray], metrics: RunMetrics) -> None:
         self.folder = folder
         self.a = arrays
         self.metrics = metrics
@@ -284,9 +285,11 @@ class Replay:
         if not metrics_path.exists():
             raise ValueError(f"{metrics_path}: missing, so the run did not finish; {_rerun(folder)}")
         try:
-            metrics = json.loads(metrics_path.read_text())
+            metrics = RunMetrics.from_dict(json.loads(metrics_path.read_text()))
         except (ValueError, OSError) as exc:
             raise ValueError(f"{metrics_path}: not readable JSON ({exc}); {_rerun(folder)}") from None
+        except (TypeError, AttributeError) as exc:
+            raise ValueError(f"{metrics_path}: not a run's metrics ({exc}); {_rerun(folder)}") from None
         path = folder / REPLAY_FILE
         if not path.exists():
             raise ValueError(f"{path}: missing (the run was made with --no-record, or before runs recorded "

@@ -28,6 +28,7 @@ from .config import SimConfig
 from .drivers import admissible, pilot_input, pose_on_centre, random_input
 from .laps import Laps, Progress
 from .learning import Learner
+from .metrics import RunMetrics
 from .records import RECORDS_KEPT_ENDLESS, RecordLog, StepRecord, Timing
 from .scenarios import Phase, Scenario
 from .settings import SETTINGS, Settings
@@ -419,6 +420,6 @@ class Simulation:
         return self._snapshot.tallies.calibration_summary()
 
     @one_blas_thread
-    def metrics(self) -> dict:
+    def metrics(self) -> RunMetrics:
         """The run's metrics so far (`Snapshot.metrics`)."""
         return self._snapshot.metrics()

@@ -20,6 +20,7 @@ from ..track import Track
 from .config import SimConfig
 from .laps import SafetyCount
 from .learning import PhaseCalibration
+from .metrics import RunMetrics
 from .scenarios import Scenario
 from .settings import Settings
 from .records import RecordTail, StepRecord, Timing
@@ -128,12 +129,12 @@ class Snapshot:
     refit_due: int | None = None
     """The row count at which a pending refit's models take over (None: none pending)."""
 
-    def metrics(self) -> dict:
+    def metrics(self) -> RunMetrics:
         """The run's metrics (metrics.json): model quality, races, SCP times, safety, calibration, faults."""
         t = self.tallies
         quality = model_quality(self.models, self.car) if self.models is not None else {}
         learning = t.safety.get("learning")
-        return {
+        return RunMetrics.from_dict({
             "scenario": self.scenario.name,
             "seed": self.config.seed,
             "track": self.config.track,
@@ -150,4 +151,4 @@ class Snapshot:
             "gp_inputs": self.data.input_set,
             "pruned_rows": t.pruned_rows,
             "faults": dict(self.faults),
-        }
+        })

@@ -365,7 +365,7 @@ class ControlPanel:
     def _on_download_metrics(self, event: viser.GuiEvent) -> None:
         if event.client is None:
             return
-        text = json.dumps(jsonable(self.app.snapshot().metrics()), indent=2)
+        text = json.dumps(jsonable(self.app.snapshot().metrics().to_dict()), indent=2)
         event.client.send_file_download("metrics.json", text.encode(), save_immediately=True)
 
     # ------------------------------------------------------------------ render-thread updates

@@ -18,6 +18,7 @@ from typing import Sequence
 import viser
 
 from ..car import DT
+from ..models.dynamics import GP_NAMES
 from ..sim.loop import SPEEDS
 from ..sim.replay import JUMPS, Replay
 from ..sim.snapshot import Snapshot
@@ -52,28 +53,19 @@ def metrics_table(replays: Sequence[Replay]) -> str:
     """The runs' metrics.json side by side, as markdown."""
     ms = [r.metrics for r in replays]
     rows: list[tuple[str, list[str]]] = [
-        ("scenario, seed", [f"{m.get('scenario')} seed {m.get('seed')}" for m in ms]),
-        ("data points", [str(m.get("n_data")) for m in ms]),
+        ("scenario, seed", [f"{m.scenario} seed {m.seed}" for m in ms]),
+        ("data points", [str(m.n_data) for m in ms]),
     ]
-    for gp in ("gp_x", "gp_y", "gp_theta"):
-        rows.append((f"RMSE {gp}", [f"{m['model_quality'][gp]['rmse']:.4f}" if gp in m.get("model_quality", {})
-                                   else "-" for m in ms]))
-    rows.append(("crashes while learning", [str(m.get("learning_crashes", "-")) for m in ms]))
-    for track in dict.fromkeys(t for m in ms for t in m.get("races", {})):
-        cells = []
-        for m in ms:
-            r = m.get("races", {}).get(track)
-            if r is None:
-                cells.append("-")
-                continue
-            verdict = "completed" if r.get("completed") else ("crashed" if r.get("crashed") else "not finished")
-            rmse = r.get("tracking_rmse")
-            cells.append(f"{verdict}, {r.get('steps')} steps" + ("" if rmse is None else f", RMSE {rmse:.3f} m"))
-        rows.append((f"race {track}", cells))
-    for phase in dict.fromkeys(p for m in ms for p in m.get("scp", {})):
-        rows.append((f"SCP {phase} (median)", [
-            f"{m['scp'][phase]['step_ms_median']:.1f} ms" if phase in m.get("scp", {})
-            and m["scp"][phase]["step_ms_median"] is not None else "-" for m in ms]))
+    for gp in GP_NAMES:
+        rows.append((f"RMSE {gp}", [f"{m.model_quality[gp].rmse:.4f}" if gp in m.model_quality else "-" for m in ms]))
+    rows.append(("crashes while learning", [str(m.learning_crashes) for m in ms]))
+    for track in dict.fromkeys(t for m in ms for t in m.races):
+        rows.append((f"race {track}", [
+            "-" if r is None else f"{r.verdict}, {r.steps} steps, RMSE {r.tracking_rmse:.3f} m"
+            for r in (m.races.get(track) for m in ms)]))
+    for phase in dict.fromkeys(p for m in ms for p in m.scp):
+        rows.append((f"SCP {phase} (median)", [f"{m.scp[phase].step_ms_median:.1f} ms" if phase in m.scp else "-"
+                                               for m in ms]))
     names = [r.folder.name or str(r.folder) for r in replays]
     header = "| | " + " | ".join(names) + " |\n|:--|" + ":--|" * len(ms) + "\n"
     return header + "\n".join(f"| {k} | " + " | ".join(v) + " |" for k, v in rows)

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from ...control import DEFAULT_KAPPA
 from ...files import atomic_write, read_json, write_json
+from ...sim.metrics import ModelError
 from ..sweep.engine import RunFn, engine_for, load_metrics, read_wall, run_tasks
 from .figures import make_calibration_figure, make_figures, make_kappa_figure
 from .report import render_markdown
@@ -37,9 +38,16 @@ def _table(out: Path, all_variants: tuple[Variant, ...], seeds: int, jobs: int, 
     specs = {v: [RunSpec(v, s) for s in range(seeds)] for v in all_variants}
     runs = {v: [load_metrics(sp.path(out), sp.config()) for sp in sps] for v, sps in specs.items()}
     walls = {v: [read_wall(sp.path(out)) for sp in sps] for v, sps in specs.items()}
-    fresh = {v.name: [read_json(sp.path(out) / "fresh_fit.json") for sp in sps]
+    fresh = {v.name: [_fresh_quality(read_json(sp.path(out) / "fresh_fit.json")) for sp in sps]
              for v, sps in specs.items() if v.name in TABLE_I.values()}
     return build_table(runs, walls, seeds, jobs, _missing(runs, seeds, failures), kappas, fresh)
+
+
+def _fresh_quality(values) -> dict[str, ModelError] | None:
+    """The model quality of a run's fresh_fit.json (None if it is missing)."""
+    if not isinstance(values, dict) or "model_quality" not in values:
+        return None
+    return {gp: ModelError(**e) for gp, e in values["model_quality"].items()}
 
 
 def reproduce(

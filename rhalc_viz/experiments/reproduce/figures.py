@@ -7,6 +7,7 @@ import csv
 import dataclasses
 from pathlib import Path
 
+from ...sim.metrics import RunMetrics
 from ...track import Track
 from ..run import TrajectoryPath, draw_track, save_figure
 from ..sweep.engine import load_metrics
@@ -54,16 +55,14 @@ def _panel(ax, rows: list[dict] | None, track_name: str, title: str, colour_by_p
     ax.legend(loc="best", fontsize=7)
 
 
-def _unfinished(metrics: dict | None, track: str) -> bool:
-    r = (metrics or {}).get("races", {}).get(track)
-    return bool(r) and not r["completed"] and not r["crashed"]
+def _unfinished(metrics: RunMetrics | None, track: str) -> bool:
+    r = None if metrics is None else metrics.races.get(track)
+    return r is not None and not r.completed and not r.crashed
 
 
-def _race_verdict(metrics: dict | None, track: str) -> str:
-    if metrics is None or track not in metrics.get("races", {}):
-        return ""
-    r = metrics["races"][track]
-    return "lap completed" if r["completed"] else ("crashed" if r["crashed"] else "lap not finished")
+def _race_verdict(metrics: RunMetrics | None, track: str) -> str:
+    r = None if metrics is None else metrics.races.get(track)
+    return "" if r is None else "crashed" if r.crashed else f"lap {r.verdict}"
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -71,7 +70,7 @@ class _Seed0:
     """A variant's seed-0 run: its trajectory rows and metrics (both None if the run is missing)."""
 
     rows: list[dict] | None
-    metrics: dict | None
+    metrics: RunMetrics | None
 
     @classmethod
     def load(cls, out: Path, name: str) -> "_Seed0":
@@ -101,7 +100,7 @@ def _online_figure(out: Path) -> None:
     fig, axes = plt.subplots(2, 2, figsize=(11, 10.5))
     for j, (label, run) in enumerate(runs.items()):
         rows, m = run.rows, run.metrics
-        lc = "" if m is None else f", {m.get('learning_crashes', 0)} crash(es) while learning"
+        lc = "" if m is None else f", {m.learning_crashes} crash(es) while learning"
         _panel(axes[0, j], rows, "upenn", f"Online learning on upenn, {label}\n{_race_verdict(m, 'upenn')}{lc}",
                colour_by_phase=True, stalled=_unfinished(m, "upenn"))
         _panel(axes[1, j], rows, "ucb", f"Testing on ucb, {label}\n{_race_verdict(m, 'ucb')}", colour_by_phase=True,

@@ -79,12 +79,9 @@ def _scp_blocks(by_name: dict) -> dict:
     for label, sources, _paper in SCP_PHASES:
         medians, p90s = [], []
         for name, phase in sources:
-            for m in by_name.get(name, []):
-                st = (m or {}).get("scp", {}).get(phase)
-                if st and st.get("step_ms_median") is not None:
-                    medians.append(float(st["step_ms_median"]))
-                    if st.get("step_ms_p90") is not None:
-                        p90s.append(float(st["step_ms_p90"]))
+            stats = [m.scp[phase] for m in by_name.get(name, []) if m is not None and phase in m.scp]
+            medians += [st.step_ms_median for st in stats]
+            p90s += [st.step_ms_p90 for st in stats]
         scp_ms[label] = {"median": percentile(medians, 50), "p90": percentile(medians, 90)}
         scp_detail[label] = {"samples": len(medians), "median_of_run_p90": percentile(p90s, 50)}
     return {"scp_ms": scp_ms, "scp_ms_detail": scp_detail}

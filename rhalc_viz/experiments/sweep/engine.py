@@ -28,6 +28,7 @@ from typing import Callable, Protocol
 
 from ...files import atomic_write, jsonable, read_json, write_json
 from ...sim.config import SimConfig
+from ...sim.metrics import RunMetrics
 
 RunFn = Callable[[SimConfig, Path], object]
 """`run_fn(config, run_dir)`: one run into its folder (`run_scenario` or a test's fake); a
@@ -83,18 +84,19 @@ def _agrees(recorded, expected) -> bool:
     return recorded == expected
 
 
-def load_metrics(path: Path, config: SimConfig | None = None) -> dict | None:
+def load_metrics(path: Path, config: SimConfig | None = None) -> RunMetrics | None:
     """The run's metrics.json if it exists, parses and belongs to `config`; else None."""
-    m = read_json(Path(path) / "metrics.json")
-    if not isinstance(m, dict) or "model_quality" not in m:
+    values = read_json(Path(path) / "metrics.json")
+    try:
+        m = RunMetrics.from_dict(values)
+    except (TypeError, AttributeError):  # not a run's metrics
         return None
-    if config is None:
+    if m is None or config is None:
         return m
-    if (m.get("scenario") != config.scenario or m.get("seed") != config.seed
-            or m.get("objective", "logdet") != config.objective or m.get("kappa", 0.0) != config.kappa
-            or m.get("track") != config.track or m.get("gp_inputs", "paper") != config.gp_inputs):
+    if (m.scenario, m.seed, m.objective, m.kappa, m.track, m.gp_inputs) != (
+            config.scenario, config.seed, config.objective, config.kappa, config.track, config.gp_inputs):
         return None
-    if "config" in m and not _agrees(m["config"], jsonable(dataclasses.asdict(config))):
+    if m.config is not None and not _agrees(m.config, jsonable(dataclasses.asdict(config))):
         return None
     return m
 

@@ -6,9 +6,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Mapping
 
 from ...models.calibration import pooled
 from ...models.dynamics import GP_NAMES
+from ...sim.metrics import ModelError, RunMetrics
 from ...sim.scenarios import PHASE_NAMES
 
 GPS = GP_NAMES
@@ -65,32 +67,27 @@ def percentile(xs, q: float) -> float | None:
     return float(np.percentile(xs, q)) if xs else None
 
 
-def quality_value(m: dict | None, gp: str, metric: str) -> float | None:
-    """A run's Table I error of one GP (None if the run or the number is missing)."""
-    if m is None:
-        return None
-    v = m.get("model_quality", {}).get(gp, {}).get(metric)
+def quality_value(quality: Mapping[str, ModelError] | None, gp: str, metric: str) -> float | None:
+    """One GP's Table I error from a run's `model_quality` (None if the run or the number is missing)."""
+    error = None if quality is None else quality.get(gp)
+    v = None if error is None else getattr(error, metric)
     return None if v is None or not math.isfinite(float(v)) else float(v)
 
 
-def quality_block(metrics: list[dict | None]) -> dict:
+def quality_block(metrics: list[RunMetrics | None]) -> dict:
     """{gp: {rmse|mae: {mean, lo, hi, per_seed}}}; per_seed is aligned with the seeds (None = missing)."""
     out = {}
     for gp in GPS:
         out[gp] = {}
         for metric in METRICS:
-            per_seed = [quality_value(m, gp, metric) for m in metrics]
+            per_seed = [quality_value(m and m.model_quality, gp, metric) for m in metrics]
             out[gp][metric] = {**t_interval(per_seed), "per_seed": per_seed}
     return out
 
 
-def _learning_safety(m: dict | None, key: str):
-    if m is None:
-        return None
-    st = m.get("safety", {}).get("learning")
-    if st is None:  # a run without the learning phase's counts
-        return None
-    return st.get(key)
+def _learning_safety(m: RunMetrics | None, key: str):
+    st = None if m is None else m.safety.get("learning")
+    return None if st is None else getattr(st, key)  # None: a run without the learning phase's counts
 
 
 def safety_block(ms: list) -> dict:
@@ -111,21 +108,16 @@ def safety_block(ms: list) -> dict:
 
 def scp_median(ms: list, phase: str, key: str = "step_ms_median") -> float | None:
     """Median across runs of each run's median SCP time (or iterations) in `phase`."""
-    xs = [float(st[key]) for m in ms if m is not None
-          for st in [m.get("scp", {}).get(phase)] if st and st.get(key) is not None]
-    return percentile(xs, 50)
+    return percentile([getattr(m.scp[phase], key) for m in ms if m is not None and phase in m.scp], 50)
 
 
 def race_counts(ms: list, tracks) -> dict:
     """{track: {completed, crashed, runs}} of the race laps."""
     out = {}
     for track in tracks:
-        rs = [m["races"][track] for m in ms if m is not None and track in m.get("races", {})]
-        out[track] = {
-            "completed": sum(bool(r.get("completed")) for r in rs),
-            "crashed": sum(bool(r.get("crashed")) for r in rs),
-            "runs": len(rs),
-        }
+        rs = [m.races[track] for m in ms if m is not None and track in m.races]
+        out[track] = {"completed": sum(r.completed for r in rs), "crashed": sum(r.crashed for r in rs),
+                      "runs": len(rs)}
     return out
 
 
@@ -134,7 +126,7 @@ def calibration_block(ms: list) -> dict:
     (`rhalc_viz.models.calibration.pooled`), for the phases the runs have."""
     out = {}
     for phase in CALIBRATION_PHASES:
-        cals = [c for m in ms if m for c in [m.get("calibration", {}).get(phase)] if c]
+        cals = [dataclasses.asdict(m.calibration[phase]) for m in ms if m is not None and phase in m.calibration]
         if cals:
             steps = sorted({k for c in cals for k in c["horizon"]}, key=int)
             out[phase] = {"one_step": {gp: pooled([c["one_step"].get(gp) for c in cals]) for gp in GPS},
@@ -148,7 +140,7 @@ def fresh_fit_block(ms: list, fresh: list) -> dict:
     out = {}
     for gp in GPS:
         pairs = [(s, a, b) for s, (m, f) in enumerate(zip(ms, fresh))
-                 for a, b in [(quality_value(m, gp, "rmse"), quality_value(f, gp, "rmse"))]
+                 for a, b in [(quality_value(m and m.model_quality, gp, "rmse"), quality_value(f, gp, "rmse"))]
                  if a is not None and b is not None]
         out[gp] = {
             "datasets": len(pairs),

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+from ...sim.metrics import RunMetrics
 from .grid import Cell, Study
 from .stats import T_INTERVAL, compare, paired, quality_block, safety_block, t_interval
 
@@ -14,8 +15,9 @@ COUNTS = ("inside", "expected")
 """Calibration counts and the Gaussian's shares; their coverage (the share inside) is kept."""
 
 
-def flatten(metrics: dict | None) -> dict[str, float | None]:
-    """A run's metrics as {"model_quality.gp_x.rmse": value, ...}: every number (a bool as 0 / 1)."""
+def flatten(metrics: RunMetrics | None) -> dict[str, float | None]:
+    """A run's metrics as {"model_quality.gp_x.rmse": value, ...}: every number (a bool as 0 / 1), named
+    by the path of its field."""
     out: dict[str, float | None] = {}
 
     def walk(value, path: list[str]) -> None:
@@ -30,11 +32,11 @@ def flatten(metrics: dict | None) -> dict[str, float | None]:
         elif value is None and path:
             out[".".join(path)] = None
 
-    walk(metrics or {}, [])
+    walk({} if metrics is None else metrics.to_dict(), [])
     return out
 
 
-def metric_block(runs: list[dict | None]) -> dict:
+def metric_block(runs: list[RunMetrics | None]) -> dict:
     """{metric: {mean, lo, hi, per_seed}} over the seeds (per_seed aligned with them, None = missing)."""
     flat = [flatten(m) for m in runs]
     names = list(dict.fromkeys(k for f in flat for k in f))
