@@ -14,7 +14,7 @@ import argparse
 import json
 from pathlib import Path
 
-from rhalc_viz.experiments.sweep.stats import GPS, METRICS, safety_block
+from rhalc_viz.experiments.stats import GPS, METRICS, safety_block
 from rhalc_viz.experiments.sweep.table import metric_block, versus
 
 TOLERANCE = 0.25

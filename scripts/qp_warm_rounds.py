@@ -15,8 +15,7 @@ import time
 
 import numpy as np
 
-from rhalc_viz.control import Controller
-from rhalc_viz.control import _polish, qp
+from rhalc_viz.control import Controller, _polish, qp
 from rhalc_viz.experiments.bench.problems import ModelCache, capture_problems
 from rhalc_viz.threads import limit_blas_threads
 

@@ -253,10 +253,8 @@ def test_failing_run_is_reported_and_others_go_on(env, monkeypatch, capsys):
     out = env / "rep"
     table = _go(out, seeds=3)
     assert len(_calls(env)) == 3 * len(R.VARIANTS)  # every run was attempted
-    assert table["missing"] == [
-        {"scenario": "online-noal", "objective": "logdet", "kappa": DEFAULT_KAPPA, "track": None, "seed": 1,
-         "reason": "RuntimeError: injected failure"}
-    ]
+    assert table["missing"] == [{"cell": "online-noal", "seed": 1, "reason": "RuntimeError: injected failure"}]
+    assert "| online-noal | 1 | RuntimeError: injected failure |" in (out / "table.md").read_text()
     assert "online-noal seed 1: RuntimeError: injected failure" in capsys.readouterr().err
     nal = table["model_quality"]["non-AL"]["gp_x"]["rmse"]
     assert nal["per_seed"] == [3.0, None, 5.0] and nal["mean"] == pytest.approx(4.0)

@@ -22,6 +22,7 @@ import pytest
 from rhalc_viz import cli
 from rhalc_viz.experiments import sweep as S
 from rhalc_viz.files import jsonable, write_json
+from rhalc_viz.models.dynamics import GP_NAMES
 from rhalc_viz.sim.laps import SafetyCount
 from rhalc_viz.sim.metrics import ModelError, PlanStats, RaceResult, RunMetrics
 from rhalc_viz.sim.config import SimConfig
@@ -57,7 +58,7 @@ def fake_run(config, out: Path, sleep: float = 0.0) -> None:
     metrics = RunMetrics(
         scenario=config.scenario, seed=config.seed, objective=config.objective, kappa=config.kappa,
         track=config.track, gp_inputs=config.gp_inputs, n_data=53,
-        model_quality={gp: ModelError(_rmse(config, i), 10 * _rmse(config, i)) for i, gp in enumerate(S.stats.GPS)},
+        model_quality={gp: ModelError(_rmse(config, i), 10 * _rmse(config, i)) for i, gp in enumerate(GP_NAMES)},
         races={"upenn": RaceResult(completed=config.seed != 1, crashed=False, crash_step=None, crash_s=None,
                                    steps=40 + config.seed, tracking_rmse=0.05, max_lateral=0.1)},
         scp={"learning": PlanStats(step_ms_median=20.0 + config.seed, step_ms_p90=30.0, iterations_median=5.0,
@@ -335,7 +336,7 @@ def test_reproduce_on_the_dask_cluster_writes_the_same_tables(cluster, env, monk
     remote = R.reproduce(2, 2, env / "dask", run_fn=test_reproduce.fake_run, scheduler=address, figures=False)
     timing = ("this_call", "wall_s", "projection")
     assert {k: v for k, v in remote.items() if k not in timing} == {k: v for k, v in local.items() if k not in timing}
-    assert remote["missing"] == [] and remote["this_call"]["scheduler"] == address
+    assert remote["missing"] == [] and remote["this_call"]["engine"] == address
     md = [(env / d / "table.md").read_text().split("## Wall time")[0] for d in ("local", "dask")]
     assert md[0] == md[1]
 

@@ -28,7 +28,7 @@ Solvers (`scp.SCP_SOLVERS`): the native default (the controller's curvature, unt
 the real-time `native-rt1` / `native-rt3` (max_iterations 1 / 3), `native-soc` (the second-order
 correction, track modes), cvxpy, native-kappa, and IPOPT. Rows: H = 5 at N = 25 .. 300 and
 H = 5 .. 30 at N = 75, with the growth exponents time ~ N^a and ~ H^b fitted per mode and solver
-(`stats.growth_fits`) and the speed targets evaluated on them (`report.TARGETS`).
+(`rows.growth_fits`) and the speed targets evaluated on them (`report.TARGETS`).
 
 The capture runs use kappa = 0 (the paper's formulation, which the IPOPT peer models); on the track
 modes a `native-kappa` row solves the same problems with the default uncertainty margins (kappa =
@@ -38,12 +38,19 @@ Each problem is solved by the SCP backends and by IPOPT back to back (the order 
 problem to problem) so that load from other processes hits all of them alike (`solves`).
 
 Modules: `problems` (capture), `scp` (the SCP probe and timing), `ipopt` (the IPOPT peer; imports
-casadi only when a peer is built), `solves` (settings and the interleaved solves), `stats` (the
+casadi only when a peer is built), `solves` (settings and the interleaved solves), `rows` (the
 rows), `report` (the table and the targets), `driver` (the command).
 """
 
 from .driver import BlasNote, bench, limit_and_describe_blas
-from .ipopt import IPOPT_OPTIONS, IpoptPeer, IpoptResult, IpoptSolve, casadi_available, time_ipopt
+from .ipopt import (
+    IPOPT_OPTIONS,
+    IpoptPeer,
+    IpoptResult,
+    IpoptSolve,
+    casadi_available,
+    time_ipopt,
+)
 from .problems import (
     H_CAPTURE,
     MODES,
@@ -61,7 +68,17 @@ from .problems import (
     capture_scenario,
     sample_problems,
 )
-from .report import TARGETS, Target, TargetResult, evaluate_target, evaluate_targets, format_growth, format_table, summarize
+from .report import (
+    TARGETS,
+    Target,
+    TargetResult,
+    evaluate_target,
+    evaluate_targets,
+    format_growth,
+    format_table,
+    summarize,
+)
+from .rows import ROW_KEYS, GrowthFit, Record, growth_exponent, growth_fits, rows_for
 from .scp import (
     KAPPA_SOLVER,
     SCP_BACKENDS,
@@ -88,7 +105,6 @@ from .solves import (
     run_config,
     solver_names,
 )
-from .stats import ROW_KEYS, GrowthFit, Record, growth_exponent, growth_fits, rows_for
 
 __all__ = [
     "bench",

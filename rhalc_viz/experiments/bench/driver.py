@@ -14,9 +14,17 @@ from ...files import write_json
 from .ipopt import IPOPT_OPTIONS, casadi_available
 from .problems import OED_STEPS, ONLINE_STEPS, RUN_ROWS, Problem, capture_problems
 from .report import evaluate_targets, format_growth, format_table, summarize
+from .rows import growth_fits
 from .scp import SCP_SOLVERS
-from .solves import H_CAPTURE, N_FOR_H, BenchRows, BenchSettings, bench_rows, count_solves, ipopt_coverage
-from .stats import growth_fits
+from .solves import (
+    H_CAPTURE,
+    N_FOR_H,
+    BenchRows,
+    BenchSettings,
+    bench_rows,
+    count_solves,
+    ipopt_coverage,
+)
 
 BLAS_THREADS = 1
 """BLAS threads per library during the benchmark (`rhalc_viz.threads.limit_blas_threads`)."""

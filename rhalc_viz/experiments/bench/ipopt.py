@@ -11,10 +11,10 @@ import time
 import numpy as np
 
 from ...control import Controller, ControllerConfig
+from ...control.controller import Start
 from ...models.dynamics import DynamicsModels
 from ...models.gp import se_kernel, sq_dist
 from .problems import Problem
-from ...control.controller import Start
 from .scp import merit_at, prepared_starts
 
 IPOPT_OPTIONS = {

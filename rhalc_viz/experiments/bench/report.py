@@ -8,8 +8,8 @@ import numpy as np
 
 from ...control import DEFAULT_KAPPA
 from .problems import MODES
+from .rows import GrowthFit
 from .scp import KAPPA_SOLVER
-from .stats import GrowthFit
 
 _HEAD = ("mode", "backend", "H", "N", "probs", "ms med", "ms p90", "cpu ms", "iters", "gp ms", "qp ms", "other ms",
          "gap ipopt", "notes")

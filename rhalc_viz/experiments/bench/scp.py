@@ -13,9 +13,9 @@ import numpy as np
 
 from ...control import DEFAULT_KAPPA
 from ...control.config import Backend
-from ...control.engine import Engine
 from ...control.controller import Controller, ControllerConfig, Plan, Start, StepProblem
 from ...control.curvature import Curvature
+from ...control.engine import Engine
 from ...models.dynamics import DynamicsModels
 from .problems import Problem
 

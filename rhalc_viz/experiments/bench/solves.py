@@ -12,9 +12,9 @@ import numpy as np
 
 from ...control import Controller
 from .ipopt import IpoptPeer, time_ipopt
-from .problems import H_CAPTURE, RACING_STEPS, RUN_ROWS, ModelCache, Problem, MODES
+from .problems import H_CAPTURE, MODES, RACING_STEPS, RUN_ROWS, ModelCache, Problem
+from .rows import Record, rows_for
 from .scp import SCP_BACKENDS, SCPSolver, prepared_starts, solvers_for, time_scp
-from .stats import Record, rows_for
 
 N_SIZES = (25, 50, 75, 150, RUN_ROWS)
 """Data sizes timed at H = `H_CAPTURE` (up to the `--max-data` bound)."""

@@ -14,13 +14,12 @@ A run whose metrics.json exists and parses is not redone; any other run folder i
 
 `reproduce` is one fixed sweep: its runs go through the sweep engine (`experiments/sweep/engine.py`:
 local processes or a Dask cluster, resume, failures) and its statistics are the sweep's
-(`experiments/sweep/stats.py`: t-intervals, blocks, comparisons). Modules: `specs` (what is run),
+(`experiments/stats.py`: t-intervals, blocks, comparisons). Modules: `study` (what is run),
 `table` (table.json), `claims` (the paper's claims), `report` (table.md), `figures`, `driver` (the
 command).
 """
 
-from ..sweep.engine import load_metrics, read_wall
-from ..sweep.stats import (
+from ..stats import (
     T_INTERVAL,
     Comparison,
     Paired,
@@ -32,11 +31,17 @@ from ..sweep.stats import (
     safety_block,
     t_interval,
 )
+from ..sweep.engine import load_metrics, read_wall
 from .claims import claims
 from .driver import reproduce
-from .figures import make_calibration_figure, make_figures, make_kappa_figure, read_trajectory
+from .figures import (
+    make_calibration_figure,
+    make_figures,
+    make_kappa_figure,
+    read_trajectory,
+)
 from .report import render_markdown
-from .specs import (
+from .study import (
     ABLATION,
     FRESH_FIT_RESTARTS,
     GPS,
@@ -48,10 +53,10 @@ from .specs import (
     TABLE_I,
     TRACKS,
     VARIANTS,
-    RunSpec,
-    Variant,
     kappa_list,
+    reproduce_study,
     safety_variant,
+    variant,
     variants,
 )
 from .table import PAPER_TABLE_I, SCP_PHASES, build_table, kappa_ablation
@@ -67,14 +72,12 @@ __all__ = [
     "PAPER_INPUTS",
     "PAPER_TABLE_I",
     "Paired",
-    "RunSpec",
     "SAFETY_TRACKS",
     "SCP_PHASES",
     "TABLE_I",
     "TRACKS",
     "T_INTERVAL",
     "VARIANTS",
-    "Variant",
     "build_table",
     "calibration_block",
     "claims",
@@ -92,8 +95,10 @@ __all__ = [
     "read_wall",
     "render_markdown",
     "reproduce",
+    "reproduce_study",
     "safety_block",
     "safety_variant",
+    "variant",
     "t_interval",
     "variants",
 ]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 from ...control import DEFAULT_KAPPA
-from ..sweep.stats import compare
+from ..stats import compare
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,20 +1,20 @@
-"""`app.py reproduce`: one fixed sweep. Every variant over the seeds runs on the sweep engine
-(local processes or a Dask cluster, resuming finished runs: `experiments/sweep/engine.py`), then
-table.json, table.md and the figures are written."""
+"""`app.py reproduce`: one fixed sweep, `reproduce_study`. Every variant over the seeds runs on the
+sweep engine (`run_study`: local processes or a Dask cluster, resuming finished runs), then table.json,
+table.md and the figures are written."""
 
 from __future__ import annotations
 
 import math
-import sys
 from pathlib import Path
 
 from ...control import DEFAULT_KAPPA
 from ...files import atomic_write, read_json, write_json
 from ...sim.metrics import ModelError
-from ..sweep.engine import RunFn, engine_for, load_metrics, read_wall, run_tasks
+from ..sweep.driver import run_study
+from ..sweep.engine import RunFn, engine_for
 from .figures import make_calibration_figure, make_figures, make_kappa_figure
 from .report import render_markdown
-from .specs import TABLE_I, RunSpec, Variant, variants
+from .study import TABLE_I, reproduce_study
 from .table import build_table
 
 
@@ -23,24 +23,6 @@ def _check(seeds: int, jobs: int, kappas) -> None:
         raise ValueError("seeds and jobs must be >= 1")
     if any(not (math.isfinite(k) and k >= 0) for k in kappas):
         raise ValueError(f"--kappas must be finite numbers >= 0, got {list(kappas)}")
-
-
-def _missing(runs: dict, seeds: int, failures: dict[RunSpec, str]) -> list[dict]:
-    """The runs without metrics, with the reason (the error of a failed run)."""
-    return [{"scenario": v.scenario, "objective": v.objective, "kappa": v.kappa, "track": v.track, "seed": s,
-             "reason": failures.get(RunSpec(v, s), "no metrics.json (not run or interrupted)")}
-            for v in runs for s in range(seeds) if runs[v][s] is None]
-
-
-def _table(out: Path, all_variants: tuple[Variant, ...], seeds: int, jobs: int, kappas,
-           failures: dict[RunSpec, str]) -> dict:
-    """table.json's content from the run folders."""
-    specs = {v: [RunSpec(v, s) for s in range(seeds)] for v in all_variants}
-    runs = {v: [load_metrics(sp.path(out), sp.config()) for sp in sps] for v, sps in specs.items()}
-    walls = {v: [read_wall(sp.path(out)) for sp in sps] for v, sps in specs.items()}
-    fresh = {v.name: [_fresh_quality(read_json(sp.path(out) / "fresh_fit.json")) for sp in sps]
-             for v, sps in specs.items() if v.name in TABLE_I.values()}
-    return build_table(runs, walls, seeds, jobs, _missing(runs, seeds, failures), kappas, fresh)
 
 
 def _fresh_quality(values) -> dict[str, ModelError] | None:
@@ -70,16 +52,11 @@ def reproduce(
     """
     _check(seeds, jobs, kappas)
     out = Path(out)
-    all_variants = variants(kappas)
-    specs = {RunSpec(v, s).task(): RunSpec(v, s) for v in all_variants for s in range(seeds)}
-    executed = run_tasks(list(specs), out, engine_for(jobs, scheduler, mp_context), run_fn, desc="reproduce")
-    failures = {specs[task]: error for task, error in executed.failures.items()}
-
-    table = _table(out, all_variants, seeds, jobs, kappas, failures)
-    table["this_call"] = {"runs_done": executed.runs_done, "runs_failed": len(failures), "wall_s": executed.wall_s,
-                          "jobs": jobs}
-    if scheduler is not None:
-        table["this_call"]["scheduler"] = scheduler
+    result = run_study(reproduce_study(seeds, kappas), out, engine_for(jobs, scheduler, mp_context), run_fn, "reproduce")
+    fresh = {name: [_fresh_quality(read_json(folder / "fresh_fit.json")) for folder in result.folders[name]]
+             for name in TABLE_I.values()}
+    table = build_table(result.metrics, result.walls, seeds, jobs, result.missing, kappas, fresh)
+    table["this_call"] = {**result.this_call(scheduler or f"{jobs} local processes"), "jobs": jobs}
     write_json(out / "table.json", table)
     with atomic_write(out / "table.md") as f:
         f.write(render_markdown(table))
@@ -87,7 +64,5 @@ def reproduce(
         make_figures(out)
         make_kappa_figure(out, table)
         make_calibration_figure(out, table)
-    if failures:
-        print(f"reproduce: {len(failures)} of {executed.runs_done} runs failed; see {out / 'table.md'} (missing runs)", file=sys.stderr)
-    print(f"reproduce: tables in {out / 'table.md'} and {out / 'table.json'}", file=sys.stderr)
+    result.report(out / "table.md", out / "table.json")
     return table

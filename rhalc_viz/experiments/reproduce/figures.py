@@ -11,7 +11,7 @@ from ...sim.metrics import RunMetrics
 from ...track import Track
 from ..run import TrajectoryPath, draw_track, save_figure
 from ..sweep.engine import load_metrics
-from .specs import GPS, MODEL_TYPES
+from .study import GPS, MODEL_TYPES
 
 
 def _pyplot():

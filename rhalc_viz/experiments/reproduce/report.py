@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from ..sweep.stats import cell_text, fmt, table_text
-from .specs import GPS, METRICS
+from ..text import cell_text, fmt, missing_section
+from .study import GPS, METRICS
 from .table import PAPER_TABLE_I, SCP_PHASES
 
 
@@ -224,28 +224,8 @@ def _wall_section(t: dict) -> list[str]:
     return L
 
 
-def _missing_section(t: dict) -> list[str]:
-    """The runs that did not finish."""
-    L: list[str] = []
-    add = L.append
-    add("## Missing runs\n")
-    if not t["missing"]:
-        add("None: every run finished.")
-    else:
-        add("| scenario | variant | seed | reason |")
-        add("|---|---|---|---|")
-        for m in t["missing"]:
-            reason = table_text(m["reason"])
-            add(f"| {m['scenario']} | {m['objective']}, kappa {m['kappa']:g}{', ' + m['track'] if m['track'] else ''} "
-                f"| {m['seed']} | {reason} |")
-        add("")
-        add("Means and intervals above are over the runs that finished; rerun the same command to redo the missing ones.")
-    add("")
-    return L
-
-
 def render_markdown(t: dict) -> str:
     """table.md from the content of table.json."""
     sections = (_intro, _table_i_section, _races_section, _scp_section, _objective_section, _kappa_section,
-                _claims_section, _wall_section, _missing_section)
-    return "\n".join(line for section in sections for line in section(t))
+                _claims_section, _wall_section)
+    return "\n".join([*(line for section in sections for line in section(t)), *missing_section(t["missing"])])

@@ -4,7 +4,7 @@ time, the objective and kappa ablations, wall time), the paper's numbers and the
 from __future__ import annotations
 
 from ...control import DEFAULT_KAPPA
-from ..sweep.stats import (
+from ..stats import (
     T_INTERVAL,
     calibration_block,
     compare,
@@ -16,7 +16,16 @@ from ..sweep.stats import (
     scp_median,
 )
 from .claims import claims
-from .specs import ABLATION, FRESH_FIT_RESTARTS, MODEL_TYPES, SAFETY_TRACKS, TABLE_I, TRACKS, kappa_list, safety_variant
+from .study import (
+    ABLATION,
+    FRESH_FIT_RESTARTS,
+    MODEL_TYPES,
+    SAFETY_TRACKS,
+    TABLE_I,
+    TRACKS,
+    kappa_list,
+    safety_variant,
+)
 
 PAPER_TABLE_I = {
     "OE": (0.050, 0.151, 0.058, 0.189, 0.006, 0.017),
@@ -98,10 +107,10 @@ def _ablation_blocks(by_name: dict) -> dict:
 def _wall_blocks(walls: dict) -> dict:
     """Wall and cpu time per variant, and what K seeds on J jobs would take."""
     wall = {}
-    for v, ws in walls.items():
+    for name, ws in walls.items():
         w = [x["wall_s"] for x in ws if x["wall_s"] is not None]
         c = [x["cpu_s"] for x in ws if x["cpu_s"] is not None]
-        wall[v.name] = {"median": percentile(w, 50), "max": max(w) if w else None, "runs": len(w),
+        wall[name] = {"median": percentile(w, 50), "max": max(w) if w else None, "runs": len(w),
                         "cpu_median": percentile(c, 50), "cpu_max": max(c) if c else None}
     per_seed_cost = sum(w["median"] for w in wall.values() if w["median"] is not None)
     per_seed_cpu = sum(w["cpu_median"] for w in wall.values() if w["cpu_median"] is not None)
@@ -127,9 +136,9 @@ def _paper() -> dict:
 
 def build_table(runs: dict, walls: dict, seeds: int, jobs: int, missing: list, kappas=(0.0, DEFAULT_KAPPA),
                 fresh: dict | None = None) -> dict:
-    """The content of table.json from each variant's per-seed metrics (None = missing run), wall
-    times and fresh fits (`fresh`: variant name -> per-seed fresh_fit.json)."""
-    by_name = {v.name: ms for v, ms in runs.items()}
+    """The content of table.json from each variant's per-seed metrics (`runs`: variant name -> list,
+    None = missing run), wall times and fresh fits (`fresh`: variant name -> per-seed model quality)."""
+    by_name = runs
     table = {
         "seeds": seeds,
         "interval": T_INTERVAL,

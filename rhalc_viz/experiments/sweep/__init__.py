@@ -2,13 +2,24 @@
 metric per cell against a baseline cell (sweep.json, sweep.md) and a figure per axis.
 
 Modules: `grid` (the `Study` and its cells, from the command line or a TOML file), `engine` (the
-runs: local processes or Dask, resume, failures; `reproduce` runs on it too), `stats` (t-intervals,
-blocks, paired comparisons; `reproduce`'s tables use them too), `table` (sweep.json), `report`
-(sweep.md), `figures`, `driver` (the command).
+runs: local processes or Dask, resume, failures; `reproduce` runs on it too), `table` (sweep.json,
+from the statistics of `experiments/stats.py`), `report` (sweep.md), `figures`, `driver` (the command,
+and `run_study`, which `reproduce` runs its preset with).
 """
 
-from .driver import sweep, tasks
-from .engine import DaskEngine, Engine, Executed, LocalEngine, Outcome, Task, engine_for, execute, load_metrics, run_tasks
+from .driver import StudyRuns, run_study, sweep, tasks
+from .engine import (
+    DaskEngine,
+    Engine,
+    Executed,
+    LocalEngine,
+    Outcome,
+    Task,
+    engine_for,
+    execute,
+    load_metrics,
+    run_tasks,
+)
 from .grid import Cell, Option, Study, options
 from .table import build_sweep_table, flatten, metric_block, versus
 
@@ -21,6 +32,7 @@ __all__ = [
     "Option",
     "Outcome",
     "Study",
+    "StudyRuns",
     "Task",
     "build_sweep_table",
     "engine_for",
@@ -29,6 +41,7 @@ __all__ = [
     "load_metrics",
     "metric_block",
     "options",
+    "run_study",
     "run_tasks",
     "sweep",
     "tasks",

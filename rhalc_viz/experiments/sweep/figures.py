@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 
 from ..run import save_figure
+from ..stats import GPS
 from .grid import value_text
-from .stats import GPS
 
 PANELS = tuple((f"model_quality.{gp}.rmse", f"{gp}: Table I RMSE") for gp in GPS) + (
     ("scp.learning.step_ms_median", "SCP time per learning step (ms, run median)"),)

@@ -183,15 +183,22 @@ def value_text(value) -> str:
 
 @dataclasses.dataclass(frozen=True)
 class Cell:
-    """One combination of the axes' values."""
+    """One combination of the axes' values, or one named cell of a preset (`Study.preset`)."""
 
     settings: dict[str, Any]
     """Axis name -> value, in the order of the axes."""
+    title: str | None = None
+    """A preset cell's folder name ("online-al-marginal"); a grid's cells are named by their settings."""
+    label: str | None = None
+    """How messages name the cell ("online-al (objective marginal)"); default: its name."""
+    fresh_restarts: int = 0
+    """After each of its runs, refit the run's dataset from scratch with this many restarts
+    (fresh_fit.json); 0 = no."""
 
     @property
     def name(self) -> str:
-        """Its folder name: name=value for each axis, joined by ','."""
-        text = ",".join(f"{k}={value_text(v)}" for k, v in self.settings.items())
+        """Its folder name: the title, or name=value for each axis, joined by ','."""
+        text = self.title or ",".join(f"{k}={value_text(v)}" for k, v in self.settings.items())
         return re.sub(r"[^A-Za-z0-9=,.+_-]", "_", text)
 
 
@@ -207,9 +214,11 @@ class Study:
     """Seeds 0 .. seeds - 1 for every cell."""
     baseline: dict[str, Any] = dataclasses.field(default_factory=dict)
     """The reference cell's values on some axes; the others are each cell's own."""
+    preset: tuple[Cell, ...] = ()
+    """Named cells instead of a grid (`reproduce`'s runs); each is its own reference."""
 
     def __post_init__(self) -> None:
-        if not self.axes:
+        if not self.axes and not self.preset:
             raise ValueError("the grid is empty: give at least one axis, e.g. --grid gamma=0,10 "
                              "(or a [grid] table in --grid-file)")
         for name, values in self.axes.items():
@@ -290,11 +299,15 @@ class Study:
         return out
 
     def cells(self) -> list[Cell]:
-        """Every combination of the axes' values, the last axis varying fastest."""
+        """The preset's cells, or every combination of the axes' values, the last axis varying fastest."""
+        if self.preset:
+            return list(self.preset)
         return [Cell(dict(zip(self.axes, combo))) for combo in itertools.product(*self.axes.values())]
 
     def reference(self, cell: Cell) -> Cell:
         """The cell `cell` is compared with: the baseline's values on its axes, `cell`'s on the others."""
+        if self.preset:
+            return cell
         first = {name: values[0] for name, values in self.axes.items()}
         ref = first if not self.baseline else self.baseline
         return Cell({name: ref.get(name, value) for name, value in cell.settings.items()})
@@ -316,8 +329,11 @@ class Study:
 
     def describe(self) -> dict:
         """The study as JSON values (sweep.json)."""
-        return {"axes": {k: list(v) for k, v in self.axes.items()}, "fixed": dict(self.fixed), "seeds": self.seeds,
-                "baseline": dict(self.baseline) or {k: v[0] for k, v in self.axes.items()}}
+        out = {"axes": {k: list(v) for k, v in self.axes.items()}, "fixed": dict(self.fixed), "seeds": self.seeds,
+               "baseline": dict(self.baseline) or {k: v[0] for k, v in self.axes.items()}}
+        if self.preset:
+            out["cells"] = {c.name: dict(c.settings) for c in self.preset}
+        return out
 
 
 def _split(item: str, where: str) -> tuple[str, str]:

@@ -3,8 +3,9 @@ race laps) against its baseline, then every metric of sweep.json except the cali
 
 from __future__ import annotations
 
+from ..stats import GPS
+from ..text import cell_text, fmt, missing_section
 from .grid import value_text
-from .stats import GPS, cell_text, fmt, table_text
 
 HEADLINE_SCP = ("scp.learning.step_ms_median", "scp.learning.iterations_median")
 
@@ -73,14 +74,6 @@ def _all_metrics_section(t: dict) -> list[str]:
     return rows
 
 
-def _missing_section(t: dict) -> list[str]:
-    if not t["missing"]:
-        return []
-    rows = ["## Missing runs\n", "| cell | seed | reason |", "|---|---|---|"]
-    rows += [f"| {m['cell']} | {m['seed']} | {table_text(m['reason'])} |" for m in t["missing"]]
-    return rows + [""]
-
-
 def render_sweep_markdown(t: dict) -> str:
     """sweep.md from the content of sweep.json."""
     fixed = ", ".join(f"{k} = {value_text(v)}" for k, v in t["fixed"].items()) or "none (the run defaults)"
@@ -88,5 +81,5 @@ def render_sweep_markdown(t: dict) -> str:
     intro = [f"# Sweep: {' x '.join(f'{a} ({len(v)})' for a, v in t['axes'].items())}, {t['seeds']} seeds\n",
              f"Fixed settings: {fixed}. Baseline: {base} (each cell is compared with the cell of these values and "
              f"its own on the other axes). Interval: {t['interval']}.\n"]
-    sections = (intro, _quality_section(t), _safety_section(t), _missing_section(t), _all_metrics_section(t))
+    sections = (intro, _quality_section(t), _safety_section(t), missing_section(t["missing"]), _all_metrics_section(t))
     return "\n".join(line for section in sections for line in section)

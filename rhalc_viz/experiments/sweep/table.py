@@ -6,8 +6,8 @@ from __future__ import annotations
 import math
 
 from ...sim.metrics import RunMetrics
+from ..stats import T_INTERVAL, compare, paired, quality_block, safety_block, t_interval
 from .grid import Cell, Study
-from .stats import T_INTERVAL, compare, paired, quality_block, safety_block, t_interval
 
 SKIPPED = ("config", "seed")
 """Top-level keys of metrics.json that are not metrics (the run's configuration and seed)."""

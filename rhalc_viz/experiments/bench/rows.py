@@ -9,7 +9,7 @@ import math
 import numpy as np
 
 from ...control import DEFAULT_KAPPA
-from ..sweep.stats import percentile
+from ..stats import percentile
 from .scp import KAPPA_SOLVER
 
 ROW_KEYS = (

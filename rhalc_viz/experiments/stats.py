@@ -1,6 +1,7 @@
 """Statistics over seeds: the t-interval of the mean, the blocks the tables are made of (model
 quality, safety while learning, SCP time, calibration, in-loop against fresh fits), and paired
-comparisons between two sets of runs. Shared by `sweep` (sweep.json) and `reproduce` (table.json)."""
+comparisons between two sets of runs. Shared by `sweep` (sweep.json), `reproduce` (table.json) and
+`bench` (its rows' percentiles)."""
 
 from __future__ import annotations
 
@@ -8,10 +9,11 @@ import dataclasses
 import math
 from typing import Mapping
 
-from ...models.calibration import pooled
-from ...models.dynamics import GP_NAMES
-from ...sim.metrics import ModelError, RunMetrics
-from ...sim.scenarios import PHASE_NAMES
+from ..models.calibration import pooled
+from ..models.dynamics import GP_NAMES
+from ..sim.metrics import ModelError, RunMetrics
+from ..sim.scenarios import PHASE_NAMES
+from .text import fmt
 
 GPS = GP_NAMES
 """The three GPs, in the order of the tables' columns."""
@@ -21,25 +23,6 @@ METRICS = ("rmse", "mae")
 T_INTERVAL = "95 % t-interval of the mean over seeds: mean +- t(0.975, n-1) * sd / sqrt(n)"
 CALIBRATION_PHASES = tuple(phase for phase in PHASE_NAMES if phase != "initial")
 """The phases the controller drives (the initial one has no plans to grade)."""
-
-
-def fmt(x, digits: int = 3) -> str:
-    """A number with `digits` decimals, '—' for a missing one."""
-    return "—" if x is None else f"{x:.{digits}f}"
-
-
-def cell_text(s: dict | None, digits: int = 3) -> str:
-    """A `t_interval` as a table cell: mean [lo, hi], or the mean alone with one seed, or '—'."""
-    if s is None or s["mean"] is None:
-        return "—"
-    if s["lo"] is None:
-        return fmt(s["mean"], digits)
-    return f"{fmt(s['mean'], digits)} [{fmt(s['lo'], digits)}, {fmt(s['hi'], digits)}]"
-
-
-def table_text(text) -> str:
-    """Any text as one markdown table cell: '|' escaped, line breaks as spaces."""
-    return str(text).replace("|", "\\|").replace("\n", " ")
 
 
 def t_interval(values) -> dict:

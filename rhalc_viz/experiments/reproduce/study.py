@@ -1,0 +1,89 @@
+"""What `reproduce` runs: a `Study` preset of the sweep engine, one named cell per variant (a scenario
+and the settings in which it differs from its defaults), and the names the tables are built from."""
+
+from __future__ import annotations
+
+from typing import get_args
+
+from ...control import DEFAULT_KAPPA
+from ...control.config import Objective
+from ..stats import GPS, METRICS  # noqa: F401  (re-exported: the tables' GPs and errors)
+from ..sweep.grid import Cell, Study
+
+MODEL_TYPES = {"OE": "oed", "RE": "random", "AL": "online-al", "non-AL": "online-noal"}
+"""Paper Table I label -> scenario (objective logdet)."""
+PAPER_INPUTS = " (paper inputs)"
+"""Suffix of the Table I rows whose GPs take the paper's inputs (v_k instead of v_mid)."""
+TABLE_I = {**{label: sc for label, sc in MODEL_TYPES.items()},
+           **{label + PAPER_INPUTS: f"{sc}-paper-inputs" for label, sc in MODEL_TYPES.items()}}
+"""Table I row -> variant name."""
+FRESH_FIT_RESTARTS = 20
+"""The Table I runs' datasets are refitted from scratch with this many fresh restarts, to compare the
+in-loop models with the best optimum the data support (fresh_fit.json beside metrics.json)."""
+ABLATION: tuple[str, ...] = get_args(Objective)
+"""Information objectives compared on the online scenario (logdet = online-al itself)."""
+TRACKS = {"oed": ("upenn", "ucb"), "random": ("upenn", "ucb"), "online-al": ("upenn", "ucb"), "online-noal": ("upenn", "ucb")}
+"""The race tracks of each scenario."""
+SAFETY_TRACKS = ("upenn", "ucb")
+"""Learning tracks of the kappa ablation: upenn (the online scenario's) and the Berkeley L-shape."""
+
+
+def variant(scenario: str, objective: str = "logdet", kappa: float = DEFAULT_KAPPA, track: str | None = None,
+            gp_inputs: str = "mid-speed") -> Cell:
+    """The cell of `scenario` with the settings that differ from its defaults; named by the scenario and
+    each difference ("online-al-ucb-kappa0"), labelled by them ("online-al (on ucb, kappa 0)"). The
+    Table I runs' datasets are also refitted from scratch (`FRESH_FIT_RESTARTS`)."""
+    differences = [(short, long) for value, default, short, long in (
+        (objective, "logdet", objective, f"objective {objective}"),
+        (track, None, track, f"on {track}"),
+        (float(kappa), DEFAULT_KAPPA, f"kappa{kappa:g}", f"kappa {kappa:g}"),
+        (gp_inputs, "mid-speed", f"{gp_inputs}-inputs", f"{gp_inputs} GP inputs"),
+    ) if value != default]
+    settings = {"scenario": scenario, "objective": objective, "kappa": float(kappa), "track": track,
+                "gp_inputs": gp_inputs}
+    name = "-".join([scenario] + [short for short, _ in differences])
+    label = scenario + (f" ({', '.join(long for _, long in differences)})" if differences else "")
+    return Cell(settings, name, label, FRESH_FIT_RESTARTS if name in TABLE_I.values() else 0)
+
+
+MAIN_VARIANTS = (
+    # most expensive first, so that the pool does not end on one long run
+    variant("online-al"),
+    variant("online-al", "marginal"),
+    variant("online-al", "variance"),
+    variant("oed"),
+    variant("online-noal"),
+    variant("random"),
+    *(variant(sc, gp_inputs="paper") for sc in MODEL_TYPES.values()),
+)
+
+
+def safety_variant(scenario: str, track: str, kappa: float) -> Cell:
+    """The online run learning on `track` with `kappa` (upenn is the scenario's own track)."""
+    return variant(scenario, kappa=float(kappa), track=None if track == "upenn" else track)
+
+
+def kappa_list(kappas) -> list[float]:
+    """The ablation's kappas: the given ones, 0 (the paper's formulation) and the default."""
+    return sorted({float(k) for k in (*kappas, 0.0, DEFAULT_KAPPA)})
+
+
+def variants(kappas=()) -> tuple[Cell, ...]:
+    """The main runs, then the kappa ablation's (AL and non-AL on each safety track, each kappa)."""
+    out = list(MAIN_VARIANTS)
+    for kappa in kappa_list(kappas):
+        for track in SAFETY_TRACKS:
+            for scenario in ("online-al", "online-noal"):
+                v = safety_variant(scenario, track, kappa)
+                if v not in out:
+                    out.append(v)
+    return tuple(out)
+
+
+VARIANTS = variants()
+"""The runs of `reproduce` with the default kappas."""
+
+
+def reproduce_study(seeds: int, kappas=()) -> Study:
+    """Every variant x `seeds` seeds."""
+    return Study({}, seeds=seeds, preset=variants(kappas))
