@@ -140,13 +140,13 @@ def _solve_warm_first(solver, qp: ActiveSetQP, cold, t0: float) -> QPResult:
     (only when P is positive definite, where a certified point is the unique optimum), else
     `cold()` -> (polished, fallback, status); the certified active set is kept for the next call."""
     polished = None
-    if solver._warm_set is not None and solver.warm_start and _dpotrf(qp.P)[1] == 0:
-        polished = warm_polish(qp, *solver._warm_set)
+    if solver.warm_set is not None and solver.warm_start and _dpotrf(qp.P)[1] == 0:
+        polished = warm_polish(qp, *solver.warm_set)
     solver.warm = polished is not None
     fallback, status = None, "Solved"
     if polished is None:
         polished, fallback, status = cold()
-    solver._warm_set = None if polished is None else polished[2:]
+    solver.warm_set = None if polished is None else polished[2:]
     solver.polished = polished is not None
     return _finish(status, polished, fallback, solver.shape, t0)
 
@@ -206,7 +206,8 @@ class NativeQP:
         """Whether the last solution came from the previous active set (no IPM run)."""
         self.warm_start = True
         """Try the previous solution's active set first (only when P is positive definite)."""
-        self._warm_set = None
+        self.warm_set = None
+        """The previous certified solution's active set (`warm_polish`'s arguments), or None."""
 
     def _update_free(self) -> None:
         """Flat indices (into _A and P) of the T/G/P entries outside the current pattern."""
@@ -385,7 +386,8 @@ class CvxpyQP:
         self.warm = False
         """Whether the last solution came from the previous active set (no cvxpy call; as `NativeQP`)."""
         self.warm_start = True
-        self._warm_set = None
+        self.warm_set = None
+        """As `NativeQP.warm_set`."""
 
     def solve(self, data: QPData) -> QPResult:
         t0 = time.perf_counter()

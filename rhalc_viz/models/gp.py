@@ -9,6 +9,7 @@ one stack).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import numpy as np
@@ -46,6 +47,25 @@ __all__ = [
 # ----------------------------------------------------------------------------- GP
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class Posterior:
+    """The arrays of a conditioned GP that a query reads: k(x*, x_n) = exp(z* . z_n - |z*|^2 / 2 + c_n)
+    with z = x / l, the mean K(X*, X) alpha and the covariance through L^-1 (RW2006 Alg. 2.1)."""
+
+    inv_l: np.ndarray
+    """(d,) 1 / length scales."""
+    Zt: np.ndarray
+    """(d, N) the scaled inputs z_n as columns."""
+    X_l2: np.ndarray
+    """(N, d) x_n / l^2."""
+    c: np.ndarray
+    """(N,) log sf2 - |z_n|^2 / 2."""
+    Linv: np.ndarray
+    """(N, N) L^-1, L the Cholesky factor of K + sn2 I."""
+    alpha: np.ndarray
+    """(N,) (K + sn2 I)^-1 y."""
+
+
 class GP:
     """Immutable: a GP conditioned on data with fixed hyperparameters.
 
@@ -78,6 +98,8 @@ class GP:
         self._X_l2 = X * self._inv_l2
         for a in (L, Linv, self._alpha):
             a.setflags(write=False)
+        self.posterior = Posterior(self._inv_l, self._Zt, self._X_l2, self._c, Linv, self._alpha)
+        """The arrays a query of this GP reads (a `GPStack` stacks them)."""
 
     @classmethod
     def _from_factor(cls, X, y, params, L, Linv, jitter) -> GP:

@@ -96,7 +96,7 @@ class StackLinearization:
         """(G, M) latent posterior variances."""
         self.entropy = entropy
         """(G,) log det(Sigma(X*) + sn2 I) (paper eq. 2b)."""
-        self.mean = (Ksx @ stack._alpha)[:, :, 0]
+        self.mean = (Ksx @ stack.alpha)[:, :, 0]
         """(G, M) posterior means."""
         self.dims = stack.dims
         """The stack columns each GP sees."""
@@ -138,7 +138,7 @@ class StackLinearization:
     @functools.cached_property
     def mean_grad(self) -> np.ndarray:
         """(G, M, d) d mu_i / d x_i = T(alpha o k_i, X)."""
-        return self._weighted_grad(self._stack._alpha[:, :, 0][:, None, :] * self.Ksx)
+        return self._weighted_grad(self._stack.alpha[:, :, 0][:, None, :] * self.Ksx)
 
     @functools.cached_property
     def var_grad(self) -> np.ndarray:
@@ -191,16 +191,18 @@ class GPStack:
         self._inv_l = np.zeros((G, d))
         self._Zt = np.zeros((G, d, N))
         self._X_l2 = np.zeros((G, N, d))
-        for g, (gp, cols) in enumerate(zip(gps, self.dims)):
-            self._inv_l[g, cols] = gp._inv_l
-            self._Zt[g, cols] = gp._Zt
-            self._X_l2[g][:, cols] = gp._X_l2
+        posts = [gp.posterior for gp in gps]
+        for g, (post, cols) in enumerate(zip(posts, self.dims)):
+            self._inv_l[g, cols] = post.inv_l
+            self._Zt[g, cols] = post.Zt
+            self._X_l2[g][:, cols] = post.X_l2
         self._il2 = self._inv_l**2
         self._diag_il2 = self._il2[:, None, :] * np.eye(d)  # (G, d, d)
-        self._c = np.stack([gp._c for gp in gps])[:, None, :]  # (G, 1, N)
-        self._Linv = np.stack([gp._Linv for gp in gps])
+        self._c = np.stack([post.c for post in posts])[:, None, :]  # (G, 1, N)
+        self._Linv = np.stack([post.Linv for post in posts])
         self._LinvT = np.swapaxes(self._Linv, 1, 2)
-        self._alpha = np.stack([gp._alpha for gp in gps])[:, :, None]  # (G, N, 1)
+        self.alpha = np.stack([post.alpha for post in posts])[:, :, None]
+        """(G, N, 1) each GP's (K + sn2 I)^-1 y."""
         self._sf2 = np.array([gp.params.signal_var for gp in gps])[:, None, None]
         self.noise_var = np.array([gp.params.noise_var for gp in gps])
         """(G,) each GP's noise variance sn2."""
@@ -208,7 +210,7 @@ class GPStack:
     @functools.cached_property
     def kernel_arrays(self) -> KernelArrays:
         """The stack's arrays for compiled code (`KernelArrays`)."""
-        arrays = (self._X, self._inv_l, self._Zt, self._c[:, 0, :], self._Linv, self._LinvT, self._alpha[:, :, 0],
+        arrays = (self._X, self._inv_l, self._Zt, self._c[:, 0, :], self._Linv, self._LinvT, self.alpha[:, :, 0],
                   self._sf2[:, 0, 0], self.noise_var, self._il2)
         return KernelArrays(*(np.ascontiguousarray(a, dtype=float) for a in arrays))
 
