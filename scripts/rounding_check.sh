@@ -8,7 +8,7 @@
 #
 # usage (from the checkout, after `make .venv/.test-installed`):
 #   bash scripts/rounding_check.sh                    every test but the browser ones
-#   CORETYPES="Prescott Zen" THREADS=2 NUMBA_CPU=host bash scripts/rounding_check.sh tests/test_qp.py
+#   CORETYPES="Prescott Zen" THREADS=2 NUMBA_CPU=host bash scripts/rounding_check.sh tests/control/test_qp.py
 # Each combination of CORETYPES (default Sandybridge Haswell) and THREADS (default 1 2) runs the
 # tests once (about 2 minutes each on two idle cores), with numba compiling for NUMBA_CPU (default
 # generic; host = this CPU); exits non-zero if any combination failed.

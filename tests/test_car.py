@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 
 from rhalc_viz.car import (
-    CarParams,
     THETA,
+    CarParams,
     V,
     X,
     Y,

@@ -3,7 +3,7 @@ information term with its gradient and Hessian, the uncertainty margins and the 
 compiled engine (`engine`).
 
 Each kernel writes out once more a formula of the numpy reference, which names it, and is tested
-against it (tests/test_engine.py: to 1e-10 on well-conditioned models; on ill-conditioned ones to
+against it (tests/control/test_engine.py: to 1e-10 on well-conditioned models; on ill-conditioned ones to
 their rounding, which the summation order moves). The arrays are a `GPStack`'s (`GPStack.kernel_arrays`),
 C-contiguous float64, with the GP axis first. numba compiles per dtype and rank, not per shape, and
 caches the machine code on disk (`cache=True`), so a refit that changes N compiles nothing and a

@@ -1,6 +1,6 @@
 """Which code runs the SCP iteration (`ControllerConfig.engine`): compiled kernels (`_kernels`, by
 numba) or the numpy reference (`Controller._rollout_numpy`, `Controller._linear_model`), which stays
-the definition that the kernels are tested against (tests/test_engine.py).
+the definition that the kernels are tested against (tests/control/test_engine.py).
 
 numba compiles on the first call and caches the machine code on disk, beside the package (or, where
 that folder is read-only, in a user-wide cache folder that numba picks; `NUMBA_CACHE_DIR` sets

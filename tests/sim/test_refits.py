@@ -17,7 +17,7 @@ from rhalc_viz.sim.simulation import Simulation
 from rhalc_viz.viewer._views import status_table
 
 CONFIG = SimConfig(scenario="online-al", track="ucb", steps=40, seed=2, refit_every=10, refit_delay=6)
-UCB_FILE = Path(__file__).resolve().parents[1] / "tracks" / "ucb.toml"
+UCB_FILE = Path(__file__).resolve().parents[2] / "tracks" / "ucb.toml"
 
 
 def trajectory(sim: Simulation) -> np.ndarray:

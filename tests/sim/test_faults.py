@@ -1,8 +1,8 @@
 """Faults inside the loop are survived, counted and never lose data; bad input stops cleanly."""
 
 import json
-import socket
 import re
+import socket
 import subprocess
 import sys
 import time
@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rhalc_viz.models import gp as _gp
 from rhalc_viz.control import qp as _qp
 from rhalc_viz.control.controller import BACKENDS
+from rhalc_viz.models import gp as _gp
 from rhalc_viz.sim.config import SimConfig
 from rhalc_viz.sim.simulation import Simulation
 
@@ -132,7 +132,7 @@ def test_a_step_that_raises_pauses_the_loop_and_is_counted():
 
 
 def cli(*args: str) -> subprocess.CompletedProcess:
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     return subprocess.run([sys.executable, "app.py", *args], capture_output=True, text=True, timeout=120, cwd=root)
 
 

@@ -7,13 +7,12 @@ import itertools
 
 import numpy as np
 import pytest
+from helpers import dense_models, start_state
 
 from rhalc_viz.car import CarParams, features_p, true_increments
 from rhalc_viz.control import Controller, ControllerConfig
 from rhalc_viz.control.engine import KernelLinearization, kernels
 from rhalc_viz.models.dynamics import Dataset, DynamicsModels
-
-from test_controller import dense_models, start_state
 
 pytestmark = pytest.mark.skipif(kernels() is None, reason="numba cannot be imported here")
 

@@ -5,9 +5,9 @@ import re
 import numpy as np
 import pytest
 
-from rhalc_viz.models.gp import GP
-from rhalc_viz.models.dynamics import Dataset
 from rhalc_viz.experiments.run import TRAJECTORY_COLUMNS, run_scenario
+from rhalc_viz.models.dynamics import Dataset
+from rhalc_viz.models.gp import GP
 from rhalc_viz.sim.config import SimConfig
 from rhalc_viz.sim.simulation import Simulation
 
@@ -102,7 +102,7 @@ def test_crash_is_detected_when_driven_off_the_track():
 
 
 def test_greedy_subset_beats_random_and_newest_subsets(rng):
-    from tests.test_controller import dense_models
+    from helpers import dense_models
 
     from rhalc_viz.car import CarParams, features_p, true_increments
     from rhalc_viz.models.dynamics import greedy_logdet_subset
@@ -252,8 +252,8 @@ def test_names_come_from_one_literal_each():
     import typing
 
     from rhalc_viz.control import Objective
-    from rhalc_viz.sim.settings import OBJECTIVES
     from rhalc_viz.sim.scenarios import SCENARIO_NAMES, ScenarioName, make_scenario
+    from rhalc_viz.sim.settings import OBJECTIVES
 
     assert OBJECTIVES == typing.get_args(Objective)
     assert SCENARIO_NAMES == typing.get_args(ScenarioName)

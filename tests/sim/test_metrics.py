@@ -7,7 +7,7 @@ from rhalc_viz.sim import SimConfig, Simulation
 from rhalc_viz.sim.laps import SafetyCount
 from rhalc_viz.sim.metrics import ModelError, RaceResult, RunMetrics
 
-OLD_RUN = Path(__file__).parent / "data" / "replay_v1" / "metrics.json"
+OLD_RUN = Path(__file__).resolve().parents[1] / "data" / "replay_v1" / "metrics.json"
 """metrics.json of a run made before RunMetrics existed (the dictionaries of `Snapshot.metrics`)."""
 
 

@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from rhalc_viz.experiments import bench as _bench
 from rhalc_viz.control import DEFAULT_KAPPA, Controller, ControllerConfig
+from rhalc_viz.experiments import bench as _bench
 from rhalc_viz.sim.config import SimConfig
 
 

@@ -1,6 +1,6 @@
 import numpy as np
-import scipy.linalg
 import pytest
+import scipy.linalg
 from hypothesis import given, settings
 from hypothesis import strategies as st
 

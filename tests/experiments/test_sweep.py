@@ -18,18 +18,17 @@ import typing
 from pathlib import Path
 
 import pytest
+from waiting import wait_for
 
 from rhalc_viz import cli
 from rhalc_viz.experiments import sweep as S
 from rhalc_viz.files import jsonable, write_json
 from rhalc_viz.models.dynamics import GP_NAMES
+from rhalc_viz.sim.config import SimConfig
 from rhalc_viz.sim.laps import SafetyCount
 from rhalc_viz.sim.metrics import ModelError, PlanStats, RaceResult, RunMetrics
-from rhalc_viz.sim.config import SimConfig
 
-from waiting import wait_for
-
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 T_975_DF2 = 4.302652729911275
 """t quantile 0.975 with 2 degrees of freedom (from a table, not from scipy)."""
 SHORT = ["scenario=online-al", "steps=3", "lap_time_factor=0.05"]
@@ -230,8 +229,10 @@ def cluster(tmp_path_factory):
     """A Dask scheduler on loopback and two workers (one process, one thread each), by their CLI."""
     distributed = pytest.importorskip("distributed")
     calls = tmp_path_factory.mktemp("dask") / "calls"
-    # the fake runs are functions of this file: the scheduler and the workers import it from tests/
-    path = os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    # the fake runs are functions of this file: the scheduler and the workers import it (and its
+    # helpers in tests/) from here
+    here = Path(__file__).resolve().parent
+    path = os.pathsep.join([str(here), str(here.parent), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     env = {**os.environ, "RHALC_FAKE_CALLS": str(calls), "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": path}
     port = _free_port()
     address = f"tcp://127.0.0.1:{port}"
@@ -328,6 +329,7 @@ def test_real_short_runs_on_dask_match_local_processes(cluster, tmp_path):
 def test_reproduce_on_the_dask_cluster_writes_the_same_tables(cluster, env, monkeypatch):
     """`reproduce` is one fixed sweep: on the cluster it gives the local table (test_reproduce's fake runs)."""
     import test_reproduce
+
     from rhalc_viz.experiments import reproduce as R
 
     address, calls = cluster

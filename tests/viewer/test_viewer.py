@@ -13,13 +13,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from waiting import wait_for
 
 from rhalc_viz.sim.config import SimConfig
 from rhalc_viz.sim.settings import SETTING
 from rhalc_viz.viewer import ViewerApp
 from rhalc_viz.viewer import _geometry as geo
 from rhalc_viz.viewer._gui import from_log_scale, round_sig, to_log_scale
-from waiting import wait_for
 
 # The pilot drives the first 50 steps (each well under a millisecond), so tests that stay in the
 # initial phase never wait for the controller.
@@ -216,7 +216,7 @@ def test_a_change_waits_for_its_command_id(app):
 
 def test_the_viewer_reaches_the_simulation_only_by_snapshot_and_post():
     """No viewer module reads or writes the simulation's attributes (SimLoop's controls are the loop's)."""
-    viewer = Path(__file__).resolve().parents[1] / "rhalc_viz" / "viewer"
+    viewer = Path(__file__).resolve().parents[2] / "rhalc_viz" / "viewer"
     used = set()
     for path in viewer.glob("*.py"):
         code = "\n".join(line for line in path.read_text().splitlines()
@@ -316,6 +316,6 @@ def test_an_uploaded_track_is_read_as_the_cli_reads_it(tmp_path, capsys):
     assert list(uploads.iterdir()) == []  # nothing left behind
     with pytest.raises(ValueError, match=r"^\.\./notes\.txt: unknown track file suffix"):  # the name as sent
         save_uploaded_track("../notes.txt", b"hello", uploads)
-    ucb = Path(__file__).resolve().parents[1] / "tracks" / "ucb.toml"
+    ucb = Path(__file__).resolve().parents[2] / "tracks" / "ucb.toml"
     path = save_uploaded_track("../my ucb.toml", ucb.read_bytes(), uploads)
     assert path.parent.parent == uploads and path.name == "my_ucb.toml"

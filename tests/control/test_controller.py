@@ -1,29 +1,18 @@
-import math
 
 import numpy as np
 import pytest
+from helpers import dense_models, start_state
 
-from rhalc_viz.car import CarParams, features_p, step, true_increments
+from rhalc_viz.car import CarParams, step
 from rhalc_viz.control import Controller, ControllerConfig, SCPParams, trust_update
 from rhalc_viz.control.controller import rejected_radius
 from rhalc_viz.control.engine import kernels
 from rhalc_viz.control.margins import penalised_rows
 from rhalc_viz.control.pilot import drive_off_inputs, pursuit_inputs
-from rhalc_viz.models.dynamics import Dataset, DynamicsModels
 from rhalc_viz.control.qp import QPResult
-from rhalc_viz.track import Track
+from rhalc_viz.models.dynamics import DynamicsModels
 
 CAR = CarParams()
-
-
-def dense_models(n: int, seed: int = 0) -> DynamicsModels:
-    """GPs trained on n random samples of the true car over the whole input box."""
-    rng = np.random.default_rng(seed)
-    xp = features_p(rng.uniform(-np.pi, np.pi, n), rng.uniform(0, 2, n), rng.uniform(-0.8, 0.8, n))
-    dx, dy, dth = true_increments(xp, 0.2, CAR)
-    noise = 1e-3 * rng.normal(size=(3, n))
-    data = Dataset(xp, dx + noise[0], dy + noise[1], dth + noise[2], np.zeros(n, bool))
-    return DynamicsModels.fit(data, seed=seed)
 
 
 @pytest.fixture(scope="module")
@@ -31,14 +20,9 @@ def models() -> DynamicsModels:
     return dense_models(150)
 
 
-def start_state(track: Track, s: float = 0.0, v: float = 0.5) -> np.ndarray:
-    f = track.frame(s)
-    return np.array([f.point[0], f.point[1], math.atan2(f.tangent[1], f.tangent[0]), v])
-
-
 def test_linearised_rollout_matches_finite_differences(models, rng, ucb):
     ctrl = Controller()
-    cfg = ControllerConfig(mode="rhalc", engine="numpy")  # the reference's own sensitivities (tests/test_engine.py: the kernels')
+    cfg = ControllerConfig(mode="rhalc", engine="numpy")  # the reference's own sensitivities (tests/control/test_engine.py: the kernels')
     state = np.array([0.3, -0.2, 0.4, 0.8])
     U = np.column_stack([rng.uniform(-1, 1, 5), rng.uniform(-0.5, 0.5, 5)])
     problem = ctrl.problem(state, models, cfg, ucb, 0.0)

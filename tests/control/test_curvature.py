@@ -5,14 +5,14 @@ import math
 
 import numpy as np
 import pytest
+from helpers import dense_models, start_state
 
 from rhalc_viz.car import CarParams, step
 from rhalc_viz.control import Controller, ControllerConfig, SCPParams
-from rhalc_viz.control.information import INFORMATION_TERMS
 from rhalc_viz.control.curvature import psd_factor
+from rhalc_viz.control.information import INFORMATION_TERMS
 from rhalc_viz.control.pilot import pursuit_inputs
 from rhalc_viz.models.gp import GP, GPParams
-from tests.test_controller import dense_models, start_state
 
 CAR = CarParams()
 
@@ -72,7 +72,7 @@ def test_information_hessian_is_the_gauss_newton_map_of_the_input_hessian(sparse
     the gradient taken GP by GP (GP_theta on its own two inputs), not through the stack."""
     models = sparse_models
     ctrl = Controller()
-    cfg = ControllerConfig(mode="oed", objective=objective, engine="numpy")  # the kernels': tests/test_engine.py
+    cfg = ControllerConfig(mode="oed", objective=objective, engine="numpy")  # the kernels': tests/control/test_engine.py
     state = np.array([0.1, -0.2, 0.3, 0.8])
     U = np.column_stack([rng.uniform(-1, 1, 5), rng.uniform(-0.5, 0.5, 5)])
     problem = ctrl.problem(state, models, cfg)

@@ -6,10 +6,24 @@ import math
 import numpy as np
 import pytest
 
-from rhalc_viz.models.calibration import LEVELS, Coverage, VarianceScale, expected_coverage, horizon_squared, pooled
-from rhalc_viz.car import CarParams, feature_speed, features_p, slip_angle, step, true_increments
-from rhalc_viz.models.gp import GP, GPBounds, GPParams
+from rhalc_viz.car import (
+    CarParams,
+    feature_speed,
+    features_p,
+    slip_angle,
+    step,
+    true_increments,
+)
+from rhalc_viz.models.calibration import (
+    LEVELS,
+    Coverage,
+    VarianceScale,
+    expected_coverage,
+    horizon_squared,
+    pooled,
+)
 from rhalc_viz.models.dynamics import Dataset, DynamicsModels, fit_bounds
+from rhalc_viz.models.gp import GP, GPBounds, GPParams
 
 CAR = CarParams()
 DT = 0.2

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_browser import ARTIFACTS, CHEAP, _need_browser
+from waiting import wait_for
 
 from rhalc_viz.cli import main
 from rhalc_viz.experiments.run import run_scenario
@@ -25,8 +27,6 @@ from rhalc_viz.sim import SimConfig, Simulation
 from rhalc_viz.sim.replay import REPLAY_FILE, Replay, ReplayRecorder
 from rhalc_viz.viewer import ReplayApp, ViewerApp, export_replay
 from rhalc_viz.viewer._browser import CHROMIUM, CHROMIUM_ARGS, close_notifications
-from test_browser import ARTIFACTS, CHEAP, _need_browser
-from waiting import wait_for
 
 CRASHING = ["--steps", "5", "--kappa", "0", "--v-ref", "2"]
 """Five learning steps, no margins, twice the speed: the models are poor and the car leaves the track."""
@@ -119,7 +119,7 @@ def test_frames_are_the_live_snapshots_pruning_included(tmp_path, rng):
 def test_a_replay_of_the_first_format_still_loads():
     """tests/data/replay_v1: a learning-only run (4 learning steps, v_ref 0.8) written by the
     format-1 recorder, with the trajectory.csv of the same run: its frames hold what the run wrote."""
-    folder = Path(__file__).parent / "data" / "replay_v1"
+    folder = Path(__file__).resolve().parents[1] / "data" / "replay_v1"
     replay = Replay.load(folder)
     rows = _trajectory(folder)
     assert replay.n == len(rows) == 54 and replay.tracks == ("upenn",) and replay.config.v_ref == 0.8
@@ -411,7 +411,7 @@ def test_uploading_a_malformed_track_shows_the_error_and_the_app_goes_on(tmp_pat
     bad = tmp_path / "bad.csv"
     bad.write_text("x_m,y_m\n1,2\n")
     good = tmp_path / "my-ucb.toml"
-    good.write_text((Path(__file__).resolve().parents[1] / "tracks" / "ucb.toml").read_text())
+    good.write_text((Path(__file__).resolve().parents[2] / "tracks" / "ucb.toml").read_text())
     app = ViewerApp(CHEAP, port=0, speed=0).start()
     app.loop.pause()
     try:

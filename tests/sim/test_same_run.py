@@ -6,12 +6,12 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
+from waiting import wait_for
+
 from rhalc_viz.experiments import sweep as S
 from rhalc_viz.experiments.run import run_scenario
 from rhalc_viz.sim.config import SimConfig
 from rhalc_viz.viewer import ViewerApp
-
-from waiting import wait_for
 
 # 50 initial rows and 25 learning ones: two refits (at 60 and 70 rows), the first with fresh starts.
 SETTINGS = {"scenario": "online-al", "track": "ucb", "seed": 0, "steps": 25, "learning_only": True}

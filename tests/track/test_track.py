@@ -19,9 +19,9 @@ from hypothesis import strategies as st
 from rhalc_viz.track import Segment, Track, TrackFileError, available_tracks
 from rhalc_viz.track.formats import shipped_tracks_dir
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 TRACKS_DIR = shipped_tracks_dir()
-OSCHERSLEBEN = Path(__file__).resolve().parents[2] / "shared/reference/tracks/Oschersleben_centerline.csv"
+OSCHERSLEBEN = Path(__file__).resolve().parents[3] / "shared/reference/tracks/Oschersleben_centerline.csv"
 R_UCB = 4.5 / math.pi  # radius of every arc of the Berkeley track
 BICYCLE_LR = 0.125  # m, l_f = l_r (docs/modelling.md, "The plant")
 HEADER = "# x_m, y_m, w_tr_right_m, w_tr_left_m\n"

@@ -10,15 +10,15 @@ import time
 from pathlib import Path
 
 import pytest
+from waiting import wait_for
 
 from rhalc_viz.sim.config import SimConfig
 from rhalc_viz.viewer import ViewerApp
 from rhalc_viz.viewer._browser import CHROMIUM, close_notifications, open_page
-from waiting import wait_for
 
 pytestmark = pytest.mark.browser
 
-ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
+ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts"
 CHEAP = SimConfig(scenario="online-al", track="ucb", steps=5, endless=True)
 """50 pilot steps (well under a millisecond each) come first: the tests never wait for the controller."""
 

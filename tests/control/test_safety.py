@@ -7,9 +7,22 @@ import numpy as np
 import pytest
 
 import rhalc_viz.control.margins as margins_module
+from rhalc_viz.car import (
+    CarParams,
+    feature_speed,
+    features_a,
+    features_p,
+    step,
+    true_increments,
+)
+from rhalc_viz.control import (
+    MAX_TIGHTENING,
+    Controller,
+    ControllerConfig,
+    SCPParams,
+    position_covariance,
+)
 from rhalc_viz.control.margins import penalised_rows
-from rhalc_viz.car import CarParams, feature_speed, features_a, features_p, step, true_increments
-from rhalc_viz.control import MAX_TIGHTENING, Controller, ControllerConfig, SCPParams, position_covariance
 from rhalc_viz.models.dynamics import Dataset, DynamicsModels
 from rhalc_viz.sim.config import SimConfig
 from rhalc_viz.sim.simulation import Simulation
@@ -51,7 +64,7 @@ def prepare(models, track, kappa, U=U_TURN, state=None, config=None):
 
 def start_and_problem(models, track, kappa, U=U_TURN, state=None, config=None):
     ctrl = Controller()
-    cfg = config or ControllerConfig(mode="rhalc", kappa=kappa, engine="numpy")  # the kernels': tests/test_engine.py
+    cfg = config or ControllerConfig(mode="rhalc", kappa=kappa, engine="numpy")  # the kernels': tests/control/test_engine.py
     state = start_state(track) if state is None else state
     problem = ctrl.problem(state, models, cfg, track, track.project(state[:2]).s)
     return ctrl.start_at(problem, ctrl.rollout(problem, U)), problem
@@ -167,7 +180,7 @@ def test_margin_jacobian_matches_finite_differences(models, ucb, scale):
 def test_kappa_zero_is_the_untightened_plan_exactly(models, ucb, monkeypatch):
     """kappa = 0 plans on the plain half-planes with no margin rows; and kappa enters only through the
     margins: with the position std forced to zero a kappa > 0 plan is the kappa = 0 plan (in the
-    numpy engine, whose margins can be patched; tests/test_engine.py ties the kernels to it)."""
+    numpy engine, whose margins can be patched; tests/control/test_engine.py ties the kernels to it)."""
     state = start_state(ucb)
     plan0 = Controller().plan(state, models, ControllerConfig(mode="rhalc", kappa=0.0, engine="numpy"), track=ucb, s_hint=1.0)
     assert plan0.status != "fallback" and np.all(plan0.tightening == 0)

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from rhalc_viz.experiments import reproduce as R
 from rhalc_viz.control import DEFAULT_KAPPA
+from rhalc_viz.experiments import reproduce as R
 from rhalc_viz.files import write_json
 
 T_975_DF2 = 4.302652729911275
