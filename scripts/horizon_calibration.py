@@ -1,0 +1,107 @@
+"""How well the horizon's position ellipses hold, per run, phase and horizon step, as recorded and
+with a prequential scale per step: `python scripts/horizon_calibration.py RUN_FOLDER ...`.
+
+Each folder is a `python app.py run` output with its replay. For every recorded plan the true car is
+driven open loop with the plan's inputs from the state the plan was made at (as `Learner.grade`
+does), giving the squared Mahalanobis distance z_k^2 of its position at step k under the plan's
+covariance. Printed per run and phase: the share of steps inside the 2-sigma ellipse at k = 1..H (a
+calibrated Gaussian: 0.865) and the mean z_k^2 (calibrated: 2), first as recorded, then with each
+step's covariance multiplied by a prequential scale s_k: the mean of z_k^2 / 2 over the last
+`--window` earlier plans of the run (with `--prior` pseudo-observations at 1, in both directions,
+so too wide ellipses shrink as too narrow ones widen), reset at each phase when `--per-phase`.
+A scale is only ever fitted on plans before the one it grades.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+
+import numpy as np
+
+from rhalc_viz.car import DT, X, Y, CarParams, step as car_step
+from rhalc_viz.models.calibration import expected_coverage, horizon_squared
+from rhalc_viz.sim.drivers import admissible
+from rhalc_viz.sim.replay import Replay
+
+INSIDE = 2.0
+"""The ellipse graded: 2 sigma."""
+
+
+def plan_errors(replay: Replay) -> list[tuple[str, np.ndarray]]:
+    """(phase, z_k^2 for k = 1..H) of every plan with a position covariance, in step order."""
+    car = CarParams()
+    out = []
+    for i in range(1, replay.n):
+        frame = replay.frame(i, models=False)
+        plan = frame.plan
+        if plan is None or plan.position_cov is None or plan.status == "fallback":
+            continue
+        state = replay.frame(i - 1, models=False).state  # where the plan was made
+        positions = []
+        for u in plan.inputs:
+            state = car_step(state, admissible(state, u, car), DT, car)
+            positions.append(state[[X, Y]])
+        out.append((frame.records[-1].phase, horizon_squared(np.array(positions), plan.states[1:, :2],
+                                                               plan.position_cov)))
+    return out
+
+
+CHI2_2_MEDIAN = 2.0 * np.log(2.0)
+"""The median of z^2 for a calibrated 2-D Gaussian (chi-squared, 2 degrees of freedom)."""
+
+
+def graded(errors, window: int, prior: float, per_phase: bool, median: bool = False) -> dict[str, dict[str, np.ndarray]]:
+    """{phase: {"raw": z^2 (n, H), "scaled": z^2 / s (n, H)}} with the prequential scales (the mean of
+    z^2 / 2 with `prior` pseudo-observations at 1, or with `median` the median of z^2 over its
+    calibrated value, 2 ln 2)."""
+    recent: collections.deque = collections.deque(maxlen=window)
+    out: dict[str, dict[str, list]] = {}
+    last_phase = None
+    for phase, sq in errors:
+        if per_phase and phase != last_phase:
+            recent.clear()
+        last_phase = phase
+        if recent:
+            past = np.array([r for r in recent if len(r) == len(sq)])
+            if not len(past):
+                scale = np.ones(len(sq))
+            elif median:
+                scale = np.median(past, axis=0) / CHI2_2_MEDIAN
+            else:
+                scale = (prior + past.sum(axis=0) / 2.0) / (prior + len(past))
+        else:
+            scale = np.ones(len(sq))
+        entry = out.setdefault(phase, {"raw": [], "scaled": []})
+        entry["raw"].append(sq)
+        entry["scaled"].append(sq / scale)
+        recent.append(sq)
+    return {phase: {k: np.array(v) for k, v in e.items()} for phase, e in out.items()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("folders", nargs="+")
+    parser.add_argument("--window", type=int, default=50)
+    parser.add_argument("--prior", type=float, default=3.0)
+    parser.add_argument("--per-phase", action="store_true", help="start the scales again at each phase")
+    parser.add_argument("--median", action="store_true", help="scale by the median of z^2 (robust), not the mean")
+    args = parser.parse_args()
+    target = expected_coverage(INSIDE, 2)
+    print(f"share inside the {INSIDE:g}-sigma ellipse at k = 1..H (calibrated: {target:.3f}); mean z^2 (calibrated: 2)")
+    pooled: dict[tuple[str, str], list] = collections.defaultdict(list)
+    for folder in args.folders:
+        replay = Replay.load(folder)
+        for phase, e in graded(plan_errors(replay), args.window, args.prior, args.per_phase, args.median).items():
+            for kind, sq in e.items():
+                inside = (sq <= INSIDE**2).mean(axis=0)
+                print(f"{folder} {phase:9s} {kind:6s} n={len(sq):3d} inside {' '.join(f'{c:.2f}' for c in inside)}"
+                      f"  mean z^2 {' '.join(f'{m:.1f}' for m in sq.mean(axis=0))}")
+                pooled[(phase, kind)].append(np.abs(inside - target))
+    print(f"\nmean |share inside - {target:.3f}| over runs and k:")
+    for (phase, kind), gaps in sorted(pooled.items()):
+        print(f"  {phase:9s} {kind:6s} {np.mean(np.concatenate(gaps)):.3f} (worst {np.max(np.concatenate(gaps)):.3f})")
+
+
+if __name__ == "__main__":
+    main()
