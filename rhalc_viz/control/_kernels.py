@@ -266,13 +266,13 @@ def evaluate(U, state, dt, mid_speed, X, inv_l, Zt, c, LinvT, alpha, sf2, noise,
             for k in range(H):
                 s += Mv[r, k] * v[k + 1] + Mp[r, 2 * k] * pos[k + 1, 0] + Mp[r, 2 * k + 1] * pos[k + 1, 1]
             violation[r] = s
-        if kappa > 0:  # the lower border rows, the upper ones, then the excess rows, last
+        if kappa.shape[0] > 0:  # the lower border rows, the upper ones, then the excess rows, last
             weights, std = _normal_std(theta, mean_grad, cov, normal)
             for k in range(H):
-                tightening[k] = min(kappa * std[k], cap[k])
+                tightening[k] = min(kappa[k] * std[k], cap[k])
                 violation[n_rows - 3 * H + k] += tightening[k]
                 violation[n_rows - 2 * H + k] += tightening[k]
-                violation[n_rows - H + k] += kappa * std[k]
+                violation[n_rows - H + k] += kappa[k] * std[k]
         over = 0.0
         for r in range(n_rows):
             over += max(violation[r], 0.0)
@@ -461,7 +461,7 @@ def linear_model(U, theta, pos, Xs, Ksx, Vt, Kss, LA, var, mean_grad, weights, s
                 Wt[g, i, n] = Wg[i, n]
             for j in range(M):
                 B[g, i, j] = Bg[i, j]
-    if kappa > 0:  # `PenalisedRows.add_jacobian`: d sigma / d du through the GPs' covariances
+    if kappa.shape[0] > 0:  # `PenalisedRows.add_jacobian`: d sigma / d du through the GPs' covariances
         # d var_r / d x_mc = 2 w_rm / l_c^2 [sum_j w_rj Kss_mj (x_jc - x_mc) - sum_n u_rn K_mn (X_nc - x_mc)],
         # u = w K(X*, X) K^-1 (`GPStack.quadratic_form_grad`), as products of (H, N) and (N, M) matrices.
         dx = np.zeros((H, M * d))
@@ -489,8 +489,8 @@ def linear_model(U, theta, pos, Xs, Ksx, Vt, Kss, LA, var, mean_grad, weights, s
                             wKX[r, m] - wK[r, m] * Xs[m, cc] - uKX[r, m] + uK[r, m] * Xs[m, cc])
         dvar = np.dot(dx, Dxp)
         for k in range(H):
-            scale = kappa / (2.0 * max(std[k], 1e-12))
-            capped = kappa * std[k] >= cap[k]
+            scale = kappa[k] / (2.0 * max(std[k], 1e-12))
+            capped = kappa[k] * std[k] >= cap[k]
             for n in range(nd):
                 dk = dvar[k, n] * scale
                 Gm[n_pen - H + k, n] += dk

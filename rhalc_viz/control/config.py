@@ -126,6 +126,10 @@ class ControllerConfig:
     """Real-time mode (not in the paper): at most this many SCP iterations per step, from one start
     (the shifted previous plan, or the pure-pursuit guess where that has the lower merit); None =
     iterate until converged (at most `SCPParams.j_max`), from the starts `second_start` picks."""
+    horizon_scale: tuple[float, ...] = ()
+    """Not in the paper: the factor s_k on the first-order position covariance of horizon step k
+    (a prequential calibration, `models.calibration.HorizonScale`); steps it does not reach keep 1.
+    The margins move the borders by kappa sqrt(s_k) sigma_k and the plan's `position_cov` is scaled."""
     second_start: SecondStart = "auto"
     """On a track, a pure-pursuit guess is a second start besides the shifted previous plan (in OED
     the speed loop towards v_ref, straight ahead): both = run the SCP from both and keep the lower
@@ -150,6 +154,8 @@ class ControllerConfig:
             raise ValueError(f"dt must be positive, got {self.dt}")
         if not (np.isfinite(self.kappa) and self.kappa >= 0):
             raise ValueError(f"kappa must be a finite number >= 0, got {self.kappa}")
+        if not all(np.isfinite(s) and s > 0 for s in self.horizon_scale):
+            raise ValueError(f"horizon_scale must hold finite numbers > 0, got {self.horizon_scale}")
         if not 0 < self.allowance_speed <= 1:
             raise ValueError(f"allowance_speed must be in (0, 1], got {self.allowance_speed}")
         if self.max_iterations is not None and self.max_iterations < 1:
@@ -162,6 +168,13 @@ class ControllerConfig:
         x0, x1, y0, y1 = self.area
         if not (x0 < x1 and y0 < y1):
             raise ValueError(f"area must be (x_min, x_max, y_min, y_max) with min < max, got {self.area}")
+
+    def covariance_scale(self) -> np.ndarray:
+        """(H,) the factor on each horizon step's position covariance (`horizon_scale`, 1 beyond it)."""
+        s = np.ones(self.horizon)
+        n = min(self.horizon, len(self.horizon_scale))
+        s[:n] = self.horizon_scale[:n]
+        return s
 
     @property
     def info_weight(self) -> float:
@@ -206,7 +219,7 @@ class Plan:
     """The track half-planes used for this step (track modes), tightened when kappa > 0."""
     position_cov: np.ndarray | None = None
     """(H, 2, 2) first-order covariance of the predicted positions p_1..p_H (`position_covariance`)
-    at the planned inputs (track modes)."""
+    at the planned inputs, times `ControllerConfig.horizon_scale` (track modes)."""
     tightening: np.ndarray | None = None
     """(H,) how far each row's borders were moved inwards (m); zeros when kappa = 0."""
 

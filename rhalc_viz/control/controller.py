@@ -179,7 +179,7 @@ class Controller:
                 result = self.scp(problem, start)
                 if best is None or result.rollout.merit < best.rollout.merit:
                     best, best_start = result, start
-            return self._make_plan(best, problem.reference, best_start.planes, timer, t_start)
+            return self._make_plan(best, problem, best_start.planes, t_start)
         except Exception as exc:  # a fault never escapes into the loop
             return self.fallback(state, config, previous, f"{type(exc).__name__}: {exc}", timer, t_start)
 
@@ -341,7 +341,7 @@ class Controller:
         if not ok:
             return None
         lin = KernelLinearization(Xs, Ksx, Vt, Kss, cov, LA, var, mean, logdet, mean_grad)
-        margins = Margins(weights, std, tightening) if kappa > 0 else None
+        margins = Margins(weights, std, tightening) if kappa.size else None
         return Rollout(U, v, theta, pos, lin, info, cost, violation, merit, margins)
 
     def quadratic_model(self, problem: StepProblem, rollout: Rollout, rows: PenalisedRows) -> tuple[dict, bool]:
@@ -363,7 +363,7 @@ class Controller:
         sq, sr, _ = _tracking_weights(H, tuple(config.q_weight), tuple(config.r_weight))
         curved = config.scp.curvature != "none" and config.info_weight != 0
         kappa, _, cap = _margin_arrays(rows)
-        weights, std = (rollout.margins.weights, rollout.margins.std) if kappa > 0 else (_zeros(3, H, H), _zeros(0))
+        weights, std = (rollout.margins.weights, rollout.margins.std) if kappa.size else (_zeros(3, H, H), _zeros(0))
         reference = problem.reference if tracking else _zeros(H, 2)
         t0 = time.perf_counter()
         W, w0, c, T, G, h = problem.compiled.linear_model(
@@ -524,11 +524,11 @@ class Controller:
         ratio = (ev.merit - corrected.merit) / pred if np.isfinite(corrected.merit) else -np.inf
         return (corrected, ratio) if ratio >= problem.config.scp.r0 else None
 
-    def _make_plan(self, result: SCPResult, reference, planes, timer, t_start) -> Plan:
-        ev = result.rollout
+    def _make_plan(self, result: SCPResult, problem: StepProblem, planes, t_start) -> Plan:
+        ev, reference, timer = result.rollout, problem.reference, problem.timer
         position_cov = tightening = None
         if planes is not None:
-            position_cov = position_covariance(ev.lin, ev.theta)
+            position_cov = position_covariance(ev.lin, ev.theta) * problem.config.covariance_scale()[:, None, None]
             tightening = np.zeros(len(ev.U)) if ev.tightening is None else ev.tightening
             planes = planes.tightened(tightening)
         states = np.column_stack([ev.pos, ev.theta, ev.v])
@@ -583,11 +583,12 @@ def _zeros(*shape: int) -> np.ndarray:
     return np.zeros(shape)
 
 
-def _margin_arrays(rows: PenalisedRows | None) -> tuple[float, np.ndarray, np.ndarray]:
-    """(kappa, normals, caps) of the penalised rows' margins, for the compiled kernels."""
+def _margin_arrays(rows: PenalisedRows | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(each step's kappa, normals, caps) of the penalised rows' margins, for the compiled kernels
+    (empty without margins)."""
     if rows is None or not rows.tightens:
-        return 0.0, _zeros(0, 2), _zeros(0)
-    return float(rows.kappa), np.ascontiguousarray(rows.normal, dtype=float), rows.cap
+        return _zeros(0), _zeros(0, 2), _zeros(0)
+    return rows.kappa, np.ascontiguousarray(rows.normal, dtype=float), rows.cap
 
 
 @functools.lru_cache(maxsize=16)

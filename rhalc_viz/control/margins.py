@@ -15,23 +15,27 @@ from .config import MAX_TIGHTENING
 class PenalisedRows:
     """The penalised rows g(U) = Mv v_{1..H} + Mp vec(p_{1..H}) + t(U) - e <= 0, fixed for one
     control step. With kappa > 0 both border rows of horizon step k carry the uncertainty margin
-    t_k(U) = min(kappa * sigma_k(U), cap_k), sigma_k the std of n_k . p_{k+1} (`position_covariance`),
+    t_k(U) = min(kappa_k * sigma_k(U), cap_k), sigma_k the std of n_k . p_{k+1} (`position_covariance`)
+    and kappa_k = kappa sqrt(s_k) (`ControllerConfig.horizon_scale`),
     and H more rows kappa * sigma_k(U) - allowed_k <= 0 penalise uncertainty beyond what the cap
     absorbs, allowed_k = max(cap_k, kappa * sigma_k of the pure-pursuit start): the margin never makes
     the borders cross, more uncertainty than the cap always costs, except as much as plain tracking
     would meet anyway (a turn into headings or steering the data do not cover yet). The excess
     rows have zero Mv and Mp; their e is allowed_k."""
 
-    def __init__(self, Mv, Mp, e, normal=None, kappa: float = 0.0, cap=None):
+    def __init__(self, Mv, Mp, e, normal=None, kappa=None, cap=None):
         self.Mv, self.Mp, self.e = Mv, Mp, e
-        self.normal, self.kappa, self.cap = normal, kappa, cap
+        self.normal, self.cap = normal, cap
+        self.kappa = np.zeros(0) if kappa is None else np.asarray(kappa, dtype=float)
+        """(H,) each horizon step's margin factor kappa sqrt(s_k) (`ControllerConfig.horizon_scale`);
+        empty without margins."""
         if self.tightens:  # ... the lower and the upper border rows, then the excess rows, last
             H = len(cap)
             self.lower_rows, self.upper_rows, self.excess_rows = slice(-3 * H, -2 * H), slice(-2 * H, -H), slice(-H, None)
 
     @property
     def tightens(self) -> bool:
-        return self.kappa > 0
+        return self.kappa.size > 0
 
     def margins(self, rollout) -> "Margins":
         """The uncertainty margins t(U) at a rollout, with the std and error weights they come from."""
@@ -50,7 +54,7 @@ class PenalisedRows:
 
     def add_jacobian(self, G: np.ndarray, rollout, models, Dxp, timer) -> None:
         """G += d g / d du of the margin terms (Dxp: the rollout's map of du to the GP inputs)."""
-        d = self.sigma_jacobian(rollout, models, Dxp, timer) * self.kappa
+        d = self.sigma_jacobian(rollout, models, Dxp, timer) * self.kappa[:, None]
         G[self.excess_rows] += d
         d[self.kappa * rollout.margins.std >= self.cap] = 0.0  # a capped margin does not move
         G[self.lower_rows] += d
@@ -104,11 +108,11 @@ def penalised_rows(config, car, planes, baseline=None) -> PenalisedRows:
     if planes is None or config.kappa == 0:
         return PenalisedRows(Mv_all, Mp_all, np.concatenate([ev, eg]))
     cap = MAX_TIGHTENING * 0.5 * (planes.upper - planes.lower)
-    allowed = cap if baseline is None else np.maximum(cap, config.kappa * normal_std(baseline, planes.normal)[1])
+    kappa = config.kappa * np.sqrt(config.covariance_scale())
+    allowed = cap if baseline is None else np.maximum(cap, kappa * normal_std(baseline, planes.normal)[1])
     Mv_all = np.vstack([Mv_all, np.zeros((H, H))])
     Mp_all = np.vstack([Mp_all, np.zeros((H, 2 * H))])
-    return PenalisedRows(Mv_all, Mp_all, np.concatenate([ev, eg, allowed]), planes.normal,
-                        config.kappa, cap)
+    return PenalisedRows(Mv_all, Mp_all, np.concatenate([ev, eg, allowed]), planes.normal, kappa, cap)
 
 
 def normal_std(rollout, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

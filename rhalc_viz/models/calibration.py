@@ -96,6 +96,33 @@ class VarianceScale:
         return max(1.0, (self.prior + sum(self._squared)) / (self.prior + len(self._squared)))
 
 
+class HorizonScale:
+    """Prequential recalibration of the horizon's position covariances, one factor per horizon step
+    (docs/modelling.md, "Calibration"). A plan predicts p_k with the first-order covariance P_k; the
+    true car, driven open loop with the plan's inputs, gives z_k^2, the squared Mahalanobis distance
+    under P_k, and E z_k^2 = 2 when P_k is right. The factor s_k = (prior + sum z_k^2 / 2) / (prior + n)
+    over the last `window` plans, with `prior` pseudo-observations at 1, widens or narrows P_k: the
+    errors that stay correlated over the steps, the inputs the true car clips and the terms the
+    first-order propagation leaves out all show in z_k."""
+
+    def __init__(self, window: int = 50, prior: float = 3.0) -> None:
+        self.prior = float(prior)
+        self._squared: dict[int, collections.deque] = {}
+        self._window = window
+
+    def add(self, squared: np.ndarray) -> None:
+        """One plan's z_k^2, k = 1..H, under the unscaled covariances."""
+        for k, sq in enumerate(np.asarray(squared, dtype=float)):
+            if math.isfinite(sq):
+                self._squared.setdefault(k, collections.deque(maxlen=self._window)).append(float(sq))
+
+    @property
+    def value(self) -> tuple[float, ...]:
+        """s_1, s_2, ... up to the longest horizon seen (none before the first plan)."""
+        return tuple((self.prior + 0.5 * sum(self._squared[k])) / (self.prior + len(self._squared[k]))
+                     for k in range(len(self._squared)))
+
+
 def one_step_squared(models, xp: np.ndarray, observed) -> dict[str, float]:
     """{gp name: z^2} of one step: the observed increments (dx, dy, dtheta) against each GP's
     prediction at the step's x_p row (GP_theta reads its x_a columns), noise included."""

@@ -19,7 +19,7 @@ import numpy as np
 
 from ..car import DT, X, Y, CarParams, step as car_step
 from ..control import Plan
-from ..models.calibration import Coverage, VarianceScale, horizon_squared, one_step_squared
+from ..models.calibration import Coverage, HorizonScale, VarianceScale, horizon_squared, one_step_squared
 from ..models.dynamics import FIT_RESTARTS, GP_NAMES, Dataset, DynamicsModels, greedy_logdet_subset
 from .config import SimConfig
 from .drivers import admissible
@@ -73,6 +73,10 @@ class Learner:
         self.variance_scale = np.ones(3)
         """The factor on each GP's variances that `models` carry (`VarianceScale`)."""
         self._scale_estimates = [VarianceScale() for _ in GP_NAMES]
+        self._horizon_estimate = HorizonScale()
+        self.horizon_scale: tuple[float, ...] = ()
+        """The factor on each horizon step's position covariance the plans take (`HorizonScale`;
+        empty unless `recalibrate_horizon`)."""
         self.calibration: Mapping[str, PhaseCalibration] = {}
         """Per phase name: the calibration counts."""
         self.pruned_rows = 0
@@ -108,8 +112,14 @@ class Learner:
         horizon = cal.horizon
         if plan is not None and plan.position_cov is not None and plan.status != "fallback":
             horizon = dict(horizon)
-            for k, sq in enumerate(self._horizon_errors(x0, plan), 1):
+            squared = self._horizon_errors(x0, plan)  # under the plan's covariances, scaled by horizon_scale
+            for k, sq in enumerate(squared, 1):
                 horizon[k] = (horizon.get(k) or Coverage(2)).added(float(sq))
+            scale = np.ones(len(squared))
+            scale[: len(self.horizon_scale)] = self.horizon_scale[: len(squared)]
+            self._horizon_estimate.add(squared * scale)
+            if self.config.recalibrate_horizon:
+                self.horizon_scale = self._horizon_estimate.value
         self.calibration = {**self.calibration, phase: PhaseCalibration(one_step, horizon)}
 
     def _horizon_errors(self, x0: np.ndarray, plan: Plan) -> np.ndarray:

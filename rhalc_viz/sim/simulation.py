@@ -169,6 +169,7 @@ class Simulation:
             mode=mode,
             **{name: getattr(settings, name) for name in SETTINGS if name in _CONTROLLER_FIELDS},
             margin=self.car.width / 2,
+            horizon_scale=self.learner.horizon_scale,
             allowance_speed=self.config.allowance_speed,
             area=self.area if phase.track is None else ControllerConfig.area,
             scp=self.config.scp,

@@ -208,6 +208,38 @@ def test_kappa_zero_is_the_untightened_plan_exactly(models, ucb, monkeypatch):
     np.testing.assert_array_equal(blind.half_planes.upper, plan0.half_planes.upper)
 
 
+@pytest.mark.parametrize("engine", ["numpy", "compiled"])
+def test_a_horizon_scale_widens_each_steps_margin_by_its_root(models, ucb, engine):
+    """s_k multiplies step k's position covariance, so sigma_k by sqrt(s_k): the margins below their
+    cap move by that factor, the excess rows too; the plan's position_cov is scaled by s_k."""
+    kappa, scale = 0.5, (4.0, 1.0, 0.25)
+    plain_cfg = ControllerConfig(mode="rhalc", kappa=kappa, engine=engine)
+    ev, rows, _, _ = prepare(models, ucb, kappa, U=0.5 * U_TURN, config=plain_cfg)
+    scaled_cfg = dataclasses.replace(plain_cfg, horizon_scale=scale)
+    evs, rows_s, _, _ = prepare(models, ucb, kappa, U=0.5 * U_TURN, config=scaled_cfg)
+    root = np.sqrt([4.0, 1.0, 0.25, 1.0, 1.0])  # the steps beyond the scale keep 1
+    np.testing.assert_allclose(rows_s.kappa, kappa * root)
+    free = kappa * root * ev.margins.std < rows.cap
+    assert free.sum() >= 3
+    np.testing.assert_allclose(evs.margins.tightening[free], (kappa * root * ev.margins.std)[free], rtol=1e-12)
+    excess = rows_s.excess_rows  # kappa_k sigma_k - allowed_k, allowed_k the cap without a baseline
+    np.testing.assert_allclose(evs.violation[excess] + rows_s.e[excess], kappa * root * ev.margins.std, rtol=1e-9)
+    plan = Controller().plan(start_state(ucb), models, scaled_cfg, track=ucb, s_hint=1.0)
+    unscaled = position_covariance_of(plan, models, ucb)
+    np.testing.assert_allclose(plan.position_cov, unscaled * np.square(root)[:, None, None], rtol=1e-9)
+    with pytest.raises(ValueError, match="horizon_scale"):
+        ControllerConfig(horizon_scale=(1.0, -2.0))
+
+
+def position_covariance_of(plan, models, track):
+    """The first-order position covariance of the plan's own inputs (`position_covariance`)."""
+    ctrl = Controller()
+    cfg = ControllerConfig(mode="rhalc", engine="numpy")
+    problem = ctrl.problem(plan.states[0], models, cfg, track, track.project(plan.states[0, :2]).s)
+    ev = ctrl.rollout(problem, plan.inputs)
+    return margins_module.position_covariance(ev.lin, ev.theta)
+
+
 def test_kappa_is_validated():
     with pytest.raises(ValueError, match="kappa"):
         ControllerConfig(kappa=-1.0)

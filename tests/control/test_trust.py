@@ -17,6 +17,7 @@ from rhalc_viz.car import (
 from rhalc_viz.models.calibration import (
     LEVELS,
     Coverage,
+    HorizonScale,
     VarianceScale,
     expected_coverage,
     horizon_squared,
@@ -210,6 +211,16 @@ def test_variance_scale_is_the_prior_weighted_mean_and_never_below_one():
     for sq in (9.0, 16.0, 25.0):  # the window keeps the newest three
         s.add(sq)
     assert s.value == pytest.approx((2 + 50) / 5)
+
+
+def test_horizon_scale_is_each_steps_prior_weighted_mean_both_ways():
+    s = HorizonScale(window=2, prior=1.0)
+    assert s.value == ()
+    s.add(np.array([0.0, 8.0, 2.0]))
+    s.add(np.array([0.0, 8.0]))  # a shorter horizon adds to its own steps only
+    assert s.value == pytest.approx(((1 + 0) / 3, (1 + 8) / 3, (1 + 1) / 2))  # too wide shrinks, too narrow widens
+    s.add(np.array([2.0, 2.0, np.nan]))  # the window keeps the newest two; NaN is left out
+    assert s.value == pytest.approx(((1 + 1) / 3, (1 + 5) / 3, (1 + 1) / 2))
 
 
 def test_a_runs_one_step_coverage_matches_a_recount_from_its_records(tmp_path, rng):

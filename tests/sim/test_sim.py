@@ -294,3 +294,36 @@ def test_learning_only_ends_after_the_learning_phase_with_the_same_steps(scenari
                                   [(r.x, r.y, r.a, r.alpha) for r in full.records])
     metrics = short.metrics()
     assert metrics.races == {} and set(metrics.safety) <= {"initial", "learning"}
+
+
+def test_the_horizon_scale_is_fitted_on_the_unscaled_errors_of_earlier_plans():
+    """With `recalibrate_horizon` each plan's covariances carry the scale fitted before it, and the
+    scale is the prior-weighted mean of z_k^2 / 2 under the first-order (unscaled) covariances."""
+    from rhalc_viz.car import DT
+    from rhalc_viz.car import step as car_step
+    from rhalc_viz.models.calibration import horizon_squared
+    from rhalc_viz.sim.drivers import admissible
+
+    sim = Simulation(SimConfig(scenario="online-al", track="ucb", steps=12, recalibrate_horizon=True))
+    while sim.phase.name != "learning":
+        sim.step()
+    assert sim.learner.horizon_scale == ()
+    unscaled = []
+    for _ in range(8):
+        used = np.ones(5)
+        used[: len(sim.learner.horizon_scale)] = sim.learner.horizon_scale
+        x0 = sim.state.copy()
+        snap = sim.step()
+        truth = []
+        state = x0
+        for u in snap.plan.inputs:
+            state = car_step(state, admissible(state, u, sim.car), DT, sim.car)
+            truth.append(state[:2])
+        sq = horizon_squared(np.array(truth), snap.plan.states[1:, :2], snap.plan.position_cov / used[:, None, None])
+        unscaled.append(sq)
+        assert sim.controller_config().horizon_scale == sim.learner.horizon_scale
+    expected = (3.0 + 0.5 * np.sum(unscaled, axis=0)) / (3.0 + len(unscaled))
+    np.testing.assert_allclose(sim.learner.horizon_scale, expected, rtol=1e-6)
+    off = Simulation(SimConfig(scenario="online-al", track="ucb", steps=12))
+    off.run(max_steps=58)
+    assert off.learner.horizon_scale == () and off.controller_config().horizon_scale == ()
