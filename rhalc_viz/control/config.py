@@ -20,11 +20,13 @@ Backend = Literal["dense", "native", "cvxpy"]
 native, Clarabel through its own API; cvxpy, Clarabel through cvxpy (`qp`)."""
 SecondStart = Literal["auto", "best", "both", "never"]
 
-DEFAULT_KAPPA = 4.0
-"""Default track-margin factor kappa (see `ControllerConfig.kappa`), chosen from measurements:
-online-al (gamma 10) learning on upenn, seeds 10-29, left the track while learning in 6/20 runs at
-kappa 3, 1/20 at kappa 4 and 2/20 at kappa 5 (ucb: 0/20 at kappa 4 and 5); `reproduce`'s kappa
-ablation (seeds 0-9) has the rest (README, "Safe active learning")."""
+DEFAULT_KAPPA = 1.5
+"""Default track-margin factor kappa (see `ControllerConfig.kappa`), chosen from measurements with
+the horizon's covariances recalibrated (`SimConfig.recalibrate_horizon`; docs/modelling.md, "Safety
+while learning"): online-al learning on upenn and on ucb, seeds 0-29, left the track in 0/30 runs
+each at kappa 1 to 4 and in 1-9/30 on upenn at 0.25-0.75; kappa 1 then left the hairpin track of
+tests/data/tracks in 3 of 60 runs, 1.5 in none, and 1.5 kept 0 crashes on seeds 30-59 and on the
+other validation tracks."""
 DEFAULT_ALLOWANCE_SPEED = 0.5
 """Default `ControllerConfig.allowance_speed`, chosen from measurements (seeds 0-29, kappa 4, with the
 mid-speed inputs and the variance scale): AL left upenn while learning in 1/30 runs at 1.0, 0/30 at

@@ -56,7 +56,7 @@ class SimConfig:
     """Widen each GP's predictive variances by the prequential scale of its one-step errors
     (`VarianceScale`), so that the margins and the exploration see calibrated uncertainty; False =
     the maximum-likelihood variances as they are."""
-    recalibrate_horizon: bool = False
+    recalibrate_horizon: bool = True
     """Scale the position covariance of each horizon step by the prequential factor of its own past
     errors (`HorizonScale`, both ways), so that the margins and the drawn ellipses hold as often as they
     say; False = the first-order covariances as they are."""

@@ -324,6 +324,6 @@ def test_the_horizon_scale_is_fitted_on_the_unscaled_errors_of_earlier_plans():
         assert sim.controller_config().horizon_scale == sim.learner.horizon_scale
     expected = (3.0 + 0.5 * np.sum(unscaled, axis=0)) / (3.0 + len(unscaled))
     np.testing.assert_allclose(sim.learner.horizon_scale, expected, rtol=1e-6)
-    off = Simulation(SimConfig(scenario="online-al", track="ucb", steps=12))
+    off = Simulation(SimConfig(scenario="online-al", track="ucb", steps=12, recalibrate_horizon=False))
     off.run(max_steps=58)
     assert off.learner.horizon_scale == () and off.controller_config().horizon_scale == ()
