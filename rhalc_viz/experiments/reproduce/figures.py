@@ -154,29 +154,43 @@ def make_kappa_figure(out: Path, table: dict) -> None:
 
 def make_calibration_figure(out: Path, table: dict) -> None:
     """fig_calibration.png: reliability curves, the observed share of errors inside k sigma against
-    the share a calibrated Gaussian gives, per GP (one step) and for the horizon's last position,
-    for each Table I row without the paper's inputs; learning solid, racing and test dashed."""
+    the share a calibrated Gaussian gives. Top: per GP (one step) and for the horizon's last
+    position, for each Table I row without the paper's inputs; learning solid, racing and test
+    dashed. Bottom: AL's horizon positions at every step k of the horizon, per phase."""
     plt = _pyplot()
-    fig, axes = plt.subplots(1, 4, figsize=(19, 5))
+    fig, grid = plt.subplots(2, 4, figsize=(19, 10))
+    axes, per_k = grid[0], grid[1]
     titles = [f"{gp}: one-step errors" for gp in GPS] + ["position at the horizon's end"]
-    for ax, title in zip(axes, titles):
+    al = table["calibration"].get("AL", {})
+    titles += [f"AL, {phase}: position at horizon step k" for phase in al] + [""] * (4 - len(al))
+    for ax, title in zip([*axes, *per_k], titles):
+        if not title:
+            ax.axis("off")
+            continue
         ax.plot([0, 1], [0, 1], color="grey", lw=0.8, ls=":", label="calibrated")
         ax.set_title(title)
         ax.set_xlabel("expected share inside k sigma")
         ax.set_ylabel("observed share")
         ax.set_aspect("equal")
+
+    def curve(ax, b, **style):
+        if b:
+            keys = list(b["coverage"])
+            ax.plot([b["expected"][k] for k in keys], [b["coverage"][k] for k in keys], **style)
+
     for i, label in enumerate(MODEL_TYPES):
         for phase, c in table["calibration"].get(label, {}).items():
             style = dict(color=f"C{i}", ls="-" if phase == "learning" else "--", marker="o", ms=3)
             steps = list(c["horizon"])
             blocks = [c["one_step"][gp] for gp in GPS] + [c["horizon"][steps[-1]] if steps else None]
             for ax, b in zip(axes, blocks):
-                if b:
-                    keys = list(b["coverage"])
-                    ax.plot([b["expected"][k] for k in keys], [b["coverage"][k] for k in keys],
-                            label=f"{label}, {phase}", **style)
-    for ax in axes:
-        ax.legend(fontsize=7)
+                curve(ax, b, label=f"{label}, {phase}", **style)
+    for ax, c in zip(per_k, al.values()):
+        for j, (k, b) in enumerate(c["horizon"].items()):
+            curve(ax, b, color=plt.cm.viridis(j / max(len(c["horizon"]) - 1, 1)), marker="o", ms=3, label=f"k = {k}")
+    for ax in [*axes, *per_k]:
+        if ax.lines:
+            ax.legend(fontsize=7)
     fig.suptitle(f"Calibration of the learned models ({table['seeds']} seeds, pooled)")
     fig.tight_layout()
     save_figure(fig, Path(out) / "fig_calibration.png")
