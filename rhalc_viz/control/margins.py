@@ -17,8 +17,8 @@ class PenalisedRows:
     control step. With kappa > 0 both border rows of horizon step k carry the uncertainty margin
     t_k(U) = min(kappa_k * sigma_k(U), cap_k), sigma_k the std of n_k . p_{k+1} (`position_covariance`)
     and kappa_k = kappa sqrt(s_k) (`ControllerConfig.horizon_scale`),
-    and H more rows kappa * sigma_k(U) - allowed_k <= 0 penalise uncertainty beyond what the cap
-    absorbs, allowed_k = max(cap_k, kappa * sigma_k of the pure-pursuit start): the margin never makes
+    and H more rows kappa_k * sigma_k(U) - allowed_k <= 0 penalise uncertainty beyond what the cap
+    absorbs, allowed_k = max(cap_k, kappa_k * sigma_k of the pure-pursuit start): the margin never makes
     the borders cross, more uncertainty than the cap always costs, except as much as plain tracking
     would meet anyway (a turn into headings or steering the data do not cover yet). The excess
     rows have zero Mv and Mp; their e is allowed_k."""
