@@ -9,6 +9,7 @@ from typing import Literal, get_args
 import numpy as np
 
 from ..car import DT
+from ..models.calibration import step_factors
 from ..track import HalfPlanes
 from .curvature import Curvature
 from .engine import Engine
@@ -173,10 +174,7 @@ class ControllerConfig:
 
     def covariance_scale(self) -> np.ndarray:
         """(H,) the factor on each horizon step's position covariance (`horizon_scale`, 1 beyond it)."""
-        s = np.ones(self.horizon)
-        n = min(self.horizon, len(self.horizon_scale))
-        s[:n] = self.horizon_scale[:n]
-        return s
+        return step_factors(self.horizon_scale, self.horizon)
 
     @property
     def info_weight(self) -> float:

@@ -79,11 +79,13 @@ class VarianceScale:
     weakly exciting data is overconfident where the car goes next. Every observed step gives the
     squared standardised error z^2 of a prediction the model made before it saw that step; under a
     calibrated model E z^2 = 1. The scale c is the posterior-mean-like estimate
-    (prior + sum z^2) / (prior + n) over the last `window` steps, with `prior` pseudo-observations at
-    1, and never below 1: the variances are only ever widened."""
+    (prior + sum z^2 / dim) / (prior + n) over the last `window` steps, with `prior`
+    pseudo-observations at 1 (dim: the errors' dimension, E z^2 = dim when calibrated), and with
+    `widen_only` never below 1: the variances are only ever widened."""
 
-    def __init__(self, window: int = 50, prior: float = 3.0) -> None:
+    def __init__(self, window: int = 50, prior: float = 3.0, dim: int = 1, widen_only: bool = True) -> None:
         self.prior = float(prior)
+        self.dim, self.widen_only = dim, widen_only
         self._squared: collections.deque = collections.deque(maxlen=window)
 
     def add(self, squared: float) -> None:
@@ -93,7 +95,8 @@ class VarianceScale:
 
     @property
     def value(self) -> float:
-        return max(1.0, (self.prior + sum(self._squared)) / (self.prior + len(self._squared)))
+        c = (self.prior + sum(self._squared) / self.dim) / (self.prior + len(self._squared))
+        return max(1.0, c) if self.widen_only else c
 
 
 class HorizonScale:
@@ -103,24 +106,32 @@ class HorizonScale:
     under P_k, and E z_k^2 = 2 when P_k is right. The factor s_k = (prior + sum z_k^2 / 2) / (prior + n)
     over the last `window` plans, with `prior` pseudo-observations at 1, widens or narrows P_k: the
     errors that stay correlated over the steps, the inputs the true car clips and the terms the
-    first-order propagation leaves out all show in z_k."""
+    first-order propagation leaves out all show in z_k. One `VarianceScale` per step, in 2-D and
+    both ways."""
 
     def __init__(self, window: int = 50, prior: float = 3.0) -> None:
-        self.prior = float(prior)
-        self._squared: dict[int, collections.deque] = {}
-        self._window = window
+        self._window, self._prior = window, prior
+        self._steps: list[VarianceScale] = []
 
     def add(self, squared: np.ndarray) -> None:
         """One plan's z_k^2, k = 1..H, under the unscaled covariances."""
         for k, sq in enumerate(np.asarray(squared, dtype=float)):
-            if math.isfinite(sq):
-                self._squared.setdefault(k, collections.deque(maxlen=self._window)).append(float(sq))
+            if k == len(self._steps):
+                self._steps.append(VarianceScale(self._window, self._prior, dim=2, widen_only=False))
+            self._steps[k].add(sq)
 
     @property
     def value(self) -> tuple[float, ...]:
         """s_1, s_2, ... up to the longest horizon seen (none before the first plan)."""
-        return tuple((self.prior + 0.5 * sum(self._squared[k])) / (self.prior + len(self._squared[k]))
-                     for k in range(len(self._squared)))
+        return tuple(step.value for step in self._steps)
+
+
+def step_factors(scale: tuple[float, ...], horizon: int) -> np.ndarray:
+    """(horizon,) the factors `scale` (a `HorizonScale.value`) on each horizon step, 1 beyond them."""
+    out = np.ones(horizon)
+    n = min(horizon, len(scale))
+    out[:n] = scale[:n]
+    return out
 
 
 def one_step_squared(models, xp: np.ndarray, observed) -> dict[str, float]:

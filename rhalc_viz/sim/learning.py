@@ -19,7 +19,14 @@ import numpy as np
 
 from ..car import DT, X, Y, CarParams, step as car_step
 from ..control import Plan
-from ..models.calibration import Coverage, HorizonScale, VarianceScale, horizon_squared, one_step_squared
+from ..models.calibration import (
+    Coverage,
+    HorizonScale,
+    VarianceScale,
+    horizon_squared,
+    one_step_squared,
+    step_factors,
+)
 from ..models.dynamics import FIT_RESTARTS, GP_NAMES, Dataset, DynamicsModels, greedy_logdet_subset
 from .config import SimConfig
 from .drivers import admissible
@@ -115,9 +122,7 @@ class Learner:
             squared = self._horizon_errors(x0, plan)  # under the plan's covariances, scaled by horizon_scale
             for k, sq in enumerate(squared, 1):
                 horizon[k] = (horizon.get(k) or Coverage(2)).added(float(sq))
-            scale = np.ones(len(squared))
-            scale[: len(self.horizon_scale)] = self.horizon_scale[: len(squared)]
-            self._horizon_estimate.add(squared * scale)
+            self._horizon_estimate.add(squared * step_factors(self.horizon_scale, len(squared)))
             if self.config.recalibrate_horizon:
                 self.horizon_scale = self._horizon_estimate.value
         self.calibration = {**self.calibration, phase: PhaseCalibration(one_step, horizon)}

@@ -111,7 +111,7 @@ def _wall_blocks(walls: dict) -> dict:
         w = [x["wall_s"] for x in ws if x["wall_s"] is not None]
         c = [x["cpu_s"] for x in ws if x["cpu_s"] is not None]
         wall[name] = {"median": percentile(w, 50), "max": max(w) if w else None, "runs": len(w),
-                        "cpu_median": percentile(c, 50), "cpu_max": max(c) if c else None}
+                      "cpu_median": percentile(c, 50), "cpu_max": max(c) if c else None}
     per_seed_cost = sum(w["median"] for w in wall.values() if w["median"] is not None)
     per_seed_cpu = sum(w["cpu_median"] for w in wall.values() if w["cpu_median"] is not None)
     return {
@@ -134,11 +134,11 @@ def _paper() -> dict:
             "scp_s": {label: p for label, _s, p in SCP_PHASES if p is not None}}
 
 
-def build_table(runs: dict, walls: dict, seeds: int, jobs: int, missing: list, kappas=(0.0, DEFAULT_KAPPA),
+def build_table(by_name: dict, walls: dict, seeds: int, jobs: int, missing: list, kappas=(0.0, DEFAULT_KAPPA),
                 fresh: dict | None = None) -> dict:
-    """The content of table.json from each variant's per-seed metrics (`runs`: variant name -> list,
-    None = missing run), wall times and fresh fits (`fresh`: variant name -> per-seed model quality)."""
-    by_name = runs
+    """The content of table.json from each variant's per-seed metrics (`by_name`: variant name ->
+    list, None = missing run), wall times and fresh fits (`fresh`: variant name -> per-seed model
+    quality)."""
     table = {
         "seeds": seeds,
         "interval": T_INTERVAL,
