@@ -142,6 +142,13 @@ class Laps:
         self.lap_stalled = self.standstill >= self.config.stall_steps
         return self.lap_done(track) or crashed_out or too_long or self.lap_stalled
 
+    def laps_done(self, track: Track | None) -> int:
+        """Laps driven round in this phase, in every phase (the race's endless laps and the learning
+        laps alike; 0 in the free area)."""
+        if track is None:
+            return 0
+        return self.lap + max(0, int(self.lap_progress // track.length))
+
     def next_lap(self, track: Track) -> None:
         """Go on with another lap on the same track (an endless run's last phase)."""
         self.lap += 1

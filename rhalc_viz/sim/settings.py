@@ -42,8 +42,8 @@ class Setting:
     """0 stands for None in the commands, the app and the replay (max_iterations: until converged)."""
     override: bool = False
     """None = the current phase's value (a `Phase` field of the same name); a run starts at None."""
-    log_scale: bool = False
-    """The app shows a number box and a logarithmic slider beside it (fine steps near 0)."""
+    presets: tuple[float, ...] = ()
+    """Values the app offers as a row of buttons under the number box (a wide range, fine near 0)."""
 
     def clamp(self, name: str, value: Any) -> Any:
         """A command's `value` made usable: a number clamped into `range` (an int rounded), a name
@@ -85,7 +85,7 @@ class Settings:
     A snapshot holds them resolved (`resolved`: no override left None)."""
 
     gamma: float | None = _setting(
-        kind=float, range=(0.0, 100.0), override=True, log_scale=True, label="gamma",
+        kind=float, range=(0.0, 100.0), override=True, presets=(0.0, 0.1, 1.0, 10.0, 100.0), label="gamma",
         hint="Information weight (0 = tracking only). Applies at the next step.")
     """Information weight of the controller (None = the phase's)."""
     learning: bool | None = _setting(kind=bool, override=True, label="learning",

@@ -381,7 +381,7 @@ class Simulation:
             control=self.control.copy(),
             s=float(laps.s),
             lateral=float(records[-1].lateral) if len(records) else 0.0,
-            lap=laps.lap,
+            lap=laps.laps_done(self.track),
             plan=self.plan,
             n_data=len(learner.data),
             settings=settings.resolved(phase),

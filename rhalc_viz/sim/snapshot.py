@@ -90,7 +90,7 @@ class Snapshot:
     lateral: float
     """Signed distance from the centre line (m; 0 in the free area)."""
     lap: int
-    """Laps completed on the current track."""
+    """Laps driven round in the current phase (`Laps.laps_done`)."""
     plan: Plan | None
     """The controller's last plan (None while the pilot or random inputs drive, or after a crash)."""
     n_data: int

@@ -15,6 +15,8 @@ threads are counted in the run's faults by `fault` commands.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import ipaddress
 import socket
 import sys
@@ -22,7 +24,6 @@ import threading
 import time
 import traceback
 
-import numpy as np
 import viser
 
 from ..sim.config import SimConfig
@@ -30,16 +31,15 @@ from ..sim.loop import SimLoop
 from ..sim.simulation import Simulation
 from ..sim.snapshot import Snapshot
 from ..threads import limit_blas_threads
-from . import _geometry as geo
+from ._camera import Cameras
 from ._gui import ControlPanel
 from ._scene import SceneLayers
+from ._views import RateMeter
 
 RENDER_HZ = 15.0
 STATUS_PERIOD = 0.25
 PLOT_PERIOD = 0.5
 HEATMAP_PERIOD = 2.0
-PANEL_PX = 400
-"""Width of viser's control panel (control_width="large"), kept clear when aiming the camera."""
 
 
 def show_error(server: viser.ViserServer | None, message: str, client: viser.ClientHandle | None = None) -> None:
@@ -99,7 +99,8 @@ class ServedApp:
                   file=sys.stderr)
         if self._port != 0:
             check_port_free(self.host, self._port)
-        server = viser.ViserServer(host=self.host, port=self._port, label=label, verbose=False)
+        with contextlib.redirect_stdout(io.StringIO()):  # viser's banner: our own line gives the URL
+            server = viser.ViserServer(host=self.host, port=self._port, label=label, verbose=False)
         if self._port != 0 and server.get_port() != self._port:  # taken between the check and the bind
             server.stop()
             raise OSError(f"port {self._port} on {self.host} is in use; choose another with --port")
@@ -116,11 +117,13 @@ class ViewerApp(ServedApp):
     """The simulation of `sim_config` served at http://host:port, stepped at `speed` x real time.
 
     `speed` is simulated seconds per wall-clock second; 0 or inf runs as fast as the controller
-    allows. Binds 127.0.0.1 unless `host` says otherwise (port 0 picks a free port).
+    allows. Binds 127.0.0.1 unless `host` says otherwise (port 0 picks a free port). With
+    `wait_for_browser` the simulation starts when the first tab connects (`started`), so that it is
+    seen from its first step.
     """
 
     def __init__(self, sim_config: SimConfig, host: str = "127.0.0.1", port: int = 8080,
-                 speed: float = 1.0) -> None:
+                 speed: float = 1.0, wait_for_browser: bool = False) -> None:
         if not isinstance(sim_config, SimConfig):
             raise TypeError(f"sim_config must be a SimConfig, got {type(sim_config).__name__}")
         self._check_port(host, port)
@@ -130,6 +133,10 @@ class ViewerApp(ServedApp):
         self.server: viser.ViserServer | None = None
         self.scene: SceneLayers | None = None
         self.panel: ControlPanel | None = None
+        self.wait_for_browser = wait_for_browser
+        self.started = threading.Event()
+        self._start_lock = threading.Lock()
+        """Set once the loop runs: at `start`, or at the first tab's connection with `wait_for_browser`."""
         self._stop = threading.Event()
         self._render_thread: threading.Thread | None = None
         self._rate: float | None = None
@@ -163,12 +170,14 @@ class ViewerApp(ServedApp):
             self.cameras = Cameras(self.server, lambda: self.scene.track_points, self.report_error)
             self.scene.on_track_change = self.cameras.aim_all
             self.panel = ControlPanel(self)
-            self.server.on_client_connect(self.cameras.on_connect)
+            self.server.on_client_connect(self._on_connect)
+            self.server.on_client_disconnect(self.cameras.on_disconnect)
             with self.server.atomic():
                 self.scene.update(self.snapshot())
             self._render_thread = threading.Thread(target=self._render_loop, name="rhalc-render", daemon=True)
             self._render_thread.start()
-            self.loop.start()
+            if not self.wait_for_browser:
+                self._start_loop()
         except BaseException:
             self._shutdown_server()
             raise
@@ -176,9 +185,10 @@ class ViewerApp(ServedApp):
 
     def stop(self) -> None:
         """Stop the loop and render threads (joined), then the server; the port is free afterwards."""
-        if self._stop.is_set():
-            return
-        self._stop.set()
+        with self._start_lock:  # no loop starts after this
+            if self._stop.is_set():
+                return
+            self._stop.set()
         errors = []
         try:
             self.loop.stop()
@@ -200,6 +210,18 @@ class ViewerApp(ServedApp):
 
     # ------------------------------------------------------------------ clients and errors
 
+    def _start_loop(self) -> None:
+        with self._start_lock:
+            if not self.started.is_set() and not self._stop.is_set():
+                self.loop.start()
+                self.started.set()
+
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        self.cameras.on_connect(client)
+        if not self.started.is_set():
+            print("rhalc viewer: a browser connected; the run starts", file=sys.stderr, flush=True)
+            self._start_loop()
+
     def report_error(self, message: str, client: viser.ClientHandle | None = None,
                      count: str | None = "callback_errors") -> None:
         """Count an error in the run's faults[count] (a `fault` command, unless None), print it and
@@ -219,7 +241,7 @@ class ViewerApp(ServedApp):
         period = 1.0 / RENDER_HZ
         last_snap = None
         next_status = next_plots = next_heat = 0.0
-        rate_t, rate_steps = time.perf_counter(), self.loop.steps_done
+        rate = RateMeter()
         while not self._stop.wait(period):
             try:
                 now = time.perf_counter()
@@ -227,16 +249,15 @@ class ViewerApp(ServedApp):
                 if snap is not last_snap:
                     with self.server.atomic():
                         self.scene.update(snap)
+                        self.cameras.follow(snap.state[:2])
                     last_snap = snap
                     self.frames += 1
                 if now >= next_status:
                     next_status = now + STATUS_PERIOD
-                    if self.loop.paused:  # keep showing the rate it ran at
-                        rate_t, rate_steps = now, self.loop.steps_done
-                    elif now - rate_t >= 2.0:
-                        steps = self.loop.steps_done
-                        self._rate = (steps - rate_steps) / (now - rate_t)
-                        rate_t, rate_steps = now, steps
+                    if self.loop.paused or not self.started.is_set():  # keep showing the rate it ran at
+                        rate.restart()
+                    elif (measured := rate.add(now, self.loop.steps_done)) is not None:
+                        self._rate = measured
                     self.panel.sync_from_sim(snap)
                     self.panel.update_status(snap, self._rate)
                 if now >= next_plots:
@@ -250,53 +271,6 @@ class ViewerApp(ServedApp):
                 if self.render_errors <= 5 or self.render_errors % 100 == 0:
                     self.report_error(f"render: {type(exc).__name__}: {exc}", count="render_errors")
                 time.sleep(0.5)
-
-
-class Cameras:
-    """Aims each new tab's camera, and every tab's when a new track is drawn, at the box around
-    `points()` (the scene's track), keeping the control panel's width clear."""
-
-    def __init__(self, server: viser.ViserServer, points, report_error) -> None:
-        self.server = server
-        self.points = points
-        self.report_error = report_error
-        """`ViewerApp.report_error`-like: (message, client=..., count=...)."""
-
-    def on_connect(self, client: viser.ClientHandle) -> None:
-        """Aim a new tab's camera at the track once its canvas size is known."""
-        aimed = threading.Event()
-
-        def first_camera_message(camera) -> None:
-            if aimed.is_set():
-                return
-            aimed.set()
-            try:
-                self.aim(client)
-            except Exception as exc:
-                self.report_error(f"aiming the camera: {exc}", client=client, count="callback_errors")
-
-        client.camera.on_update(first_camera_message)
-
-    def aim(self, client: viser.ClientHandle) -> None:
-        camera = client.camera
-        try:
-            width, height = camera.image_width, camera.image_height
-        except AssertionError:  # no camera message from this client yet
-            width, height = 1400, 900
-        position, look_at = geo.bounds_camera(
-            self.points(), aspect=width / max(height, 1),
-            panel_fraction=min(0.5, PANEL_PX / max(width, 1)),
-        )
-        camera.position = position  # moves look_at along with it, so set look_at second
-        camera.look_at = look_at
-
-    def aim_all(self, position: np.ndarray, look_at: np.ndarray) -> None:
-        """Point the initial camera, and every connected client's, at a newly drawn track."""
-        cam = self.server.initial_camera
-        cam.look_at = look_at
-        cam.position = position
-        for client in self.server.get_clients().values():
-            self.aim(client)
 
 
 def check_port_number(port) -> int:
@@ -321,10 +295,13 @@ def check_port_free(host: str, port: int) -> None:
                           "choose another with --port") from None
 
 
-def serve(sim_config: SimConfig, host: str = "127.0.0.1", port: int = 8080, speed: float = 1.0) -> None:
-    """Run the app until Ctrl-C, then stop it cleanly."""
-    app = ViewerApp(sim_config, host=host, port=port, speed=speed).start()
-    print(f"RHALC viewer running at {app.url}  (Ctrl-C to stop)", flush=True)
+def serve(sim_config: SimConfig, host: str = "127.0.0.1", port: int = 8080, speed: float = 1.0,
+          start_now: bool = False) -> None:
+    """Run the app until Ctrl-C, then stop it cleanly. The run starts when the first browser tab
+    connects, or at once with `start_now`."""
+    app = ViewerApp(sim_config, host=host, port=port, speed=speed, wait_for_browser=not start_now).start()
+    when = "running" if start_now else "waiting for a browser: the run starts when the first tab opens"
+    print(f"RHALC viewer at {app.url}  ({when}; Ctrl-C to stop)", flush=True)
     serve_until_interrupted(app)
 
 

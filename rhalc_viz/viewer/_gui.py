@@ -31,8 +31,9 @@ from ..sim.scenarios import SCENARIO_NAMES
 from ..sim.settings import SETTING, Setting
 from ..sim.snapshot import Snapshot
 from ..track import Track, TrackFileError, available_tracks
+from ._camera import Cameras
 from ._scene import SceneLayers, layer_toggles
-from ._views import LivePlots, ModelPicture, status_table
+from ._views import LivePlots, ModelPicture, status_table, track_label
 
 
 class PanelHost(Protocol):
@@ -42,6 +43,7 @@ class PanelHost(Protocol):
     server: viser.ViserServer
     loop: SimLoop
     scene: SceneLayers
+    cameras: Cameras
 
     def snapshot(self) -> Snapshot: ...
 
@@ -51,24 +53,8 @@ class PanelHost(Protocol):
                      count: str | None = "callback_errors") -> None: ...
 
 
-_DECADES = 4.0
 USER_QUIET = 1.0
 """Seconds after a user's change during which the simulation's value is not shown in that input."""
-
-
-def from_log_scale(u: float, top: float) -> float:
-    """x = top (10^u - 1) / (10^D - 1) for the slider position u in [0, D]: steps near 0 are fine.
-
-    For gamma, top = 100 and D = 4 decades: u = 1, 2, 3, 4 give gamma ~ 0.09, 0.99, 10, 100.
-    """
-    u = min(max(float(u), 0.0), _DECADES)
-    return top * (10.0**u - 1.0) / (10.0**_DECADES - 1.0)
-
-
-def to_log_scale(x: float, top: float) -> float:
-    """The inverse of `from_log_scale`."""
-    x = min(max(float(x), 0.0), top)
-    return math.log10(1.0 + x * (10.0**_DECADES - 1.0) / top)
 
 
 def round_sig(x: float, digits: int = 3) -> float:
@@ -138,10 +124,11 @@ class ControlPanel:
         """Input name -> id of the command it posted last, until a snapshot says it was applied."""
         self._pending_lock = threading.Lock()
         self._tmp = tempfile.TemporaryDirectory(prefix="rhalc-viewer-")
-        tracks = list(available_tracks())
-        if config.track is not None and config.track not in tracks:
-            tracks.append(config.track)  # a track file given on the command line
-        self.track_options = tuple(tracks)
+        self.track: viser.GuiDropdownHandle | None = None
+        self.tracks: dict[str, str] = {name: name for name in available_tracks()}
+        """The Track box's labels -> their tracks: a built-in name, or a file (--track FILE, an upload)."""
+        if config.track is not None:
+            self._add_track(config.track)
 
         gui.configure_theme(control_width="large", show_share_button=False, brand_color=(20, 110, 200))
         gui.set_panel_label("RHALC: learn and race")
@@ -157,14 +144,15 @@ class ControlPanel:
     def _add_run_inputs(self, gui: viser.GuiApi, config: SimConfig) -> None:
         speed = speed_label(self.app.loop.speed)
         self.run_buttons = gui.add_button_group("Run", ("Play", "Pause", "Step", "Reset"))
+        self.camera_buttons = self.app.cameras.add_buttons(gui)
         self.speed = gui.add_dropdown("Speed", tuple(SPEEDS) if speed in SPEEDS else (*SPEEDS, speed),
                                       initial_value=speed,
                                       hint="Simulated time per wall-clock time; max = as fast as the controller runs.")
         self.scenario = gui.add_dropdown("Scenario", SCENARIO_NAMES, initial_value=config.scenario,
                                          hint="Changing it restarts the run. race uses the data collected so far.")
-        self.track = gui.add_dropdown("Track", self.track_options,
-                                      initial_value=config.track or self.track_options[0],
-                                      hint="Changing it restarts the run.")
+        self.track = gui.add_dropdown("Track", tuple(self.tracks), initial_value=self.track_shown(config.track),
+                                      hint="The track being driven (the test lap's too). Changing it restarts "
+                                           "the run on it.")
         self.track_upload = gui.add_upload_button(
             "Upload a track (.csv / .toml)", icon=viser.Icon.UPLOAD, mime_type=".csv,.toml",
             hint="An F1TENTH / TUM centre-line CSV or a TOML segment list, checked as --track FILE is; "
@@ -172,27 +160,26 @@ class ControlPanel:
         self.track_note = gui.add_markdown("")
 
     def _add_controller_inputs(self, gui: viser.GuiApi, snap: Snapshot) -> None:
-        """One control per live setting (`SETTING`), in the table's order; a log-scale number also
-        gets a logarithmic slider (`self.log_sliders`)."""
+        """One control per live setting (`SETTING`), in the table's order; a setting with presets
+        also gets a row of buttons (`self.presets`), and a note says when a value was clamped."""
         self.inputs: dict[str, viser.GuiInputHandle] = {}
-        self.log_sliders: dict[str, viser.GuiInputHandle] = {}
+        self.presets: dict[str, viser.GuiButtonGroupHandle] = {}
         for name, spec in SETTING.items():
             value = spec.shown(getattr(snap.settings, name))
             if spec.kind is bool:
                 handle = gui.add_checkbox(spec.label, value, hint=spec.hint)
             elif spec.kind is str:
                 handle = gui.add_dropdown(spec.label, spec.choices, initial_value=value, hint=spec.hint)
-            elif spec.log_scale:
+            elif spec.presets:
                 low, top = spec.range
                 handle = gui.add_number(spec.label, round_sig(value), min=low, max=top, step=0.0001, hint=spec.hint)
-                self.log_sliders[name] = gui.add_slider(
-                    f"{spec.label} (log)", 0.0, _DECADES, 0.01, to_log_scale(value, top),
-                    marks=tuple((to_log_scale(x, top), f"{x:g}") for x in (0, top / 1000, top / 100, top / 10, top)),
-                    hint=f"Logarithmic {spec.label} scale: fine steps near 0.",
-                )
+                self.presets[name] = gui.add_button_group(f"{spec.label} presets", [f"{x:g}" for x in spec.presets],
+                                                          hint=f"Set {spec.label} to one of these values.")
             else:
                 handle = gui.add_slider(spec.label, *spec.range, spec.step, value, hint=spec.hint)
             self.inputs[name] = handle
+        self.setting_note = gui.add_markdown("")
+        """Says when the last value typed was clamped into its range."""
 
     def _add_tabs(self, gui: viser.GuiApi) -> None:
         tabs = gui.add_tab_group()
@@ -245,8 +232,8 @@ class ControlPanel:
         self.track_upload.on_upload(g(self._on_track_upload))
         for name, handle in self.inputs.items():
             handle.on_update(g(functools.partial(self._on_setting, name)))
-        for name, handle in self.log_sliders.items():
-            handle.on_update(g(functools.partial(self._on_log_slider, name)))
+        for name, buttons in self.presets.items():
+            buttons.on_click(g(functools.partial(self._on_preset, name)))
         for name, box in self.layers.items():
             box.on_update(g(functools.partial(self._on_layer, name)))
         self.download_data.on_click(g(self._on_download_data))
@@ -276,17 +263,37 @@ class ControlPanel:
         else:
             raise ValueError(f"unknown speed {label!r}")
 
+    def _add_track(self, track: str) -> str:
+        """List a track (a file's path) in the Track box under its file name; returns its label."""
+        for label, listed in self.tracks.items():
+            if listed == track:
+                return label
+        label, n = track_label(track), 1
+        while label in self.tracks:  # another file of the same name
+            n += 1
+            label = f"{track_label(track)} ({n})"
+        self.tracks[label] = track
+        if self.track is not None:
+            self.track.options = tuple(self.tracks)
+        return label
+
+    def track_shown(self, track: str | None) -> str:
+        """The Track box's label of `track` (the first track's in the free area)."""
+        return next(iter(self.tracks)) if track is None else self._add_track(track)
+
     def _on_restart(self, event: viser.GuiEvent) -> None:
-        scenario, track = self.scenario.value, self.track.value
+        """A new scenario restarts on the run's track; a new track restarts the scenario on it."""
+        snap = self.app.snapshot()
+        scenario, label = self.scenario.value, self.track.value
         try:
             # Only listed names get through: a browser can send any string.
-            if scenario not in SCENARIO_NAMES or track not in self.track_options:
-                raise ValueError(f"scenario {scenario!r} / track {track!r} is not one of the listed choices")
+            if scenario not in SCENARIO_NAMES or label not in self.tracks:
+                raise ValueError(f"scenario {scenario!r} / track {label!r} is not one of the listed choices")
+            track = self.tracks[label] if event.target is self.track else snap.config.track
             config = self.config_for(scenario, track)
         except Exception:
-            config = self.app.snapshot().config
-            self._set(self.scenario, config.scenario)
-            self._set(self.track, config.track or self.track_options[0])
+            self._set(self.scenario, snap.config.scenario)
+            self._set(self.track, self.track_shown(snap.track))
             raise
         self._restart(config)
 
@@ -299,13 +306,12 @@ class ControlPanel:
             self.track_note.content = f"**Not loaded:** `{exc}`"
             print(f"rhalc viewer: track upload: {exc}", file=sys.stderr)
             return
-        self.track_note.content = f"Loaded **{upload.name}**."
-        self.track_options = (*self.track_options, str(path))
-        self.track.options = self.track_options
-        self._set(self.track, str(path))
+        label = self._add_track(str(path))
+        self.track_note.content = f"Loaded **{label}**."
+        self._set(self.track, label)
         self._restart(self.config_for(self.scenario.value, str(path)))
 
-    def config_for(self, scenario: str, track: str) -> SimConfig:
+    def config_for(self, scenario: str, track: str | None) -> SimConfig:
         """The configuration of a restart from the panel: the current settings, a new scenario and track.
 
         gamma is left to the scenario (10 for online-al, 0 for online-noal); race drives with
@@ -330,23 +336,28 @@ class ControlPanel:
 
     def _on_setting(self, name: str, event: viser.GuiEvent) -> None:
         """Post the control's value, clamped as the command will clamp it (`Setting.clamp`); a
-        clamped value is shown in the control, a value that cannot be used puts the simulation's back."""
+        clamped value is shown in the control and the note says so, a value that cannot be used
+        puts the simulation's back."""
         spec, handle = SETTING[name], self.inputs[name]
+        typed = handle.value
         try:
-            value = spec.clamp(name, handle.value)
+            value = spec.clamp(name, typed)
         except ValueError:
             self._set(handle, spec.shown(getattr(self.app.snapshot().settings, name)))
             raise
-        if spec.shown(value) != handle.value:
-            self._set(handle, spec.shown(value))
-        if name in self.log_sliders:
-            self._set(self.log_sliders[name], to_log_scale(value, spec.range[1]))
+        shown = spec.shown(value)
+        if shown != typed:
+            self._set(handle, shown)
+            low, high = spec.range
+            self.setting_note.content = f"{spec.label}: {typed:g} is outside {low:g}..{high:g}; set to {shown:g}."
+        else:
+            self.setting_note.content = ""
         self._post(name, value)
 
-    def _on_log_slider(self, name: str, event: viser.GuiEvent) -> None:
-        top = SETTING[name].range[1]
-        value = round_sig(from_log_scale(clamp(self.log_sliders[name].value, 0.0, _DECADES), top))
+    def _on_preset(self, name: str, event: viser.GuiEvent) -> None:
+        value = SETTING[name].clamp(name, float(self.presets[name].value))
         self._set(self.inputs[name], value)
+        self.setting_note.content = ""
         self._post(name, value)
 
     def _on_layer(self, name: str, event: viser.GuiEvent) -> None:
@@ -387,19 +398,14 @@ class ControlPanel:
             return name not in pending and all(h.update_timestamp < quiet for h in handles)
 
         for name, spec in SETTING.items():
-            handles = (self.inputs[name], *([self.log_sliders[name]] if name in self.log_sliders else []))
             value = spec.shown(getattr(snap.settings, name))
-            if idle(name, *handles) and not _same(spec, self.inputs[name].value, value):
-                self._set(self.inputs[name], round_sig(value, 6) if spec.log_scale else value)
-                if name in self.log_sliders:
-                    self._set(self.log_sliders[name], to_log_scale(value, spec.range[1]))
-        config = snap.config
+            if idle(name, self.inputs[name]) and not _same(spec, self.inputs[name].value, value):
+                self._set(self.inputs[name], round_sig(value, 6) if spec.presets else value)
         if idle("reset", self.scenario, self.track):
-            if self.scenario.value != config.scenario:
-                self._set(self.scenario, config.scenario)
-            track = config.track or self.track_options[0]
-            if track in self.track_options and self.track.value != track:
-                self._set(self.track, track)
+            if self.scenario.value != snap.config.scenario:
+                self._set(self.scenario, snap.config.scenario)
+            if snap.track is not None and self.track.value != self.track_shown(snap.track):
+                self._set(self.track, self.track_shown(snap.track))
         label = speed_label(self.app.loop.speed)
         if label in self.speed.options and self.speed.value != label and self.speed.update_timestamp < quiet:
             self._set(self.speed, label)

@@ -22,7 +22,8 @@ from ..models.dynamics import GP_NAMES
 from ..sim.loop import SPEEDS
 from ..sim.replay import JUMPS, Replay
 from ..sim.snapshot import Snapshot
-from ._app import Cameras, ServedApp, serve_until_interrupted, show_error
+from ._app import ServedApp, serve_until_interrupted, show_error
+from ._camera import Cameras
 from ._scene import SceneLayers, layer_toggles
 from ._views import ModelPicture, ReplayPlots, status_table
 
@@ -147,6 +148,7 @@ class ReplayApp(ServedApp):
             self.scenes[0].on_track_change = self.cameras.aim_all
             self.panel = ReplayPanel(self)
             self.server.on_client_connect(self.cameras.on_connect)
+            self.server.on_client_disconnect(self.cameras.on_disconnect)
             self._draw(0)
             self._thread = threading.Thread(target=self._render_loop, name="rhalc-replay", daemon=True)
             self._thread.start()
@@ -181,6 +183,7 @@ class ReplayApp(ServedApp):
         with self.server.atomic():
             for scene, frame in zip(self.scenes, frames):
                 scene.update(frame)
+            self.cameras.follow(frames[0].state[:2])
         self.panel.show(i, frames, not self.playing)
         self.drawn = i
         self.frames += 1
@@ -272,6 +275,7 @@ class ReplayPanel:
                                           initial_value=speed, hint="Simulated time per wall-clock time.")
             self.jumps = gui.add_button_group("Next", JUMPS)
             self.jump_note = gui.add_markdown("")
+            self.camera_buttons = app.cameras.add_buttons(gui)
         with gui.add_folder("Status"):
             self.status = [gui.add_markdown("") for _ in replays]
         tabs = gui.add_tab_group()

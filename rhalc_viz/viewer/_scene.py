@@ -64,6 +64,8 @@ COLOUR_DATA_COLLECTED = (240, 40, 150)
 COLOUR_CRASH = (200, 0, 0)
 COLOUR_CAR = (30, 110, 220)
 """The car's box when the mesh is missing."""
+_NOT_DRAWN = object()
+"""`SceneLayers._last_plan` before any plan of the run is drawn (a plan may be None)."""
 
 
 class SceneLayers:
@@ -116,7 +118,7 @@ class SceneLayers:
         """Track of each crash, from the records."""
         self._last_n_data = -1
         self._last_crashes = -1
-        self._last_plan = None
+        self._last_plan = _NOT_DRAWN
 
     def _add_track_and_car(self, scene: viser.SceneApi, car: CarParams) -> None:
         empty = np.zeros((1, 2, 3), dtype=np.float32)
@@ -178,7 +180,7 @@ class SceneLayers:
             self._run = snap.run
             self._clear_trail()
             self._trail_seen = 0
-            self._last_plan = None
+            self._last_plan = _NOT_DRAWN  # the old run's horizon goes even while the new one has no plan
             self._row_track = []
             self._crash_track = []
             self._last_n_data = -1

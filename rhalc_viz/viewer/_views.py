@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import collections
 import math
+from pathlib import Path
 
 import numpy as np
 import viser
@@ -28,14 +29,45 @@ PLOTS = {
 """Record field (or |lateral|) -> (title, colour) of its live plot."""
 
 
+class RateMeter:
+    """Steps per second over the last `window` seconds of (time, steps done) samples.
+
+    A step's time varies 10-100x (a pilot step, an SCP step, one that waits for a refit), so a rate
+    over a short window jumps; over the window it reads what the run keeps up. None until the
+    samples span `least` seconds; `restart()` (on a pause) forgets the samples.
+    """
+
+    def __init__(self, window: float = 10.0, least: float = 2.0) -> None:
+        self.window, self.least = window, least
+        self._samples: collections.deque[tuple[float, int]] = collections.deque()
+
+    def restart(self) -> None:
+        self._samples.clear()
+
+    def add(self, t: float, steps: int) -> float | None:
+        """Note that `steps` were done at time t (s); returns the rate."""
+        samples = self._samples
+        samples.append((t, steps))
+        while len(samples) > 2 and t - samples[1][0] >= self.window:
+            samples.popleft()
+        t0, s0 = samples[0]
+        return (steps - s0) / (t - t0) if t - t0 >= self.least else None
+
+
+def track_label(track: str | None) -> str:
+    """How the panel names a track: a built-in one by its name, a file (an upload, --track FILE) by
+    its file name, not its folder."""
+    return "free area" if track is None else Path(track).name
+
+
 def status_table(snap: Snapshot, paused: bool, rate: float | None) -> str:
     """The status panel's markdown: a two-column table of the run, then the last message."""
     plan, settings = snap.plan, snap.settings
-    where = snap.track or "free area"
+    where = track_label(snap.track)
     tightening = None if plan is None or plan.tightening is None or not np.any(plan.tightening) else plan.tightening
     rows = [
         ("step", f"{snap.step} (t = {snap.time:.1f} s)" + ("  **paused**" if paused else "")),
-        ("phase", f"{snap.phase} on {where}, lap {snap.lap}" + ("  (done)" if snap.done else "")),
+        ("phase", f"{snap.phase} on {where}, {snap.lap} lap{'' if snap.lap == 1 else 's'} done" + ("  (done)" if snap.done else "")),
         ("gamma / learning", f"{settings.gamma:g} / {'on' if settings.learning else 'off'} ({settings.objective})"),
         ("kappa", f"{settings.kappa:g}" + ("" if tightening is None
                                        else f" (borders in by up to {np.max(tightening) * 100:.0f} cm)")),

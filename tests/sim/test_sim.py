@@ -9,7 +9,9 @@ from rhalc_viz.experiments.run import TRAJECTORY_COLUMNS, run_scenario
 from rhalc_viz.models.dynamics import Dataset
 from rhalc_viz.models.gp import GP
 from rhalc_viz.sim.config import SimConfig
+from rhalc_viz.sim.laps import Laps
 from rhalc_viz.sim.simulation import Simulation
+from rhalc_viz.track import Track
 
 # Short versions of the scenarios: few learning steps, races on the short ucb track only.
 SHORT = dict(track="ucb", steps=3)
@@ -327,3 +329,18 @@ def test_the_horizon_scale_is_fitted_on_the_unscaled_errors_of_earlier_plans():
     off = Simulation(SimConfig(scenario="online-al", track="ucb", steps=12, recalibrate_horizon=False))
     off.run(max_steps=58)
     assert off.learner.horizon_scale == () and off.controller_config().horizon_scale == ()
+
+
+def test_laps_are_counted_in_every_phase():
+    """Driven round ucb's centre line twice in a learning phase: 0, then 1, then 2 laps done."""
+    track = Track.from_name("ucb")
+    laps = Laps(SimConfig(scenario="online-al", track="ucb"))
+    centre = track.centre_line(400)
+    laps.start(track, centre[0], fresh=True)
+    done = []
+    for p in np.vstack([centre[1:], centre, centre[:3]]):  # two laps and a little past the start line
+        laps.advance(track, p, "learning", 0.1)
+        done.append(laps.laps_done(track))
+    assert done[0] == 0 and done[len(centre) // 2] == 0
+    assert done[len(centre) + len(centre) // 2] == 1 and done[-1] == 2
+    assert laps.laps_done(None) == 0  # the free area has no laps

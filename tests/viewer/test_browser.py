@@ -23,7 +23,7 @@ CHEAP = SimConfig(scenario="online-al", track="ucb", steps=5, endless=True)
 """50 pilot steps (well under a millisecond each) come first: the tests never wait for the controller."""
 
 
-def _need_browser() -> None:
+def need_browser() -> None:
     problem = None
     try:
         import playwright.sync_api  # noqa: F401
@@ -40,7 +40,7 @@ def _need_browser() -> None:
 
 @pytest.fixture(scope="module")
 def app():
-    _need_browser()
+    need_browser()
     a = ViewerApp(CHEAP, port=0, speed=1.0).start()
     a.loop.pause()  # stay in the pilot's initial phase (learning on) until a test plays
     yield a
@@ -144,3 +144,30 @@ def test_reload_reconnects(app, page):
     box.wait_for(timeout=20000)
     wait_for(lambda: box.input_value() == "0.75", what="gamma after the reload")
     wait_for(lambda: len(app.server.get_clients()) == 1, what="the old connection to close")
+
+
+def test_gamma_is_shown_as_gamma_and_its_presets_set_it(app, page):
+    """No control shows a slider position for gamma: the one number is gamma, the presets are values."""
+    assert page.get_by_label("gamma (log)").count() == 0
+    page.get_by_role("button", name="100", exact=True).click()
+    box = page.get_by_label("gamma", exact=True)
+    wait_for(lambda: box.input_value() in ("100", "100.0000"), what="gamma 100 in its box")
+    wait_for(lambda: app.panel.inputs["gamma"].value == 100.0, what="the server to get gamma 100")
+    box.fill("-5")
+    box.press("Tab")
+    wait_for(lambda: "set to 0" in page.inner_text("body"), what="the note that -5 was clamped")
+    assert "gamma: -5 is outside 0..100; set to 0." in page.inner_text("body")
+
+
+def test_an_upload_is_named_by_its_file_name(app, page, tmp_path):
+    ucb = Path(__file__).resolve().parents[2] / "tracks" / "ucb.toml"
+    oval = tmp_path / "oval.toml"
+    oval.write_bytes(ucb.read_bytes())
+    run = app.snapshot().run
+    page.locator("input[type=file]").set_input_files(str(oval))
+    wait_for(lambda: app.panel.track.value == "oval.toml", what="the Track box to name the upload")
+    app.loop.request_step()
+    wait_for(lambda: app.snapshot().run > run, what="the run on the upload")
+    app.loop.request_step()
+    wait_for(lambda: "initial on oval.toml" in page.inner_text("body"), what="the phase line to name the upload")
+    assert "rhalc-viewer-" not in page.inner_text("body")

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_browser import ARTIFACTS, CHEAP, _need_browser
+from test_browser import ARTIFACTS, CHEAP, need_browser
 from waiting import wait_for
 
 from rhalc_viz.cli import main
@@ -232,7 +232,7 @@ def test_the_replay_app_plays_at_its_speed_steps_back_and_jumps(tmp_path):
 @pytest.fixture(scope="module")
 def browser():
     """One headless Debian Chromium for the module's pages."""
-    _need_browser()
+    need_browser()
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as pw:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import math
@@ -19,7 +20,8 @@ from rhalc_viz.sim.config import SimConfig
 from rhalc_viz.sim.settings import SETTING
 from rhalc_viz.viewer import ViewerApp
 from rhalc_viz.viewer import _geometry as geo
-from rhalc_viz.viewer._gui import from_log_scale, round_sig, to_log_scale
+from rhalc_viz.viewer._gui import round_sig
+from rhalc_viz.viewer._views import RateMeter, status_table
 
 # The pilot drives the first 50 steps (each well under a millisecond), so tests that stay in the
 # initial phase never wait for the controller.
@@ -96,7 +98,6 @@ def test_gamma_from_gui_applies_at_next_step(app):
     step_once(app)
     assert app.snapshot().settings.gamma == 2.5
     assert app.sim.controller_config().gamma == 2.5
-    assert math.isclose(app.panel.log_sliders["gamma"].value, to_log_scale(2.5, 100))
 
 
 def test_kappa_from_gui_applies_at_next_step(app):
@@ -110,11 +111,24 @@ def test_kappa_from_gui_applies_at_next_step(app):
     assert app.snapshot().settings.kappa == top == app.panel.inputs["kappa"].value == 5.0
 
 
-def test_gamma_log_slider_sets_gamma(app):
-    app.panel.log_sliders["gamma"].value = to_log_scale(0.05, 100)
-    assert app.panel.inputs["gamma"].value == pytest.approx(0.05)
+def test_no_control_shows_gamma_as_anything_but_gamma(app):
+    """The panel's only number for gamma is gamma: its presets are gamma values, not slider positions."""
+    spec = SETTING["gamma"]
+    assert app.panel.presets["gamma"].options == tuple(f"{x:g}" for x in spec.presets)
+    app.panel.inputs["gamma"].value = 0.05
     step_once(app)
-    assert app.snapshot().settings.gamma == pytest.approx(0.05)
+    assert app.snapshot().settings.gamma == pytest.approx(0.05) == app.panel.inputs["gamma"].value
+
+
+def test_a_clamped_value_says_that_it_was_clamped(app):
+    app.panel.inputs["gamma"].value = -5.0
+    assert app.panel.inputs["gamma"].value == 0.0
+    assert app.panel.setting_note.content == "gamma: -5 is outside 0..100; set to 0."
+    step_once(app)
+    assert app.snapshot().settings.gamma == 0.0
+    app.panel.inputs["gamma"].value = 3.0  # a value in range clears the note
+    assert app.panel.setting_note.content == ""
+    step_once(app)
 
 
 def test_gui_values_are_clamped(app):
@@ -189,6 +203,22 @@ def test_trail_restarts_after_a_reset(app):
     assert np.allclose(trail[0].points[-1, 1, :2], [records[-1].x, records[-1].y], atol=1e-6)
 
 
+def test_a_reset_clears_the_old_horizon(app):
+    """A new run's first steps have no plan (the pilot drives): the old run's horizon is not left drawn."""
+    dataset = Path(__file__).resolve().parents[2] / "examples" / "online-al-seed0" / "dataset.npz"
+    app.post("reset", SimConfig(scenario="race", track="ucb", dataset=dataset))
+    step_once(app)  # the reset
+    step_once(app)  # the race's first step, planned
+    assert app.snapshot().plan is not None
+    wait_for(lambda: app.scene.horizon_line.visible and app.scene.sigma.visible, what="the race's horizon drawn")
+    app.post("reset", CHEAP)
+    step_once(app)
+    step_once(app)
+    assert app.snapshot().plan is None
+    wait_for(lambda: not (app.scene.horizon_line.visible or app.scene.sigma.visible or app.scene.reference.visible),
+             what="the old horizon to go")
+
+
 def test_downloads(app):
     step_once(app)
     sent = {}
@@ -228,12 +258,46 @@ def test_the_viewer_reaches_the_simulation_only_by_snapshot_and_post():
 # ---------------------------------------------------------------------------- drawing helpers
 
 
-def test_gamma_scale_round_trip():
-    for u in np.linspace(0, 4, 41):
-        assert to_log_scale(from_log_scale(u, 100), 100) == pytest.approx(u, abs=1e-12)
-    assert from_log_scale(0, 100) == 0 and from_log_scale(4, 100) == pytest.approx(100)
-    assert from_log_scale(0.01, 100) < 1e-3  # fine steps near 0
-    assert round_sig(0.012345) == 0.0123 and round_sig(0.0) == 0.0
+def test_round_sig():
+    assert round_sig(0.012345) == 0.0123 and round_sig(0.0) == 0.0 and round_sig(123456, 2) == 120000
+
+
+def test_the_speed_readout_is_the_rate_over_its_window():
+    """Steps come in bursts (a refit holds the loop 1.5 s, then it catches up): the readout stays
+    within 15 % of the 5 steps/s kept, where a 2 s window read 0 to 8."""
+    meter, readings, steps = RateMeter(window=10.0), [], 0
+    for tick in range(160):  # 40 s of readings every 0.25 s
+        t = 0.25 * tick
+        if t % 4.0 >= 1.5:  # 2.5 s of 8 steps/s after each 1.5 s hold: 5 steps/s on average
+            steps += 2
+        rate = meter.add(t, steps)
+        if t >= 10.0:
+            readings.append(rate)
+    assert min(readings) >= 4.25 and max(readings) <= 5.75, (min(readings), max(readings))
+    meter.restart()
+    assert meter.add(50.0, steps) is None  # a fresh window says nothing until it spans 2 s
+
+
+def test_the_status_names_a_track_file_by_its_name_and_counts_laps(app, tmp_path):
+    snap = app.snapshot()
+    upload = tmp_path / "upload-x1y2" / "oval.toml"
+    text = status_table(dataclasses.replace(snap, track=str(upload), lap=5), False, None)
+    assert "on oval.toml, 5 laps done" in text and str(tmp_path) not in text
+    assert app.panel.track_shown(str(upload)) == "oval.toml"
+    assert app.panel.track_shown(str(tmp_path / "other" / "oval.toml")) == "oval.toml (2)"
+    assert app.panel.track_shown(str(upload)) == "oval.toml"
+    assert {"oval.toml", "oval.toml (2)"} <= set(app.panel.track.options)
+
+
+def test_the_track_box_follows_the_phase_track(app, monkeypatch):
+    """During a test lap on upenn the Track box says upenn, though the run's --track is ucb."""
+    snap = app.snapshot()
+    assert snap.config.track == "ucb"
+    test_lap = dataclasses.replace(snap, track="upenn")
+    monkeypatch.setattr(app, "snapshot", lambda: test_lap)  # what the render thread syncs the panel to
+    wait_for(lambda: app.panel.track.value == "upenn", what="the Track box to show the phase's track")
+    monkeypatch.undo()
+    wait_for(lambda: app.panel.track.value == "ucb", what="the Track box back on ucb")
 
 
 def test_ellipses_have_the_semi_axes():
