@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import io
@@ -26,11 +27,33 @@ def run_scenario(config: SimConfig, out: str | Path, progress: bool = False, *, 
     """Run `config` to the end and write metrics.json, dataset.npz, trajectory.csv, trajectory.png,
     and with `record` replay.npz (`sim.replay`: what `python app.py replay` shows of every step).
 
-    metrics.json is written last, so its presence marks a finished run.
+    metrics.json is written last, so its presence marks a finished run. A run that fails (or is
+    interrupted) before writing anything leaves no folder it made behind.
     """
     out = Path(out)
+    sim = Simulation(config)  # a bad config or dataset fails here, before any folder is made
+    with _folder(out):
+        return _run(config, sim, out, progress, record)
+
+
+@contextlib.contextmanager
+def _folder(out: Path):
+    """Make `out` (and its missing parents) for the block; if the block fails, remove those of them
+    that are still empty. A folder that existed before is never removed."""
+    made = [p for p in (out, *out.parents) if not p.exists()]  # innermost first
     out.mkdir(parents=True, exist_ok=True)
-    sim = Simulation(config)
+    try:
+        yield
+    except BaseException:
+        for folder in made:
+            try:
+                folder.rmdir()
+            except OSError:  # something was written into it: keep it and its parents
+                break
+        raise
+
+
+def _run(config: SimConfig, sim: Simulation, out: Path, progress: bool, record: bool) -> RunMetrics:
     recorder = ReplayRecorder(sim.snapshot()) if record else None
     if not record:
         (out / REPLAY_FILE).unlink(missing_ok=True)  # a replay of an earlier run would not match

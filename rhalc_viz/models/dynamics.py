@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -102,16 +103,24 @@ class Dataset:
     def load(cls, path: str | Path) -> "Dataset":
         """Read a dataset written by `save`; errors name the file, the array and the fix."""
         path = Path(path)
+        fix = "write one with `python app.py run --out DIR` (its dataset.npz)"
         try:
             with np.load(path, allow_pickle=False) as z:
                 arrays = {k: z[k] for k in z.files}
         except FileNotFoundError:
             raise ValueError(f"{path}: no such dataset file") from None
         except Exception as exc:  # zipfile.BadZipFile, ValueError, OSError ...
-            raise ValueError(f"{path}: not a readable .npz dataset ({exc}); write one with `app.py run --out DIR`") from None
+            # numpy takes any file that is not a zip for a pickle, and names allow_pickle for an object
+            # array; neither is a way to read a dataset, which holds number arrays only
+            reason = ("a folder, not a file" if path.is_dir() else
+                      "not a zip archive, as .npz files are" if not zipfile.is_zipfile(path) else
+                      "it holds Python objects, not number arrays" if "allow_pickle" in str(exc) else str(exc))
+            raise ValueError(f"{path}: not a readable .npz dataset ({reason}); {fix}") from None
         missing = [k for k in ("xp", "dx", "dy", "dtheta") if k not in arrays]
         if missing:
-            raise ValueError(f"{path}: missing array(s) {', '.join(missing)}; expected xp (N x 4), dx, dy, dtheta (N)")
+            has = f"it has {', '.join(arrays)}" if arrays else "it has no arrays"
+            raise ValueError(f"{path}: missing array(s) {', '.join(missing)} ({has}), so not a dataset written by "
+                             f"rhalc-viz: expected xp (N x 4), dx, dy, dtheta (N); {fix}")
         collected = arrays.get("collected", np.zeros(len(arrays["xp"]), dtype=bool))
         input_set = str(arrays["inputs"]) if "inputs" in arrays else "paper"  # files from before the option
         try:

@@ -44,13 +44,16 @@ class RaceResult:
     max_lateral: float
     """Largest distance from the centre line (m)."""
     stalled: bool = False
-    """Given up: the car stood still too long, or the lap took too long (never before laps were given up)."""
+    """Given up: the car stood still for `stall_steps` steps (never before laps were given up)."""
 
     @property
     def verdict(self) -> str:
-        """completed, crashed, stalled (given up) or not finished (the run ended first)."""
+        """completed, crashed, stalled, or given up at the time limit (`lap_time_factor`).
+
+        A race lap is written only when it ends (`Laps.lap_ends`), so a lap that was neither
+        completed, crashed nor stalled ran out of time; the run never ends during one."""
         return "completed" if self.completed else "crashed" if self.crashed else "stalled" if self.stalled \
-            else "not finished"
+            else "given up at the time limit"
 
 
 @dataclasses.dataclass(frozen=True)
