@@ -70,6 +70,8 @@ class Serve:
     """Port of the web app (0 = any free port)."""
     speed: float = 1.0
     """Simulated seconds per wall-clock second (0 = as fast as possible)."""
+    start_now: bool = False
+    """Start the run at once (for scripts); by default it starts when the first browser tab connects."""
     sim: SimOptions = _SimFields(track="upenn", endless=True, quality_every=10)
     """The simulation to start with (scenario and track can be changed in the app)."""
 
@@ -302,7 +304,7 @@ def _dispatch(cmd) -> None:
 
         check_port_free(cmd.host, cmd.port)  # a port in use fails at once, not after a first compile
         _compile_controller()
-        serve(config, host=cmd.host, port=cmd.port, speed=cmd.speed)
+        serve(config, host=cmd.host, port=cmd.port, speed=cmd.speed, start_now=cmd.start_now)
     elif isinstance(cmd, Run):
         config = cmd.sim.config()
         _check_track(config.track)

@@ -8,6 +8,8 @@ import json
 import math
 import re
 import socket
+import subprocess
+import sys
 import time
 import types
 from pathlib import Path
@@ -65,6 +67,29 @@ def test_lifecycle_frees_the_port():
     assert not app._render_thread.is_alive()
     with socket.socket() as s:
         s.bind(("127.0.0.1", port))  # raises if the server still holds the port
+
+
+def test_an_app_that_waits_for_a_browser_takes_no_step_before_one():
+    """(tests/viewer/test_browser_start.py opens the page and sees the first step.)"""
+    app = ViewerApp(CHEAP, port=0, speed=0, wait_for_browser=True).start()
+    try:
+        time.sleep(1.0)
+        assert app.snapshot().step == 0 and not app.started.is_set() and not app.loop.alive
+    finally:
+        app.stop()
+
+
+@pytest.mark.parametrize("args, says", [((), "waiting for a browser"), (("--start-now",), "running")])
+def test_the_command_says_whether_it_waits(args, says):
+    root = Path(__file__).resolve().parents[2]
+    proc = subprocess.Popen([sys.executable, "app.py", "--port", "0", *args], cwd=root, stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
+    try:
+        line = proc.stdout.readline()
+    finally:
+        proc.terminate()
+        proc.wait(30)
+    assert line.startswith("RHALC viewer at http://127.0.0.1:") and f"({says}" in line, line
 
 
 def test_real_time_pacing():
