@@ -1,16 +1,19 @@
 """Fit the three GPs to a dataset and plan one control step on a track.
 
-    python examples/fit_and_plan.py out/run/dataset.npz     # a dataset written by `rhalc-viz run`
+    python examples/fit_and_plan.py                          # the example run's dataset
+    python examples/fit_and_plan.py out/run/dataset.npz      # or one written by `rhalc-viz run`
 """
 
 import math
 import sys
+from pathlib import Path
 
 import numpy as np
 
 from rhalc_viz import Controller, ControllerConfig, Dataset, DynamicsModels, Track
 
-data = Dataset.load(sys.argv[1] if len(sys.argv) > 1 else "out/run/dataset.npz")
+EXAMPLE = Path(__file__).resolve().parent / "online-al-seed0" / "dataset.npz"
+data = Dataset.load(sys.argv[1] if len(sys.argv) > 1 else EXAMPLE)
 models = DynamicsModels.fit(data)  # maximum marginal likelihood, within the physical bounds
 print(f"{len(data)} rows ({data.input_set} inputs):")
 for name, gp in zip(("GP_x", "GP_y", "GP_theta"), models):

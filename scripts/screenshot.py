@@ -2,7 +2,7 @@
 
 Starts the app at full speed, opens it in headless Chromium (/usr/bin/chromium), lets the car
 learn until step --step (or --seconds pass) so it has a trail, data points and a predicted
-horizon with its uncertainty, pauses it and takes the picture.
+horizon with its uncertainty, pauses it and takes the picture of the default (following) view.
 """
 
 from __future__ import annotations
@@ -22,13 +22,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--step", type=int, default=130, help="take the picture at this step")
     parser.add_argument("--seconds", type=float, default=90.0, help="or after this many wall-clock seconds")
-    parser.add_argument("--track", default="ucb")
+    parser.add_argument("--track", default="upenn")
     parser.add_argument("--out", type=Path, default=OUT)
     args = parser.parse_args()
     config = SimConfig(scenario="online-al", track=args.track, endless=True, quality_every=10)
     app = ViewerApp(config, port=0, speed=0).start()
     try:
-        with open_page(app.url) as page:
+        with open_page(app.url, width=1280, height=800) as page:
             print(f"panel after {page.first_frame_s:.1f} s")
             deadline = time.monotonic() + args.seconds
             while time.monotonic() < deadline and app.snapshot().step < args.step:

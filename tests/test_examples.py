@@ -23,6 +23,8 @@ def test_fit_and_plan(tmp_path, rng):
     out = run_example("fit_and_plan.py", tmp_path / "dataset.npz", cwd=tmp_path)
     assert "60 rows (mid-speed inputs)" in out and "GP_theta: length scales" in out
     assert "plan: converged" in out or "plan: max-iterations" in out
+    out = run_example("fit_and_plan.py", cwd=tmp_path)  # no argument: the example run's dataset
+    assert "150 rows (mid-speed inputs)" in out and "plan: " in out
 
 
 @pytest.mark.slow
