@@ -168,7 +168,7 @@ class ViewerApp(ServedApp):
             self.server.scene.set_up_direction("+z")
             self.scene = SceneLayers(self.server, self.snapshot().car)
             self.cameras = Cameras(self.server, lambda: self.scene.track_points, self.report_error)
-            self.scene.on_track_change = self.cameras.aim_all
+            self.scene.on_track_change = lambda position, look_at: self.cameras.track_changed()
             self.panel = ControlPanel(self)
             self.server.on_client_connect(self._on_connect)
             self.server.on_client_disconnect(self.cameras.on_disconnect)
@@ -217,7 +217,6 @@ class ViewerApp(ServedApp):
                 self.started.set()
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
-        self.cameras.on_connect(client)
         if not self.started.is_set():
             print("rhalc viewer: a browser connected; the run starts", file=sys.stderr, flush=True)
             self._start_loop()
@@ -249,9 +248,9 @@ class ViewerApp(ServedApp):
                 if snap is not last_snap:
                     with self.server.atomic():
                         self.scene.update(snap)
-                        self.cameras.follow(snap.state[:2])
                     last_snap = snap
                     self.frames += 1
+                self.cameras.follow(snap.state[:2])  # also aims a new tab while paused
                 if now >= next_status:
                     next_status = now + STATUS_PERIOD
                     if self.loop.paused or not self.started.is_set():  # keep showing the rate it ran at

@@ -7,8 +7,6 @@ the box around the track and stays there.
 
 from __future__ import annotations
 
-import threading
-
 import numpy as np
 import viser
 
@@ -23,8 +21,12 @@ CAMERA_MODES = ("Follow the car", "Whole track")
 
 
 class Cameras:
-    """Aims each tab's camera: at the car when it connects and then with it (FOLLOW), or at the box
-    around `points()` (the scene's track) after a click on "Whole track"."""
+    """Aims each tab's camera: at the car, then with it (the default), or at the box around
+    `points()` (the scene's track) after a click on "Whole track".
+
+    `follow` runs on every tick of the render thread: it aims a new tab once its camera has
+    reported, and moves the following ones with the car. The initial camera (viser's, for every
+    tab) is left alone, since changing it resets every tab's view."""
 
     def __init__(self, server: viser.ViserServer, points, report_error) -> None:
         self.server = server
@@ -35,6 +37,8 @@ class Cameras:
         """Where the car was at the last `follow`."""
         self._whole_track: set[int] = set()
         """Ids of the tabs showing the whole track; every other tab follows the car."""
+        self._aimed: set[int] = set()
+        """Ids of the tabs whose camera was aimed once."""
 
     def add_buttons(self, gui: viser.GuiApi) -> viser.GuiButtonGroupHandle:
         """The "Camera" buttons: a click aims the clicking tab's camera."""
@@ -48,66 +52,72 @@ class Cameras:
                 self._whole_track.discard(event.client.client_id)
             else:
                 self._whole_track.add(event.client.client_id)
-            self._guarded(self.aim, event.client)
+            self._aimed.discard(event.client.client_id)  # aimed afresh at the next `follow`
 
         buttons.on_click(on_click)
         return buttons
 
-    def on_connect(self, client: viser.ClientHandle) -> None:
-        """Aim a new tab's camera once its canvas size is known."""
-        aimed = threading.Event()
-
-        def first_camera_message(camera) -> None:
-            if not aimed.is_set():
-                aimed.set()
-                self._guarded(self.aim, client)
-
-        client.camera.on_update(first_camera_message)
-
     def on_disconnect(self, client: viser.ClientHandle) -> None:
         self._whole_track.discard(client.client_id)
-
-    def _guarded(self, aim, client: viser.ClientHandle) -> None:
-        try:
-            aim(client)
-        except Exception as exc:
-            self.report_error(f"aiming the camera: {exc}", client=client, count="callback_errors")
+        self._aimed.discard(client.client_id)
 
     def aim(self, client: viser.ClientHandle) -> None:
-        """Aim at the whole track or at the car, as the tab chose."""
+        """Aim at the whole track or at the car, as the tab chose; AssertionError before the tab's
+        camera has reported."""
+        camera = client.camera
+        width, height, fov = camera.image_width, camera.image_height, camera.fov
         if client.client_id in self._whole_track:
             points = self.points()
         else:
             points = self.car_xy + FOLLOW_BOX / 2 * np.array([[-1.0, -1.0], [1.0, 1.0]])
-        camera = client.camera
-        try:
-            width, height, fov = camera.image_width, camera.image_height, camera.fov
-        except AssertionError:  # no camera message from this client yet
-            width, height, fov = 1400, 900, np.radians(75.0)
         position, look_at = geo.bounds_camera(points, fov=fov, aspect=width / max(height, 1),
                                               panel_fraction=min(0.5, PANEL_PX / max(width, 1)))
-        camera.position = position  # moves look_at along with it, so set look_at second
-        camera.look_at = look_at
+        with client.atomic():  # the tab applies both before it reports its camera again
+            camera.position = position  # moves look_at along with it, so set look_at second
+            camera.look_at = look_at
 
     def follow(self, car_xy: np.ndarray) -> None:
-        """Move every following tab's camera by the car's move since the last call (keeping its orbit
-        and zoom); call from the render thread."""
-        shift = np.zeros(3)
-        shift[:2] = np.asarray(car_xy, dtype=float) - self.car_xy
-        self.car_xy = np.array(car_xy, dtype=float)
-        if not np.any(shift):
-            return
-        for client in list(self.server.get_clients().values()):
-            if client.client_id not in self._whole_track:
-                try:
-                    client.camera.position = client.camera.position + shift  # look_at moves along
-                except AssertionError:  # no camera message from this client yet: `on_connect` aims it
-                    pass
+        """Aim new tabs, and every following tab's camera at the car again keeping its orbit and zoom.
 
-    def aim_all(self, position: np.ndarray, look_at: np.ndarray) -> None:
-        """Point the initial camera at a newly drawn track, and every connected tab's as it chose."""
-        cam = self.server.initial_camera
-        cam.look_at = look_at
-        cam.position = position
+        The look-at point is set from the car each time, not moved by the car's step: a tab's
+        camera state lags our updates by a round trip, and steps added to it would be lost."""
+        self.car_xy = np.array(car_xy, dtype=float)
         for client in list(self.server.get_clients().values()):
-            self._guarded(self.aim, client)
+            try:
+                if client.client_id not in self._aimed:
+                    self.aim(client)
+                    self._aimed.add(client.client_id)
+                elif client.client_id not in self._whole_track:
+                    self._move_with_the_car(client)
+            except AssertionError:  # no camera message from this tab yet: aimed at a later tick
+                pass
+            except Exception as exc:
+                self._aimed.add(client.client_id)  # one report, not one per tick
+                self.report_error(f"aiming the camera: {exc}", client=client, count="callback_errors")
+
+    def _move_with_the_car(self, client: viser.ClientHandle) -> None:
+        camera = client.camera
+        position, look_at = camera.position, camera.look_at
+        width, height, fov = camera.image_width, camera.image_height, camera.fov
+        offset = position - look_at
+        target = followed_look_at(self.car_xy, offset, fov, width / max(height, 1),
+                                  min(0.5, PANEL_PX / max(width, 1)))
+        if not np.allclose(target, look_at, atol=1e-3):
+            with client.atomic():
+                camera.position = target + offset  # look_at moves along, onto the target
+
+    def track_changed(self) -> None:
+        """A new track is drawn: the tabs showing the whole track are aimed at it."""
+        self._aimed -= self._whole_track
+
+
+def followed_look_at(car_xy: np.ndarray, offset: np.ndarray, fov: float, aspect: float,
+                     panel_fraction: float) -> np.ndarray:
+    """The look-at point that shows the car in the middle of the canvas left of the control panel,
+    for a camera at `offset` from its look-at point (as `geo.bounds_camera` centres its box)."""
+    distance = float(np.linalg.norm(offset))
+    visible_width = 2.0 * distance * np.tan(fov / 2) * aspect
+    right = np.array([-offset[1], offset[0], 0.0])  # the view's right, level with the ground
+    norm = np.linalg.norm(right)
+    right = right / norm if norm > 1e-9 else np.array([1.0, 0.0, 0.0])  # looking straight down
+    return np.array([car_xy[0], car_xy[1], 0.0]) + 0.5 * panel_fraction * visible_width * right

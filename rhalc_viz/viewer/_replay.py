@@ -145,9 +145,8 @@ class ReplayApp(ServedApp):
         try:
             self.scenes = build_scenes(self.server, self.replays)
             self.cameras = Cameras(self.server, lambda: self.scenes[0].track_points, self.report_error)
-            self.scenes[0].on_track_change = self.cameras.aim_all
+            self.scenes[0].on_track_change = lambda position, look_at: self.cameras.track_changed()
             self.panel = ReplayPanel(self)
-            self.server.on_client_connect(self.cameras.on_connect)
             self.server.on_client_disconnect(self.cameras.on_disconnect)
             self._draw(0)
             self._thread = threading.Thread(target=self._render_loop, name="rhalc-replay", daemon=True)
@@ -183,8 +182,9 @@ class ReplayApp(ServedApp):
         with self.server.atomic():
             for scene, frame in zip(self.scenes, frames):
                 scene.update(frame)
-            self.cameras.follow(frames[0].state[:2])
         self.panel.show(i, frames, not self.playing)
+        self.car_xy = frames[0].state[:2]
+        """Where the (first run's) car is at the step drawn, for the cameras."""
         self.drawn = i
         self.frames += 1
         self.draw_seconds.append(time.perf_counter() - t0)
@@ -217,6 +217,8 @@ class ReplayApp(ServedApp):
                 if state != drawn or self.playing != was_playing:
                     self._draw(state[0])
                     drawn, was_playing = state, self.playing
+                if self.drawn >= 0:
+                    self.cameras.follow(self.car_xy)  # also aims a new tab while paused
                 if self.drawn != plots_at and now >= next_plots:
                     next_plots = now + PLOT_PERIOD
                     plots_at = self.drawn

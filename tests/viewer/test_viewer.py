@@ -22,6 +22,7 @@ from rhalc_viz.sim.config import SimConfig
 from rhalc_viz.sim.settings import SETTING
 from rhalc_viz.viewer import ViewerApp
 from rhalc_viz.viewer import _geometry as geo
+from rhalc_viz.viewer._camera import followed_look_at
 from rhalc_viz.viewer._gui import round_sig
 from rhalc_viz.viewer._views import RateMeter, status_table
 
@@ -363,6 +364,19 @@ def test_camera_looks_down_at_the_track():
     position, look_at = geo.bounds_camera(pts, panel_fraction=0.0)
     assert np.allclose(look_at, [4.0, 4.0, 0.0])
     assert position[2] > 0 and position[1] < look_at[1]
+
+
+@pytest.mark.parametrize("aspect, panel", [(1.6, 0.3125), (1.0, 0.5), (2.2, 0.0)])
+def test_a_followed_car_stays_where_the_first_aim_put_it(aspect, panel):
+    """Following keeps the car where `bounds_camera` centres the box around it: the middle of the
+    canvas left of the panel (two implementations of one placement)."""
+    car = np.array([3.0, -2.0])
+    fov = math.radians(75.0)
+    position, look_at = geo.bounds_camera(car + np.array([[-2.0, -2.0], [2.0, 2.0]]), fov=fov, aspect=aspect,
+                                          panel_fraction=panel)
+    assert np.allclose(followed_look_at(car, position - look_at, fov, aspect, panel), look_at)
+    moved = followed_look_at(car + [1.0, 0.5], position - look_at, fov, aspect, panel)
+    assert np.allclose(moved - look_at, [1.0, 0.5, 0.0])
 
 
 def test_a_non_loopback_host_warns(capsys):
