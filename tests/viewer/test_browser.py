@@ -9,12 +9,15 @@ import os
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from waiting import wait_for
 
 from rhalc_viz.sim.config import SimConfig
 from rhalc_viz.viewer import ViewerApp
+from rhalc_viz.viewer import _geometry as geo
 from rhalc_viz.viewer._browser import CHROMIUM, close_notifications, open_page
+from rhalc_viz.viewer._camera import FOLLOW_BOX, PANEL_PX
 
 pytestmark = pytest.mark.browser
 
@@ -171,3 +174,21 @@ def test_an_upload_is_named_by_its_file_name(app, page, tmp_path):
     app.loop.request_step()
     wait_for(lambda: "initial on oval.toml" in page.inner_text("body"), what="the phase line to name the upload")
     assert "rhalc-viewer-" not in page.inner_text("body")
+
+
+def test_the_camera_buttons_show_the_whole_track_and_follow_the_car(app, page):
+    client = next(iter(app.server.get_clients().values()))
+    camera = client.camera
+
+    def aimed_at(points) -> bool:
+        width = camera.image_width
+        position, look_at = geo.bounds_camera(points, fov=camera.fov, aspect=width / camera.image_height,
+                                              panel_fraction=min(0.5, PANEL_PX / width))
+        return np.allclose(camera.look_at, look_at, atol=1e-3) and np.allclose(camera.position, position, atol=1e-3)
+
+    page.get_by_role("button", name="Whole track", exact=True).click()
+    wait_for(lambda: aimed_at(app.scene.track_points), what="the camera on the whole track")
+    page.get_by_role("button", name="Follow the car", exact=True).click()
+    car = app.snapshot().state[:2]
+    wait_for(lambda: aimed_at(car + FOLLOW_BOX / 2 * np.array([[-1.0, -1.0], [1.0, 1.0]])),
+             what="the camera on the car")
