@@ -34,16 +34,17 @@ def _one_error_line(capsys, argv: list[str]) -> str:
     return lines[0]
 
 
-# tyro's parse errors (each a framed box of several lines before) and the --dataset files.
+# tyro's parse errors (each a framed box of several lines before) and the --dataset files. The needles
+# are what any tyro release since the lowest admitted (0.9.2, whose own lines differ) must say.
 BAD = {
-    "choice": (["run", "--scenario", "nosuch"], ["--scenario", "'nosuch'", "online-al, online-noal, oed, random, race"]),
+    "choice": (["run", "--scenario", "nosuch"], ["--scenario", "'nosuch'", "online-al", "online-noal", "race"]),
     "float": (["run", "--v-ref", "abc"], ["--v-ref", "'abc'", "not a number", "FLOAT"]),
     "optional int": (["run", "--steps", "x"], ["--steps", "'x'", "not a whole number"]),
     "int": (["serve", "--port", "x"], ["--port", "'x'", "not a whole number"]),
     "float of serve": (["serve", "--speed", "abc"], ["--speed", "'abc'", "not a number"]),
     "unknown option": (["run", "--nosuch"], ["--nosuch", "rhalc-viz run --help"]),
-    "other command's option": (["run", "--seeds", "3"], ["--seeds", "3", "did you mean --seed?"]),
-    "missing value": (["run", "--steps"], ["--steps", "missing value"]),
+    "other command's option": (["run", "--seeds", "3"], ["--seeds"]),
+    "missing value": (["run", "--steps"], ["--steps"]),
     "stray value": (["run", "--record", "3"], ["unrecognized", "3"]),
     "tuple of floats": (["reproduce", "--kappas", "a"], ["--kappas", "'a'", "FLOAT"]),
     "unknown command": (["nosuchcmd"], ["'nosuchcmd'", "serve, run, reproduce, sweep, bench, replay"]),
@@ -132,7 +133,8 @@ def test_help_is_tyros_and_exits_0(capsys):
         assert exit_.value.code == 0
         printed = capsys.readouterr()
         assert printed.out.startswith(needle) and printed.err == ""
-    assert "--v-ref FLOAT" in printed.out and "replay.npz" in printed.out.split("\n")[2]
+    head = " ".join(printed.out.split("\n")[:6])
+    assert "--v-ref" in printed.out and "FLOAT" in printed.out and "replay.npz" in head
 
 
 def test_a_box_of_another_shape_is_cut_to_its_message():
