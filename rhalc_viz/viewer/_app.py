@@ -135,8 +135,8 @@ class ViewerApp(ServedApp):
         self.panel: ControlPanel | None = None
         self.wait_for_browser = wait_for_browser
         self.started = threading.Event()
-        self._start_lock = threading.Lock()
         """Set once the loop runs: at `start`, or at the first tab's connection with `wait_for_browser`."""
+        self._start_lock = threading.Lock()
         self._stop = threading.Event()
         self._render_thread: threading.Thread | None = None
         self._rate: float | None = None

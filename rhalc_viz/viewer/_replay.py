@@ -15,6 +15,7 @@ import threading
 import time
 from typing import Sequence
 
+import numpy as np
 import viser
 
 from ..car import DT
@@ -104,6 +105,8 @@ class ReplayApp(ServedApp):
         """Cursor positions drawn so far."""
         self.drawn = -1
         """The step index the scene shows (-1 before the first frame)."""
+        self.car_xy = np.zeros(2)
+        """Where the (first run's) car is at the step drawn, for the cameras."""
         self.draw_seconds: list[float] = []
         """Wall-clock seconds of each scene update (for the per-move timing)."""
 
@@ -184,7 +187,6 @@ class ReplayApp(ServedApp):
                 scene.update(frame)
         self.panel.show(i, frames, not self.playing)
         self.car_xy = frames[0].state[:2]
-        """Where the (first run's) car is at the step drawn, for the cameras."""
         self.drawn = i
         self.frames += 1
         self.draw_seconds.append(time.perf_counter() - t0)

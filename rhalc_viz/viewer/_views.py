@@ -67,7 +67,8 @@ def status_table(snap: Snapshot, paused: bool, rate: float | None) -> str:
     tightening = None if plan is None or plan.tightening is None or not np.any(plan.tightening) else plan.tightening
     rows = [
         ("step", f"{snap.step} (t = {snap.time:.1f} s)" + ("  **paused**" if paused else "")),
-        ("phase", f"{snap.phase} on {where}, {snap.lap} lap{'' if snap.lap == 1 else 's'} done" + ("  (done)" if snap.done else "")),
+        ("phase", f"{snap.phase} on {where}, {snap.lap} lap{'' if snap.lap == 1 else 's'} done"
+                  + ("  (the run is over)" if snap.done else "")),
         ("gamma / learning", f"{settings.gamma:g} / {'on' if settings.learning else 'off'} ({settings.objective})"),
         ("kappa", f"{settings.kappa:g}" + ("" if tightening is None
                                        else f" (borders in by up to {np.max(tightening) * 100:.0f} cm)")),
