@@ -168,6 +168,7 @@ class ViewerApp(ServedApp):
             self.server.scene.set_up_direction("+z")
             self.scene = SceneLayers(self.server, self.snapshot().car)
             self.cameras = Cameras(self.server, lambda: self.scene.track_points, self.report_error)
+            self.cameras.start(self.snapshot().state[:2])
             self.scene.on_track_change = lambda position, look_at: self.cameras.track_changed()
             self.panel = ControlPanel(self)
             self.server.on_client_connect(self._on_connect)

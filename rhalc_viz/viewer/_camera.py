@@ -25,8 +25,9 @@ class Cameras:
     `points()` (the scene's track) after a click on "Whole track".
 
     `follow` runs on every tick of the render thread: it aims a new tab once its camera has
-    reported, and moves the following ones with the car. The initial camera (viser's, for every
-    tab) is left alone, since changing it resets every tab's view."""
+    reported, and moves the following ones with the car. The initial camera (viser's, the pose a
+    tab starts from and may return to while it loads) is set once, by `start`, to the car's view:
+    changing it later would reset every tab's view."""
 
     def __init__(self, server: viser.ViserServer, points, report_error) -> None:
         self.server = server
@@ -39,6 +40,18 @@ class Cameras:
         """Ids of the tabs showing the whole track; every other tab follows the car."""
         self._aimed: set[int] = set()
         """Ids of the tabs whose camera was aimed once."""
+
+    def start(self, car_xy: np.ndarray) -> None:
+        """Before any tab connects: the initial camera looks at the car as a following tab does (on
+        a canvas of 1280 x 800 until the tab's own size is known)."""
+        self.car_xy = np.array(car_xy, dtype=float)
+        position, look_at = geo.bounds_camera(self._car_box(), fov=np.radians(75.0), aspect=1.6,
+                                              panel_fraction=PANEL_PX / 1280)
+        self.server.initial_camera.look_at = look_at
+        self.server.initial_camera.position = position
+
+    def _car_box(self) -> np.ndarray:
+        return self.car_xy + FOLLOW_BOX / 2 * np.array([[-1.0, -1.0], [1.0, 1.0]])
 
     def add_buttons(self, gui: viser.GuiApi) -> viser.GuiButtonGroupHandle:
         """The "Camera" buttons: a click aims the clicking tab's camera."""
@@ -66,10 +79,7 @@ class Cameras:
         camera has reported."""
         camera = client.camera
         width, height, fov = camera.image_width, camera.image_height, camera.fov
-        if client.client_id in self._whole_track:
-            points = self.points()
-        else:
-            points = self.car_xy + FOLLOW_BOX / 2 * np.array([[-1.0, -1.0], [1.0, 1.0]])
+        points = self.points() if client.client_id in self._whole_track else self._car_box()
         position, look_at = geo.bounds_camera(points, fov=fov, aspect=width / max(height, 1),
                                               panel_fraction=min(0.5, PANEL_PX / max(width, 1)))
         with client.atomic():  # the tab applies both before it reports its camera again

@@ -148,6 +148,7 @@ class ReplayApp(ServedApp):
         try:
             self.scenes = build_scenes(self.server, self.replays)
             self.cameras = Cameras(self.server, lambda: self.scenes[0].track_points, self.report_error)
+            self.cameras.start(self.frames_at(0)[0].state[:2])
             self.scenes[0].on_track_change = lambda position, look_at: self.cameras.track_changed()
             self.panel = ReplayPanel(self)
             self.server.on_client_disconnect(self.cameras.on_disconnect)

@@ -59,7 +59,10 @@ def test_the_default_view_shows_the_car_at_least_30_px_long(track):
     centred = pixels - pixels.mean(axis=0)
     axis = np.linalg.svd(centred, full_matrices=False)[2][0]  # the car's longest direction on screen
     extent = np.ptp(centred @ axis)
+    print(f"the car is {extent:.0f} px long on {track}")
     assert extent >= 30, f"the car is {extent:.0f} px long on {track}"
+    row, col = pixels.mean(axis=0)  # in the middle of the canvas left of the 400 px panel
+    assert 0.3 * 800 < row < 0.7 * 800 and 0.25 * 880 < col < 0.75 * 880, (row, col)
 
 
 def test_the_app_waits_for_its_first_browser(tmp_path):
