@@ -89,10 +89,10 @@ def derivative(state: np.ndarray, u: np.ndarray, params: CarParams) -> np.ndarra
 def step(state: np.ndarray, u: np.ndarray, dt: float, params: CarParams, substeps: int = 4) -> np.ndarray:
     """Advance the car by dt with u held constant: classical RK4 over `substeps` equal substeps.
 
-    The same operations as RK4 on `derivative` (tests/test_car.py checks the bits), done per state
+    The same operations as RK4 on `derivative` (tests/test_car.py checks them), done per state
     component: one state is advanced in Python floats (`math`'s sin and cos, which give numpy's bits
-    here; the slip angle by numpy), ~10x faster than in numpy scalars; a batch of states (..., 4)
-    in arrays."""
+    here but may differ in the last bit on other releases; the slip angle by numpy), ~10x faster
+    than in numpy scalars; a batch of states (..., 4) in arrays."""
     if substeps < 1:
         raise ValueError(f"substeps must be >= 1, got {substeps}")
     state, u = np.asarray(state, dtype=float), np.asarray(u, dtype=float)

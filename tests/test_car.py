@@ -1,3 +1,4 @@
+import functools
 import numpy as np
 import pytest
 
@@ -83,9 +84,12 @@ def test_the_pilots_float_rk4_step_is_the_cars_step(rng):
                                    rtol=0, atol=1e-12)
 
 
-def test_step_is_rk4_on_the_derivative_to_the_bit(rng):
-    """`step` works per component for speed; it must be the classic RK4 on `derivative`, operation for
-    operation, for one state and for a batch."""
+def test_step_is_rk4_on_the_derivative(rng):
+    """`step` works per component for speed; it must be the classic RK4 on `derivative`, for one state
+    and for a batch. Here it gives the same bits, but not on every release: numpy 1.24's array sin and
+    cos differ from `math`'s in the last bit. So to 1e-14, where any other integrator of DT = 0.2 s is
+    off by more than 1e-6."""
+    same = functools.partial(np.testing.assert_allclose, rtol=1e-14, atol=1e-14)
 
     def rk4(state, u, dt, substeps):
         s, h = np.array(state, dtype=float), dt / substeps
@@ -101,5 +105,5 @@ def test_step_is_rk4_on_the_derivative_to_the_bit(rng):
     inputs = rng.uniform(P.u_min, P.u_max, size=(200, 2))
     for substeps in (1, 4):
         for s, u in zip(states, inputs):
-            np.testing.assert_array_equal(step(s, u, 0.2, P, substeps), rk4(s, u, 0.2, substeps))
-        np.testing.assert_array_equal(step(states, inputs, 0.2, P, substeps), rk4(states, inputs, 0.2, substeps))
+            same(step(s, u, 0.2, P, substeps), rk4(s, u, 0.2, substeps))
+        same(step(states, inputs, 0.2, P, substeps), rk4(states, inputs, 0.2, substeps))
