@@ -42,27 +42,34 @@ def _car_pixels(page, app, scene) -> np.ndarray:
 
 @pytest.mark.parametrize("track", ["upenn", "ucb"])
 def test_the_default_view_shows_the_car_at_least_30_px_long(track):
-    """1280 x 800 as a laptop shows it; measured along the car's longest axis (its true 0.4 m)."""
+    """1280 x 800 as a laptop shows it; measured along the car's longest axis (its true 0.4 m). The
+    car is in the middle of the free canvas, clear of viser's notices."""
     need_browser()
     with ViewerApp(SimConfig(scenario="online-al", track=track), port=0) as a:
         a.loop.pause()
         with open_page(a.url, width=1280, height=800) as p:
-            close_notifications(p)
             wait_for(lambda: a.frames > 0 and len(a.server.get_clients()) == 1, what="the page")
             for _ in range(10):  # the mesh loads in the page after the panel
                 pixels, picture = _car_pixels(p, a, a.scene)
                 if len(pixels) > 20:
                     break
+            # viser's notices (software WebGL in headless Chromium) sit at the top left, clear of the car
+            notices = [n.bounding_box() for n in p.locator(".mantine-Notification-root").all()]
+            close_notifications(p)
             ARTIFACTS.mkdir(exist_ok=True)
             Image.fromarray(picture.astype(np.uint8)).save(ARTIFACTS / f"default-view-{track}.png")
     assert len(pixels) > 20, "the car is not on the screenshot"
     centred = pixels - pixels.mean(axis=0)
     axis = np.linalg.svd(centred, full_matrices=False)[2][0]  # the car's longest direction on screen
     extent = np.ptp(centred @ axis)
-    print(f"the car is {extent:.0f} px long on {track}")
     assert extent >= 30, f"the car is {extent:.0f} px long on {track}"
     row, col = pixels.mean(axis=0)  # in the middle of the canvas left of the 400 px panel
     assert 0.3 * 800 < row < 0.7 * 800 and 0.25 * 880 < col < 0.75 * 880, (row, col)
+    (top, left), (bottom, right) = pixels.min(axis=0), pixels.max(axis=0)
+    for box in filter(None, notices):
+        clear = box["y"] + box["height"] < top or box["x"] + box["width"] < left or box["x"] > right \
+            or box["y"] > bottom
+        assert clear, f"a notice {box} covers the car {(top, left, bottom, right)}"
 
 
 def test_the_app_waits_for_its_first_browser(tmp_path):
