@@ -95,11 +95,11 @@ PORT="$("$VENV/bin/python" -c 'import socket; s = socket.socket(); s.bind(("127.
 "$VENV/bin/rhalc-viz" serve --port "$PORT" --track ucb >"$WORK/serve.log" 2>&1 &
 SERVER_PID=$!
 for _ in $(seq 600); do
-    grep -q "running at" "$WORK/serve.log" && break
+    grep -q "RHALC viewer at" "$WORK/serve.log" && break
     kill -0 "$SERVER_PID" 2>/dev/null || fail "rhalc-viz serve exited before it was ready"
     sleep 0.1
 done
-grep -q "running at" "$WORK/serve.log" || fail "rhalc-viz serve was not ready within 60 s"
+grep -q "RHALC viewer at" "$WORK/serve.log" || fail "rhalc-viz serve was not ready within 60 s"
 timeout 120 "$TEST_PY" - "http://127.0.0.1:$PORT" <<'PY' || fail "the app's first frame did not show"
 import sys
 
@@ -111,4 +111,5 @@ with open_page(sys.argv[1], timeout_s=60) as page:
     print(f"wheel_smoke: first frame of {sys.argv[1]} after {page.first_frame_s:.1f} s")
 PY
 kill -0 "$SERVER_PID" 2>/dev/null || fail "rhalc-viz serve died while the page was open"
+grep -q "a browser connected; the run starts" "$WORK/serve.log" || fail "the run did not start when the page opened"
 say "all checks passed"
