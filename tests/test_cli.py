@@ -52,15 +52,6 @@ BAD = {
 }
 
 
-@pytest.mark.parametrize("argv, needles", BAD.values(), ids=BAD.keys())
-def test_a_bad_option_is_one_line_and_exit_2(tmp_path, capsys, argv, needles):
-    out = tmp_path / "out"
-    line = _one_error_line(capsys, _with_out(argv, out))
-    for needle in needles:
-        assert needle in line, line
-    assert not out.exists()
-
-
 # The README's commands with a bad value: one line already; kept so that they stay one line.
 README = {
     "track name": (["run", "--track", "nosuch"], ["'nosuch'", "ucb, upenn"]),
@@ -72,8 +63,8 @@ README = {
 }
 
 
-@pytest.mark.parametrize("argv, needles", README.values(), ids=README.keys())
-def test_the_readmes_commands_with_a_bad_value_are_one_line(tmp_path, capsys, argv, needles):
+@pytest.mark.parametrize("argv, needles", [*BAD.values(), *README.values()], ids=[*BAD, *(f"README {k}" for k in README)])
+def test_a_bad_option_is_one_line_and_exit_2(tmp_path, capsys, argv, needles):
     out = tmp_path / "out"
     line = _one_error_line(capsys, _with_out(argv, out))
     for needle in needles:
