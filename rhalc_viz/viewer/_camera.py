@@ -78,10 +78,9 @@ class Cameras:
         """Aim at the whole track or at the car, as the tab chose; AssertionError before the tab's
         camera has reported."""
         camera = client.camera
-        width, height, fov = camera.image_width, camera.image_height, camera.fov
+        fov, aspect, panel = _canvas(camera)
         points = self.points() if client.client_id in self._whole_track else self._car_box()
-        position, look_at = geo.bounds_camera(points, fov=fov, aspect=width / max(height, 1),
-                                              panel_fraction=min(0.5, PANEL_PX / max(width, 1)))
+        position, look_at = geo.bounds_camera(points, fov=fov, aspect=aspect, panel_fraction=panel)
         with client.atomic():  # the tab applies both before it reports its camera again
             camera.position = position  # moves look_at along with it, so set look_at second
             camera.look_at = look_at
@@ -108,10 +107,8 @@ class Cameras:
     def _move_with_the_car(self, client: viser.ClientHandle) -> None:
         camera = client.camera
         position, look_at = camera.position, camera.look_at
-        width, height, fov = camera.image_width, camera.image_height, camera.fov
         offset = position - look_at
-        target = followed_look_at(self.car_xy, offset, fov, width / max(height, 1),
-                                  min(0.5, PANEL_PX / max(width, 1)))
+        target = followed_look_at(self.car_xy, offset, *_canvas(camera))
         if not np.allclose(target, look_at, atol=1e-3):
             with client.atomic():
                 camera.position = target + offset  # look_at moves along, onto the target
@@ -119,6 +116,13 @@ class Cameras:
     def track_changed(self) -> None:
         """A new track is drawn: the tabs showing the whole track are aimed at it."""
         self._aimed -= self._whole_track
+
+
+def _canvas(camera: viser.CameraHandle) -> tuple[float, float, float]:
+    """(vertical fov, width / height, the panel's share of the width) of a tab's canvas;
+    AssertionError before the tab's camera has reported."""
+    width, height = camera.image_width, camera.image_height
+    return camera.fov, width / max(height, 1), min(0.5, PANEL_PX / max(width, 1))
 
 
 def followed_look_at(car_xy: np.ndarray, offset: np.ndarray, fov: float, aspect: float,
