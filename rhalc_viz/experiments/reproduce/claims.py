@@ -44,15 +44,16 @@ def _race_claims(races: dict) -> dict:
         out[f"b_{label}_finish"] = {
             "claim": f"{label} models finish every race lap without crashing",
             "holds": c.runs > 0 and c.completed == c.runs,
-            "evidence": f"{c.completed}/{c.runs} laps completed, {c.crashed} crashed, {c.unfinished} not finished (time-out)",
+            "evidence": (f"{c.completed}/{c.runs} laps completed, {c.crashed} crashed, "
+                         f"{c.unfinished} given up (stalled or at the time limit)"),
         }
     for worse, better in (("RE", "OE"), ("non-AL", "AL")):
         w, b = _Laps.of(races[worse]), _Laps.of(races[better])
         out[f"b_{worse.replace('-', '')}_crash_more"] = {
             "claim": f"{worse} models crash more often in the race laps than {better}",
             "holds": w.crashed > b.crashed,
-            "evidence": (f"crashed laps {worse} {w.crashed}/{w.runs} vs {better} {b.crashed}/{b.runs}; laps not finished "
-                         f"without a crash (time-out): {worse} {w.unfinished}, {better} {b.unfinished}"),
+            "evidence": (f"crashed laps {worse} {w.crashed}/{w.runs} vs {better} {b.crashed}/{b.runs}; laps given up "
+                         f"without a crash (stalled or at the time limit): {worse} {w.unfinished}, {better} {b.unfinished}"),
         }
     return out
 

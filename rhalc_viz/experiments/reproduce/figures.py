@@ -50,7 +50,7 @@ def _panel(ax, rows: list[dict] | None, track_name: str, title: str, colour_by_p
                                      [r["crashed"] == "True" for r in rows])  # csv's text of a bool
     path.plot(ax, colour_by_phase)
     if stalled:
-        ax.plot(path.x[-1], path.y[-1], "s", color="#ff7f0e", ms=8, mfc="none", mew=2, label="end (lap not finished)")
+        ax.plot(path.x[-1], path.y[-1], "s", color="#ff7f0e", ms=8, mfc="none", mew=2, label="end (lap given up)")
     ax.plot([], [], color="#bbbbbb", ls="--", lw=0.8, label="reference (centre line)")
     ax.legend(loc="best", fontsize=7)
 

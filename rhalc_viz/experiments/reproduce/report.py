@@ -104,7 +104,7 @@ def _races_section(t: dict) -> list[str]:
     L: list[str] = []
     add = L.append
     add("## Race laps\n")
-    add("| model | track | completed | crashed | not finished (time-out) | runs |")
+    add("| model | track | completed | crashed | given up (stalled or at the time limit) | runs |")
     add("|---|---|---|---|---|---|")
     for label, tracks in t["races"].items():
         for track, r in tracks.items():
