@@ -404,8 +404,9 @@ class ControlPanel:
         if idle("reset", self.scenario, self.track):
             if self.scenario.value != snap.config.scenario:
                 self._set(self.scenario, snap.config.scenario)
-            if snap.track is not None and self.track.value != self.track_shown(snap.track):
-                self._set(self.track, self.track_shown(snap.track))
+            shown = None if snap.track is None else self.track_shown(snap.track)
+            if shown is not None and self.track.value != shown:
+                self._set(self.track, shown)
         label = speed_label(self.app.loop.speed)
         if label in self.speed.options and self.speed.value != label and self.speed.update_timestamp < quiet:
             self._set(self.speed, label)
