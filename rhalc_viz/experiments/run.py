@@ -142,14 +142,9 @@ class TrajectoryPath:
 
 def plot_trajectory(sim: Simulation, path: Path) -> None:
     """The paper-style picture: one panel per track (or free area), path coloured by phase."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     records = sim.records
     tracks = list(dict.fromkeys(r.track for r in records)) or ["free-area"]
-    fig, axes = plt.subplots(1, len(tracks), figsize=(5.5 * len(tracks), 5.2), squeeze=False)
+    fig, axes = figure(1, len(tracks), figsize=(5.5 * len(tracks), 5.2))
     for ax, name in zip(axes[0], tracks):
         track = sim.track_named(name) if name != "free-area" else None
         draw_track(ax, track)
@@ -166,13 +161,19 @@ def plot_trajectory(sim: Simulation, path: Path) -> None:
     save_figure(fig, path)
 
 
-def save_figure(fig, path: Path) -> None:
-    """Write `fig` as a PNG (110 dpi) atomically and close it."""
-    import matplotlib.pyplot as plt
+def figure(rows: int, cols: int, **kw):
+    """A matplotlib figure and its grid of axes (always 2-D), made without pyplot: no backend is
+    chosen for the caller's process and nothing is left open."""
+    from matplotlib.figure import Figure
 
+    fig = Figure(**kw)
+    return fig, fig.subplots(rows, cols, squeeze=False)
+
+
+def save_figure(fig, path: Path) -> None:
+    """Write `fig` as a PNG (110 dpi) atomically."""
     with atomic_write(path, "wb") as f:
         fig.savefig(f, format="png", dpi=110)
-    plt.close(fig)
 
 
 def draw_track(ax, track) -> None:

@@ -23,11 +23,16 @@ def table_text(text) -> str:
     return str(text).replace("|", "\\|").replace("\n", " ")
 
 
+def markdown_table(head: str, rows) -> list[str]:
+    """A markdown table: `head` is the header's cells joined by ' | ', `rows` lists of cells."""
+    return [f"| {head} |", "|" + "---|" * (head.count(" | ") + 1), *(f"| {' | '.join(map(str, r))} |" for r in rows)]
+
+
 def missing_section(missing: list[dict], heading: str = "## Missing runs") -> list[str]:
     """The runs without metrics (`StudyRuns.missing`: cell, seed, reason) as markdown lines."""
     if not missing:
         return [f"{heading}\n", "None: every run finished.", ""]
-    rows = [f"{heading}\n", "| run | seed | reason |", "|---|---|---|"]
-    rows += [f"| {table_text(m['cell'])} | {m['seed']} | {table_text(m['reason'])} |" for m in missing]
-    return rows + ["", "Means and intervals are over the runs that finished; rerun the same command to redo the "
-                       "missing ones.", ""]
+    rows = markdown_table("run | seed | reason", ([table_text(m["cell"]), m["seed"], table_text(m["reason"])]
+                                                   for m in missing))
+    return [f"{heading}\n", *rows, "", "Means and intervals are over the runs that finished; rerun the same "
+            "command to redo the missing ones.", ""]

@@ -7,7 +7,40 @@ import numpy as np
 import pytest
 
 from rhalc_viz.control import DEFAULT_KAPPA, Controller, ControllerConfig
-from rhalc_viz.experiments import bench as _bench
+from rhalc_viz.experiments.bench.ipopt import IpoptPeer, casadi_available
+from rhalc_viz.experiments.bench.problems import (
+    MODES,
+    OED_STEPS,
+    ONLINE_STEPS,
+    RUN_ROWS,
+    ModelCache,
+    capture_run,
+    capture_scenario,
+    sample_problems,
+)
+from rhalc_viz.experiments.bench.report import (
+    TARGETS,
+    evaluate_target,
+    format_growth,
+    format_table,
+    format_target,
+    growth_exponent,
+    growth_fits,
+)
+from rhalc_viz.experiments.bench.solves import (
+    H_SIZES,
+    KAPPA_SOLVER,
+    N_SIZES,
+    ROW_KEYS,
+    SCP_SOLVERS,
+    BenchSettings,
+    bench_rows,
+    merit_at,
+    prepared_starts,
+    row_groups,
+    solvers_for,
+    time_ipopt,
+)
 from rhalc_viz.sim.config import SimConfig
 
 
@@ -16,16 +49,15 @@ def problems():
     """One problem per mode from short closed-loop runs (N = 25 models need >= 25 rows)."""
     rng = np.random.default_rng(0)
     out = {}
-    run = _bench.capture_run("online-al", 0, steps=2, racing_steps=2)
-    assert run.source == "online-al/seed0"
+    calls = capture_run("online-al", 0, steps=2, racing_steps=2)
+    assert {c.source for c in calls} == {"online-al/seed0"}
     # 50 initial points + one row per learning step, none pruned: RUN_ROWS - 50 steps give RUN_ROWS rows
-    assert len(run.data) == 52
-    racing = [c for c in run.calls if c.phase == "racing"]
+    assert all(len(c.data) == 52 for c in calls)
+    racing = [c for c in calls if c.phase == "racing"]
     assert len(racing) == 2 and racing[0].previous is None  # a fresh lap from the start line
-    out["rhalc"] = _bench.sample_problems(run, "rhalc", 1, rng)
-    out["tracking"] = _bench.sample_problems(run, "tracking", 1, rng)
-    run = _bench.capture_run("oed", 0, steps=2)
-    out["oed"] = _bench.sample_problems(run, "oed", 1, rng)
+    out["rhalc"] = sample_problems(calls, "rhalc", 1, rng)
+    out["tracking"] = sample_problems(calls, "tracking", 1, rng)
+    out["oed"] = sample_problems(capture_run("oed", 0, steps=2), "oed", 1, rng)
     return out
 
 
@@ -37,27 +69,27 @@ def test_problems_are_real_controller_calls(problems):
         assert (p.track is None) == (mode == "oed")
         rows = p.data_rows(25)
         assert rows.stop - rows.start == 25 and rows.stop <= len(p.data)
-        for H in _bench.H_SIZES:
+        for H in H_SIZES:
             U = p.warm_start(H)
             assert U is None or U.shape == (H, 2)
 
 
 def test_the_capture_reaches_the_max_data_bound():
-    assert _bench.RUN_ROWS == SimConfig().max_data == max(_bench.N_SIZES)
-    assert _bench.H_SIZES == (5, 10, 20, 30)
-    for name, steps in (("online-al", _bench.ONLINE_STEPS), ("oed", _bench.OED_STEPS)):
-        sc = _bench.capture_scenario(name, steps)
+    assert RUN_ROWS == SimConfig().max_data == max(N_SIZES)
+    assert H_SIZES == (5, 10, 20, 30)
+    for name, steps in (("online-al", ONLINE_STEPS), ("oed", OED_STEPS)):
+        sc = capture_scenario(name, steps)
         initial = sum(p.steps for p in sc.phases if p.name == "initial")
         learning = [p for p in sc.phases if p.name == "learning"]
-        assert [p.steps for p in learning] == [steps] and initial + steps == _bench.RUN_ROWS
+        assert [p.steps for p in learning] == [steps] and initial + steps == RUN_ROWS
         assert all(p.fresh_start for p in sc.phases if p.name == "racing")
     # pruning starts past 110 % of max_data, so the run's rows stay in collection order
-    assert _bench.RUN_ROWS <= 1.1 * SimConfig().max_data
+    assert RUN_ROWS <= 1.1 * SimConfig().max_data
 
 
 def test_solvers_change_only_what_they_name():
     base = ControllerConfig(mode="rhalc", kappa=0.0)
-    by_name = {s.name: s for s in _bench.SCP_SOLVERS}
+    by_name = {s.name: s for s in SCP_SOLVERS}
     assert set(by_name) >= {"native", "native-linear", "native-rt1", "native-rt3", "cvxpy"}
     assert by_name["native"].config(base) == base and by_name["cvxpy"].backend == "cvxpy"
     assert by_name["native-linear"].config(base) == dataclasses.replace(
@@ -67,25 +99,25 @@ def test_solvers_change_only_what_they_name():
         assert by_name[f"native-rt{k}"].config(base) == dataclasses.replace(base, max_iterations=k)
     assert not base.scp.second_order and by_name["native-soc"].config(base) == dataclasses.replace(
         base, scp=dataclasses.replace(base.scp, second_order=True))
-    oed = {s.name for s in _bench.solvers_for("oed")}
-    assert _bench.KAPPA_SOLVER not in oed and (DEFAULT_KAPPA == 0 or _bench.KAPPA_SOLVER in
-                                               {s.name for s in _bench.solvers_for("rhalc")})
+    oed = {s.name for s in solvers_for("oed")}
+    assert KAPPA_SOLVER not in oed and KAPPA_SOLVER in {s.name for s in solvers_for("rhalc")}
 
 
 def test_rows_have_the_documented_keys(problems):
-    with_casadi = _bench.casadi_available()
-    settings = _bench.BenchSettings(seeds=(0,), per_seed=1, configs=((5, 25),), ipopt_configs=((5, 25),))
-    rows = _bench.bench_rows(problems, settings, with_casadi).rows
-    expected = {(m, s) for m in _bench.MODES for s in _bench.solver_names(m, with_casadi)}
-    assert {(r["mode"], r["backend"]) for r in rows} == expected
-    assert sum(r["problems"] for r in rows) == _bench.count_solves(problems, settings, with_casadi)
+    with_casadi = casadi_available()
+    settings = BenchSettings(seeds=(0,), per_seed=1, configs=((5, 25),), ipopt_configs=((5, 25),))
+    rows = bench_rows(problems, settings, with_casadi).rows
+    groups = row_groups(problems, settings, with_casadi)
+    assert {g.mode for g in groups} == set(MODES) and all(("ipopt" in g.solvers) == with_casadi for g in groups)
+    assert {(r["mode"], r["backend"]) for r in rows} == {(g.mode, s) for g in groups for s in g.solvers}
+    assert sum(r["problems"] for r in rows) == sum(g.solves for g in groups)
     for r in rows:
-        if r["backend"] == _bench.KAPPA_SOLVER:
+        if r["backend"] == KAPPA_SOLVER:
             assert r["kappa"] == DEFAULT_KAPPA and r["time_ratio_vs_native"] > 0
         if r["backend"].startswith("native-rt"):  # real-time mode: at most K iterations
             assert r["iterations_median"] <= int(r["backend"][len("native-rt"):])
     for r in rows:
-        assert set(_bench.ROW_KEYS) <= set(r)
+        assert set(ROW_KEYS) <= set(r)
         assert r["H"] == 5 and r["N"] == 25 and r["problems"] == 1
         assert isinstance(r["mode"], str) and isinstance(r["backend"], str)
         for key in ("step_ms_median", "step_ms_p90", "step_cpu_ms_median", "iterations_median"):
@@ -102,22 +134,22 @@ def test_rows_have_the_documented_keys(problems):
         if r["backend"] == "cvxpy":  # the same QPs; accept/reject decisions may still part the paths a little
             assert r["merit_vs_native_max"] < 1e-2
     if with_casadi:  # the ipopt row carries the native default's gap
-        for m in _bench.MODES:
+        for m in MODES:
             gaps = {r["backend"]: r["objective_gap_median"] for r in rows if r["mode"] == m}
             assert gaps["ipopt"] == pytest.approx(gaps["native"])
-    table = _bench.format_table(rows)
+    table = format_table(rows)
     assert len(table.splitlines()) == len(rows) + 2
-    assert sum(line.startswith("target ") for line in _bench.summarize(rows)) == len(_bench.TARGETS)
+    assert all(format_target(t, evaluate_target(t, rows)).startswith(f"target {t.label}: ") for t in TARGETS)
 
 
 def test_growth_exponent_recovers_a_power_law():
     rng = np.random.default_rng(3)
     x = np.array([25, 50, 75, 150, 300])
-    assert _bench.growth_exponent(x, 3.0 * x**1.7) == pytest.approx(1.7, abs=1e-12)
+    assert growth_exponent(x, 3.0 * x**1.7) == pytest.approx(1.7, abs=1e-12)
     noisy = 0.2 * x**0.5 * np.exp(rng.normal(0, 0.05, x.size))
-    assert abs(_bench.growth_exponent(x, noisy) - 0.5) < 0.1
+    assert abs(growth_exponent(x, noisy) - 0.5) < 0.1
     with pytest.raises(ValueError):
-        _bench.growth_exponent([75, 75], [1.0, 2.0])
+        growth_exponent([75, 75], [1.0, 2.0])
 
 
 def _row(mode, backend, H, N, ms, **extra):
@@ -129,12 +161,12 @@ def test_growth_fits_use_each_axis_of_the_rows():
     rows = [_row("rhalc", "native", 5, n, 0.1 * n**0.8) for n in (25, 50, 75, 150, 300)]
     rows += [_row("rhalc", "native", h, 75, 0.1 * 75**0.8 * (h / 5) ** 2.0) for h in (10, 20, 30)]
     rows += [_row("oed", "ipopt", 5, 25, 40.0)]  # one point: no fit
-    fits = {(f.mode, f.backend, f.axis): f for f in _bench.growth_fits(rows, H=5, N=75)}
+    fits = {(f["mode"], f["backend"], f["axis"]): f for f in growth_fits(rows, H=5, N=75)}
     assert set(fits) == {("rhalc", "native", "N"), ("rhalc", "native", "H")}
-    assert fits["rhalc", "native", "N"].exponent == pytest.approx(0.8)
-    assert fits["rhalc", "native", "H"].exponent == pytest.approx(2.0)
-    assert [x for x, _ in fits["rhalc", "native", "H"].points] == [5, 10, 20, 30]
-    text = _bench.format_growth(list(fits.values()))
+    assert fits["rhalc", "native", "N"]["exponent"] == pytest.approx(0.8)
+    assert fits["rhalc", "native", "H"]["exponent"] == pytest.approx(2.0)
+    assert [x for x, _ in fits["rhalc", "native", "H"]["points"]] == [5, 10, 20, 30]
+    text = format_growth(list(fits.values()), H=5, N=75)
     assert "0.80" in text and "2.00" in text
 
 
@@ -145,32 +177,29 @@ def test_targets_report_pass_miss_and_margin():
     rows += [_row("rhalc", "ipopt", 5, 25, 80.0, objective_gap_median=-0.002, time_ratio_vs_native=19.0),
              _row("rhalc", "ipopt", 10, 75, 900.0, objective_gap_median=0.004, time_ratio_vs_native=30.0),
              _row("rhalc", "ipopt", 30, 75, 9e4, objective_gap_median=0.5, time_ratio_vs_native=50.0)]
-    res = {r.target.label: r for r in _bench.evaluate_targets(rows)}
+    res = {t.label: evaluate_target(t, rows) for t in TARGETS}
     median5 = next(r for label, r in res.items() if label.startswith("native median <= 2"))
-    assert median5.passed is False and median5.where == "rhalc H=5 N=150"
-    assert median5.margin == pytest.approx(-0.5) and median5.missing_modes == ("tracking",)
+    assert median5["passed"] is False and median5["where"] == "rhalc H=5 N=150"
+    assert median5["margin"] == pytest.approx(-0.5) and median5["missing_modes"] == ["tracking"]
     p90 = next(r for label, r in res.items() if label.startswith("native p90"))
-    assert p90.passed is True and p90.margin == pytest.approx(4.0 - 3.75)
+    assert p90["passed"] is True and p90["margin"] == pytest.approx(4.0 - 3.75)
     gap = next(r for label, r in res.items() if label.startswith("SCP (native) objective"))
-    assert gap.passed is True and gap.rows == 2 and gap.worst == pytest.approx(0.004)  # H = 30 not judged
+    assert gap["passed"] is True and gap["rows"] == 2 and gap["worst"] == pytest.approx(0.004)  # H = 30 not judged
     faster = next(r for label, r in res.items() if label.startswith("native >= 20x"))
-    assert faster.passed is False and faster.margin == pytest.approx(-1.0) and faster.where == "rhalc H=5 N=25"
+    assert faster["passed"] is False and faster["margin"] == pytest.approx(-1.0) and faster["where"] == "rhalc H=5 N=25"
     h20 = next(r for label, r in res.items() if "H=20" in label)
-    assert h20.passed is None and h20.rows == 0
-    lines = [_bench.report.format_target(r) for r in res.values()]
+    assert h20["passed"] is None and h20["rows"] == 0
+    lines = [format_target(t, res[t.label]) for t in TARGETS]
     assert any("MISS" in l and "missed by 0.5 ms" in l for l in lines)
     assert any("no rows" in l for l in lines)
 
 
 def test_quick_settings_skip_the_largest_ipopt_problems():
-    quick, full = _bench.BenchSettings.quick_settings(), _bench.BenchSettings()
+    quick, full = BenchSettings.quick_settings(), BenchSettings()
     assert set(quick.configs) == set(full.configs)
     assert (5, 300) in full.configs and (30, 75) in full.configs and (5, 300) not in quick.ipopt_configs
     assert all(H < 30 for H, _ in quick.ipopt_configs)
-    lines = _bench.ipopt_coverage(quick, True)
-    assert "H=5 N=300" in lines[0] and "H=30 N=75" in lines[0]
-    assert _bench.ipopt_coverage(full, True)[0].startswith("IPOPT: capped")
-    assert _bench.ipopt_coverage(full, False) == ["IPOPT: skipped everywhere (casadi not installed)"]
+    assert set(full.ipopt_configs) == set(full.configs) and full.ipopt_max_problems[30] < full.problems_per_row
 
 
 @pytest.mark.parametrize("mode", ["rhalc", "oed"])
@@ -178,22 +207,22 @@ def test_ipopt_peer_solves_the_controllers_problem(problems, mode):
     pytest.importorskip("casadi")
     (p,) = problems[mode]
     ctrl = Controller("native")
-    models = _bench.ModelCache().get(p, 25)
-    prepared = _bench.prepared_starts(ctrl.car, p, models, 5)
-    config, start = prepared.config, prepared.starts[0]
-    peer = _bench.IpoptPeer(mode, 5, 25, start.rows.e.size)
-    out = peer.solve(p.state, models, config, prepared.problem.reference, start, ctrl.car)
+    models = ModelCache().get(p, 25)
+    step, starts = prepared_starts(ctrl, p, models, 5)
+    start = starts[0]
+    peer = IpoptPeer(mode, 5, 25, start.rows.e.size)
+    out = peer.solve(step, start, ctrl.car)
     U = out.inputs
     assert U.shape == (5, 2) and np.all(np.isfinite(U))
     assert np.all(U >= ctrl.car.u_min - 1e-12) and np.all(U <= ctrl.car.u_max + 1e-12)
-    merit = _bench.merit_at(ctrl, U, prepared, start)
+    merit = merit_at(ctrl, step, U, start)
     # the CasADi problem is the controller's: IPOPT's objective is our merit at its inputs
     assert abs(out.objective - merit) <= 1e-5 * max(1.0, abs(merit)) + 1e-3
     assert merit <= start.rollout.merit + 1e-6 * max(1.0, abs(start.rollout.merit))
     # the SCP's merit is phi with the rows of its start; IPOPT from the same starts is close
-    plan = _bench.time_scp(ctrl, p, models, 5).plan
-    if len(prepared.starts) == 1:
-        assert _bench.merit_at(ctrl, plan.inputs, prepared, start) == pytest.approx(
-            plan.merit, rel=1e-9, abs=1e-9)
-    best = _bench.time_ipopt(lambda *key: peer, ctrl.car, p, models, 5)
-    assert abs(best.merit - plan.merit) <= 0.5 * max(1.0, abs(plan.merit))
+    args = p.plan_args(5)
+    plan = ctrl.plan(p.state, models, args.config, **args.kwargs)
+    if len(starts) == 1:
+        assert merit_at(ctrl, step, plan.inputs, start) == pytest.approx(plan.merit, rel=1e-9, abs=1e-9)
+    best = time_ipopt(lambda *key: peer, ctrl.car, p, models, 5)
+    assert abs(best.phi - plan.merit) <= 0.5 * max(1.0, abs(plan.merit))

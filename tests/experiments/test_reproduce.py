@@ -11,7 +11,9 @@ from pathlib import Path
 import pytest
 
 from rhalc_viz.control import DEFAULT_KAPPA
-from rhalc_viz.experiments import reproduce as R
+from rhalc_viz.experiments.reproduce import reproduce
+from rhalc_viz.experiments.reproduce.study import reproduce_study
+from rhalc_viz.experiments.stats import GPS, fresh_fit_block, t_interval
 from rhalc_viz.files import write_json
 
 T_975_DF2 = 4.302652729911275
@@ -19,6 +21,8 @@ T_975_DF2 = 4.302652729911275
 
 BASE = {"oed": 1.0, "random": 2.0, "online-al": 1.5, "online-noal": 3.0}
 ABL = {"logdet": 0.0, "marginal": 0.5, "variance": 0.7, "none": 1.5}
+VARIANTS = reproduce_study(1).preset
+"""The runs of each seed with the default kappas."""
 
 
 def _rmse(config, gp_index: int) -> float:
@@ -70,13 +74,13 @@ def fake_run(config, out: Path) -> None:
     metrics = {
         "scenario": config.scenario, "seed": config.seed, "objective": config.objective, "n_data": 75,
         "kappa": config.kappa, "track": config.track, "gp_inputs": config.gp_inputs,
-        "model_quality": {gp: {"rmse": _rmse(config, i), "mae": 10 * _rmse(config, i)} for i, gp in enumerate(R.GPS)},
+        "model_quality": {gp: {"rmse": _rmse(config, i), "mae": 10 * _rmse(config, i)} for i, gp in enumerate(GPS)},
         "races": races, "scp": scp, "learning_crashes": crashes, "safety": safety,
         "faults": {"fallbacks": 0, "fit_failures": 0, "condition_failures": 0, "callback_errors": 0},
     }
     cov = {"n": 10, "inside": {"1": 5 + config.seed, "2": 9, "3": 10}, "expected": {"1": 0.68, "2": 0.95, "3": 1.0},
            "coverage": {"1": (5 + config.seed) / 10, "2": 0.9, "3": 1.0}, "mean_sq": 1.0}
-    metrics["calibration"] = {p: {"one_step": {gp: cov for gp in R.GPS}, "horizon": {"1": cov}} for p in phases}
+    metrics["calibration"] = {p: {"one_step": {gp: cov for gp in GPS}, "horizon": {"1": cov}} for p in phases}
     track_rows = []
     tracks = [("free-area", "learning")] + [(t, "racing") for t in ("ucb", "upenn")] if offline else \
         [("upenn", "learning"), ("upenn", "racing"), ("ucb", "test")]
@@ -106,17 +110,17 @@ def env(tmp_path, monkeypatch):
 def _go(out: Path, seeds: int = 3, jobs: int = 2, **kw) -> dict:
     kw.setdefault("mp_context", "fork")
     kw.setdefault("figures", False)
-    return R.reproduce(seeds, jobs, out, run_fn=fake_run, **kw)
+    return reproduce(seeds, jobs, out, run_fn=fake_run, **kw)
 
 
 def test_t_interval_on_known_numbers():
-    s = R.t_interval([1.0, 2.0, 3.0])
+    s = t_interval([1.0, 2.0, 3.0])
     half = T_975_DF2 * 1.0 / math.sqrt(3)  # sd of 1, 2, 3 is 1
     assert s["mean"] == pytest.approx(2.0)
     assert s["lo"] == pytest.approx(2.0 - half, rel=1e-9)
     assert s["hi"] == pytest.approx(2.0 + half, rel=1e-9)
-    assert R.t_interval([None, 5.0]) == {"mean": 5.0, "lo": None, "hi": None}
-    assert R.t_interval([]) == {"mean": None, "lo": None, "hi": None}
+    assert t_interval([None, 5.0]) == {"mean": 5.0, "lo": None, "hi": None}
+    assert t_interval([]) == {"mean": None, "lo": None, "hi": None}
 
 
 def test_schema_statistics_and_claims(env):
@@ -174,19 +178,19 @@ def test_schema_statistics_and_claims(env):
     md = (out / "table.md").read_text()
     assert "t-interval" in md and "| OE | paper | 0.050 | 0.151 |" in md
     assert ("does not hold" in md) == (not all(claim["holds"] for claim in c.values()))
-    assert len(_calls(env)) == 3 * len(R.VARIANTS)
+    assert len(_calls(env)) == 3 * len(VARIANTS)
 
 
 def test_fresh_fit_block_compares_in_loop_with_fresh_models():
     from rhalc_viz.sim.metrics import ModelError
 
     def quality(rmse):
-        return {gp: ModelError(rmse, rmse) for gp in R.GPS}
+        return {gp: ModelError(rmse, rmse) for gp in GPS}
 
     def m(rmse):
         return types.SimpleNamespace(model_quality=quality(rmse))
 
-    block = R.fresh_fit_block([m(0.010), m(0.020), None, m(0.5)], [quality(0.0095), quality(0.010), quality(0.1), None])
+    block = fresh_fit_block([m(0.010), m(0.020), None, m(0.5)], [quality(0.0095), quality(0.010), quality(0.1), None])
     assert block["gp_x"]["datasets"] == 2 and block["gp_x"]["within_10pct"] == 1
     assert block["gp_x"]["worse_seeds"] == {1: pytest.approx(2.0)}
     assert block["gp_theta"]["in_loop_mean"] == pytest.approx(0.015)
@@ -196,8 +200,8 @@ def test_fresh_fit_block_compares_in_loop_with_fresh_models():
 def test_kappa_ablation(env):
     out = env / "rep"
     table = _go(out, kappas=(0.5,))
-    variants = R.variants((0.5,))
-    assert len(_calls(env)) == 3 * len(variants)
+    runs = reproduce_study(1, (0.5,)).preset
+    assert len(_calls(env)) == 3 * len(runs)
     abl = table["kappa_ablation"]
     kappas = sorted({0.0, 0.5, DEFAULT_KAPPA})
     assert set(abl) == {"upenn", "ucb"}
@@ -221,14 +225,14 @@ def test_kappa_ablation(env):
     # a run of the ablation is found again by its kappa and track
     assert (out / "runs" / "online-noal-ucb-kappa0.5" / "seed2" / "metrics.json").is_file()
     _go(out, kappas=(0.5,))
-    assert len(_calls(env)) == 3 * len(variants)
+    assert len(_calls(env)) == 3 * len(runs)
 
 
 def test_resume_does_not_redo_finished_runs_but_redoes_interrupted(env):
     out = env / "rep"
     _go(out, seeds=2)
     n = len(_calls(env))
-    assert n == 2 * len(R.VARIANTS)
+    assert n == 2 * len(VARIANTS)
     _go(out, seeds=2)
     assert len(_calls(env)) == n  # nothing redone
     # an interrupted run: files but no metrics.json
@@ -245,14 +249,14 @@ def test_resume_does_not_redo_finished_runs_but_redoes_interrupted(env):
     assert (run / "metrics.json").is_file() and not (run / "stale.txt").exists()  # redone from scratch
     # more seeds later: only the new ones run
     _go(out, seeds=3)
-    assert len(_calls(env)) == n + 2 + len(R.VARIANTS)
+    assert len(_calls(env)) == n + 2 + len(VARIANTS)
 
 
 def test_failing_run_is_reported_and_others_go_on(env, monkeypatch, capsys):
     monkeypatch.setenv("RHALC_FAKE_FAIL", f"online-noal:logdet:{DEFAULT_KAPPA:g}:default:mid-speed:1")
     out = env / "rep"
     table = _go(out, seeds=3)
-    assert len(_calls(env)) == 3 * len(R.VARIANTS)  # every run was attempted
+    assert len(_calls(env)) == 3 * len(VARIANTS)  # every run was attempted
     assert table["missing"] == [{"cell": "online-noal", "seed": 1, "reason": "RuntimeError: injected failure"}]
     assert "| online-noal | 1 | RuntimeError: injected failure |" in (out / "table.md").read_text()
     assert "online-noal seed 1: RuntimeError: injected failure" in capsys.readouterr().err
@@ -266,17 +270,17 @@ def test_failing_run_is_reported_and_others_go_on(env, monkeypatch, capsys):
     # the next call redoes only the failed run (now succeeding)
     monkeypatch.delenv("RHALC_FAKE_FAIL")
     table = _go(out, seeds=3)
-    assert len(_calls(env)) == 3 * len(R.VARIANTS) + 1
+    assert len(_calls(env)) == 3 * len(VARIANTS) + 1
     assert table["missing"] == []
 
 
 def test_spawned_workers_and_figures(env):
-    """The real path: spawned processes (the worker pickles) and the two figures."""
+    """The real path: spawned processes (the worker pickles) and the figures."""
     out = env / "rep"
-    table = R.reproduce(1, 1, out, run_fn=fake_run, figures=True)
+    table = reproduce(1, 1, out, run_fn=fake_run, figures=True)
     assert table["missing"] == []
     assert table["model_quality"]["OE"]["gp_x"]["rmse"] == {"mean": 1.0, "lo": None, "hi": None, "per_seed": [1.0]}
-    for name in ("fig_offline.png", "fig_online.png", "fig_kappa.png"):
+    for name in ("fig_offline.png", "fig_online.png", "fig_kappa.png", "fig_calibration.png"):
         data = (out / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
     assert (out / "runs" / "online-al-variance" / "seed0" / "wall.json").is_file()

@@ -209,6 +209,27 @@ def test_resume_failure_and_a_changed_fixed_setting(env, monkeypatch, capsys):
     assert len(_calls(env)) == 25
 
 
+def _slow_unless_seed0(config, out: Path) -> None:
+    fake_run(config, out, sleep=0.0 if config.seed == 0 else 120.0)
+
+
+def test_stopping_early_stops_the_running_workers(env):
+    """A consumer that stops (Ctrl-C does the same) leaves no worker running its run."""
+    import multiprocessing
+
+    from rhalc_viz.experiments.sweep.driver import tasks
+    from rhalc_viz.experiments.sweep.engine import LocalEngine
+
+    outcomes = LocalEngine(2, "fork").outcomes(_slow_unless_seed0, tasks(_study(seeds=2)))
+    task, outcome = next(outcomes)
+    assert task.config.seed == 0 and outcome.ok
+    wait_for(lambda: len(_calls(env)) >= 2, timeout=30, what="a second run to start")
+    t0 = time.monotonic()
+    outcomes.close()
+    assert time.monotonic() - t0 < 60  # not waiting out the 120 s run
+    assert multiprocessing.active_children() == []
+
+
 # --- real runs, local and on Dask ---------------------------------------------------------------
 
 def _free_port() -> int:

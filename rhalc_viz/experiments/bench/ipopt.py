@@ -6,43 +6,32 @@ Importing this module does not import casadi; building an `IpoptPeer` does."""
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import time
 
 import numpy as np
 
-from ...control import Controller, ControllerConfig
-from ...control.controller import Start
+from ...control.controller import Start, StepProblem
 from ...models.dynamics import DynamicsModels
-from ...models.gp import se_kernel, sq_dist
-from .problems import Problem
-from .scp import merit_at, prepared_starts
+from ...models.gp import se_kernel
 
 IPOPT_OPTIONS = {
-    "ipopt.print_level": 0,
-    "ipopt.sb": "yes",
-    "print_time": False,
-    "ipopt.linear_solver": "mumps",
-    "ipopt.hessian_approximation": "exact",
+    "ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False,
+    "ipopt.linear_solver": "mumps", "ipopt.hessian_approximation": "exact",
     # The default relaxation (1e-8) lets the penalty slacks go slightly negative, which
     # understates the objective by tau * slack.
     "ipopt.bound_relax_factor": 0.0,
     # Gradient-based scaling divides the objective by ~1e4 because of the 1e6 penalty on the
     # slacks, which makes tol meaningless for the tracking and information terms.
     "ipopt.nlp_scaling_method": "none",
-    "ipopt.tol": 1e-8,
-    "ipopt.acceptable_tol": 1e-6,
-    "ipopt.max_iter": 300,
+    "ipopt.tol": 1e-8, "ipopt.acceptable_tol": 1e-6, "ipopt.max_iter": 300,
 }
 _GP_INPUTS = (("x", 4), ("y", 4), ("th", 2))
 """The peer's short GP names (gp_x, gp_y, gp_theta, in `DynamicsModels` order) and input dimensions."""
 
 
 def casadi_available() -> bool:
-    try:
-        import casadi  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    return importlib.util.find_spec("casadi") is not None
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -57,22 +46,6 @@ class IpoptResult:
     status: str
     """IPOPT's return status."""
     success: bool
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class IpoptSolve:
-    """IPOPT from every start the SCP runs from, the lowest merit kept (`time_ipopt`)."""
-
-    best: IpoptResult
-    merit: float
-    """The controller's merit phi at `best.inputs`, with the rows of its start."""
-    iterations: int
-    """Summed over the starts."""
-    success: bool
-    """Every start's solve succeeded."""
-    starts: int
-    wall_s: float
-    cpu_s: float
 
 
 def _logdet_function(H: int):
@@ -102,21 +75,16 @@ class _Parameters:
     def __init__(self) -> None:
         self._syms: list[tuple[str, object, object]] = []
 
-    def add(self, name: str, rows: int = 1, cols: int = 1):
+    def add(self, name: str, rows: int = 1, cols: int = 1, upper: bool = False):
+        """A rows x cols parameter; `upper`: an upper-triangular square one that holds its nonzeros only."""
         import casadi as ca
 
-        s = ca.MX.sym(name, rows, cols)
-        self._syms.append((name, (rows, cols), s))
-        return s
-
-    def add_upper(self, name: str, n: int):
-        """An upper-triangular n x n parameter that holds its nonzeros only."""
-        import casadi as ca
-
-        sparsity = ca.Sparsity.upper(n)
-        nz = ca.MX.sym(name, sparsity.nnz())
-        self._syms.append((name, "nonzeros", nz))
-        return ca.MX(sparsity, nz)
+        if not upper:
+            self._syms.append((name, (rows, cols), ca.MX.sym(name, rows, cols)))
+            return self._syms[-1][2]
+        sparsity = ca.Sparsity.upper(rows)
+        self._syms.append((name, "nonzeros", ca.MX.sym(name, sparsity.nnz())))
+        return ca.MX(sparsity, self._syms[-1][2])
 
     def vector(self):
         import casadi as ca
@@ -152,18 +120,6 @@ def _gp_terms(gp: dict, Xq, logdet):
     return mean, logdet(A)
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class _Rollout:
-    """The symbolic GP-mean rollout of one input sequence."""
-
-    px: object
-    py: object
-    v_next: object
-    """v_1 .. v_H."""
-    entropy: object
-    """H_x + H_y + H_theta (0 without the information term)."""
-
-
 class IpoptPeer:
     """The controller's nonconvex problem for one (mode, H, N, rows) shape, solved by IPOPT.
 
@@ -175,53 +131,40 @@ class IpoptPeer:
     reference, rows) are parameters, so one build serves every problem of that shape.
     """
 
-    def __init__(self, mode: str, H: int, N: int, n_pen: int, options: dict | None = None) -> None:
+    def __init__(self, mode: str, H: int, N: int, n_pen: int) -> None:
         import casadi as ca
 
         t0 = time.perf_counter()
-        self.mode, self.H, self.N, self.n_pen = mode, H, N, n_pen
+        self.H, self.n_pen = H, n_pen
         self.info = mode in ("rhalc", "oed")
         self.cost = mode in ("rhalc", "tracking")
-        self._params = _Parameters()
-        gps = {g: self._gp_symbols(g, d) for g, d in _GP_INPUTS}
-        step = self._step_symbols()
+        par = self._params = _Parameters()
+        # Z: training inputs / length scales, sq: |z_n|^2; (L^-1)^T is upper triangular: a sparse
+        # parameter halves the N^2 H work per pass
+        gps = {g: dict(Z=par.add(f"Z_{g}", N, d), sq=par.add(f"sq_{g}", 1, N), inv_l=par.add(f"il_{g}", 1, d),
+                       alpha=par.add(f"alpha_{g}", N),
+                       LinvT=par.add(f"LinvT_{g}", N, N, upper=True) if self.info else None,
+                       sf2=par.add(f"sf2_{g}"), sn2=par.add(f"sn2_{g}")) for g, d in _GP_INPUTS}
+        # mid: 1 for the mid-speed GP inputs, 0 for the paper's (`feature_speed`)
+        step = dict(x0=par.add("x0", 4), ref=par.add("ref", H, 2), q=par.add("q", 1, 2), r=par.add("r", 1, 2),
+                    Mv=par.add("Mv", n_pen, H), Mp=par.add("Mp", n_pen, 2 * H), e=par.add("e", n_pen),
+                    gamma=par.add("gamma"), dt=par.add("dt"), mid=par.add("mid"), tau=par.add("tau"))
         w = ca.MX.sym("w", 2 * H + n_pen)
         f, g = self._nlp(w, gps, step)
-        opts = dict(IPOPT_OPTIONS)
-        opts.update(options or {})
-        nlp = {"x": w, "p": self._params.vector(), "f": f, "g": g}
-        self.solver = ca.nlpsol(f"ipopt_{mode}_{H}_{N}", "ipopt", nlp, opts)
-        self._gp_cache: dict[int, tuple] = {}
+        self.solver = ca.nlpsol(f"ipopt_{mode}_{H}_{N}", "ipopt", {"x": w, "p": par.vector(), "f": f, "g": g},
+                                IPOPT_OPTIONS)
+        self._gp_values: dict[DynamicsModels, dict] = {}
         self.build_seconds = time.perf_counter() - t0
 
-    def _gp_symbols(self, g: str, d: int) -> dict:
-        par, N = self._params, self.N
-        return dict(
-            Z=par.add(f"Z_{g}", N, d),  # training inputs / length scales
-            sq=par.add(f"sq_{g}", 1, N),  # |z_n|^2
-            inv_l=par.add(f"il_{g}", 1, d),
-            alpha=par.add(f"alpha_{g}", N),
-            # (L^-1)^T is upper triangular: a sparse parameter halves the N^2 H work per pass
-            LinvT=par.add_upper(f"LinvT_{g}", N) if self.info else None,
-            sf2=par.add(f"sf2_{g}"),
-            sn2=par.add(f"sn2_{g}"),
-        )
-
-    def _step_symbols(self) -> dict:
-        par, H, n_pen = self._params, self.H, self.n_pen
-        return dict(
-            x0=par.add("x0", 4), ref=par.add("ref", H, 2), q=par.add("q", 1, 2), r=par.add("r", 1, 2),
-            Mv=par.add("Mv", n_pen, H), Mp=par.add("Mp", n_pen, 2 * H), e=par.add("e", n_pen),
-            gamma=par.add("gamma"), dt=par.add("dt"),
-            mid=par.add("mid"),  # 1 for the mid-speed GP inputs, 0 for the paper's (`feature_speed`)
-            tau=par.add("tau"),
-        )
-
-    def _rollout(self, a, al, gps: dict, step: dict) -> _Rollout:
-        """The GP-mean rollout of `Controller.rollout` (paper eqs. 10-11) in MX."""
+    def _nlp(self, w, gps: dict, step: dict):
+        """The objective f(w) and the rows g(w) <= 0, w = (u_1 .. u_H, slacks), through the
+        GP-mean rollout of `Controller.rollout` (paper eqs. 10-11) in MX."""
         import casadi as ca
 
         H, x0, dt = self.H, step["x0"], step["dt"]
+        U = ca.reshape(w[: 2 * H], 2, H).T  # rows (a_k, alpha_k)
+        s = w[2 * H :]
+        a, al = U[:, 0], U[:, 1]
         strict = ca.DM(np.tril(np.ones((H, H)), -1))
         incl = ca.DM(np.tril(np.ones((H, H))))
         v_in = x0[3] + dt * ca.mtimes(strict, a)  # v_0 .. v_{H-1}
@@ -232,67 +175,43 @@ class IpoptPeer:
         xp = ca.horzcat(ca.cos(theta_in), ca.sin(theta_in), v_gp, al)
         dx, ent_x = _gp_terms(gps["x"], xp, logdet)
         dy, ent_y = _gp_terms(gps["y"], xp, logdet)
-        return _Rollout(px=x0[0] + ca.mtimes(incl, dx), py=x0[1] + ca.mtimes(incl, dy),
-                        v_next=x0[3] + dt * ca.mtimes(incl, a), entropy=ent_x + ent_y + ent_th)
-
-    def _nlp(self, w, gps: dict, step: dict):
-        """The objective f(w) and the rows g(w) <= 0, w = (u_1 .. u_H, slacks)."""
-        import casadi as ca
-
-        H = self.H
-        U = ca.reshape(w[: 2 * H], 2, H).T  # rows (a_k, alpha_k)
-        s = w[2 * H :]
-        a, al = U[:, 0], U[:, 1]
-        ro = self._rollout(a, al, gps, step)
+        px, py = x0[0] + ca.mtimes(incl, dx), x0[1] + ca.mtimes(incl, dy)
+        v_next = x0[3] + dt * ca.mtimes(incl, a)  # v_1 .. v_H
         q, r, ref = step["q"], step["r"], step["ref"]
         f = 0
         if self.cost:
             f += ca.sum1(r[0] * a**2 + r[1] * al**2)
-            f += ca.sum1(q[0] * (ro.px - ref[:, 0]) ** 2 + q[1] * (ro.py - ref[:, 1]) ** 2)
+            f += ca.sum1(q[0] * (px - ref[:, 0]) ** 2 + q[1] * (py - ref[:, 1]) ** 2)
         if self.info:
-            f -= step["gamma"] * ro.entropy
+            f -= step["gamma"] * (ent_x + ent_y + ent_th)
         f += step["tau"] * ca.sum1(s)
-        pos_vec = ca.reshape(ca.horzcat(ro.px, ro.py).T, 2 * H, 1)  # x1, y1, x2, y2, ...
-        g = ca.mtimes(step["Mv"], ro.v_next) + ca.mtimes(step["Mp"], pos_vec) - step["e"] - s
+        pos_vec = ca.reshape(ca.horzcat(px, py).T, 2 * H, 1)  # x1, y1, x2, y2, ...
+        g = ca.mtimes(step["Mv"], v_next) + ca.mtimes(step["Mp"], pos_vec) - step["e"] - s
         return f, g
 
-    def _gp_values(self, models: DynamicsModels) -> dict:
-        """The GP parameters' values for `models` (cached per models object)."""
-        key = id(models)
-        hit = self._gp_cache.get(key)
-        if hit is not None and hit[0] is models:
-            return hit[1]
-        vals = {}
-        for (g, _), gp in zip(_GP_INPUTS, models):
-            p = gp.params
-            inv_l = 1.0 / p.length_scales
-            Z = gp.X * inv_l
-            alpha, Linv = _factor(gp, Z)
-            vals.update({
-                f"Z_{g}": Z,
-                f"sq_{g}": np.sum(Z * Z, axis=1),
-                f"il_{g}": inv_l,
-                f"alpha_{g}": alpha,
-                # nonzeros of the upper triangle of L^-T in column-major order = tril(L^-1) row by row
-                f"LinvT_{g}": np.asarray(Linv)[np.tril_indices(Linv.shape[0])],
-                f"sf2_{g}": p.signal_var,
-                f"sn2_{g}": p.noise_var,
-            })
-        self._gp_cache[key] = (models, vals)
-        return vals
+    def _values(self, models: DynamicsModels) -> dict:
+        """The GP parameters' values for `models` (`GP.posterior`), made once per models."""
+        if models not in self._gp_values:
+            vals = {}
+            for (g, _), gp in zip(_GP_INPUTS, models):
+                post, p = gp.posterior, gp.params
+                Z = post.Zt.T
+                vals.update({
+                    f"Z_{g}": Z, f"sq_{g}": np.sum(Z * Z, axis=1), f"il_{g}": post.inv_l, f"alpha_{g}": post.alpha,
+                    # nonzeros of the upper triangle of L^-T in column-major order = tril(L^-1) row by row
+                    f"LinvT_{g}": post.Linv[np.tril_indices(gp.n)], f"sf2_{g}": p.signal_var, f"sn2_{g}": p.noise_var,
+                })
+            self._gp_values[models] = vals
+        return self._gp_values[models]
 
-    def solve(self, state, models: DynamicsModels, config: ControllerConfig, reference, start: Start,
-              car) -> IpoptResult:
-        """IPOPT from the controller's prepared start (its inputs and violations)."""
-        H, n_pen = self.H, self.n_pen
-        vals = dict(self._gp_values(models))
-        rows = start.rows
-        vals.update(
-            x0=np.asarray(state, float),
-            ref=np.zeros((H, 2)) if reference is None else np.asarray(reference, float),
-            q=np.asarray(config.q_weight, float), r=np.asarray(config.r_weight, float),
-            Mv=rows.Mv, Mp=rows.Mp, e=rows.e,
-            gamma=config.info_weight, dt=config.dt, mid=float(models.input_set == "mid-speed"), tau=config.scp.penalty,
+    def solve(self, step: StepProblem, start: Start, car) -> IpoptResult:
+        """IPOPT from one of the controller's starts (its inputs and violations), with its rows."""
+        H, n_pen, config, rows = self.H, self.n_pen, step.config, start.rows
+        vals = dict(
+            self._values(step.models),
+            x0=step.state, ref=np.zeros((H, 2)) if step.reference is None else step.reference,
+            q=config.q_weight, r=config.r_weight, Mv=rows.Mv, Mp=rows.Mp, e=rows.e, gamma=config.info_weight,
+            dt=config.dt, mid=float(step.models.input_set == "mid-speed"), tau=config.scp.penalty,
         )
         U0 = np.clip(np.asarray(start.rollout.U, float), car.u_min, car.u_max)
         # slacks start at the violations (the exact penalty of the start), a hair inside s >= 0
@@ -302,43 +221,6 @@ class IpoptPeer:
         sol = self.solver(x0=x0, p=self._params.values(vals), lbx=lbx, ubx=ubx, lbg=-np.inf, ubg=0.0)
         stats = self.solver.stats()
         x = np.asarray(sol["x"]).ravel()
-        return IpoptResult(
-            inputs=np.clip(x[: 2 * H].reshape(H, 2), car.u_min, car.u_max),
-            objective=float(sol["f"]),
-            iterations=int(stats.get("iter_count", -1)),
-            status=str(stats.get("return_status", "")),
-            success=bool(stats.get("success", False)),
-        )
-
-
-def _factor(gp, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """alpha = K^-1 y and L^-1 of the GP: its stored factor, or a refactorisation like the GP's."""
-    alpha, Linv = getattr(gp, "_alpha", None), getattr(gp, "_Linv", None)
-    if alpha is None or Linv is None:
-        p = gp.params
-        K = se_kernel(sq_dist(Z, Z), p.signal_var)
-        K[np.diag_indices_from(K)] += p.noise_var + gp.jitter
-        Linv = np.linalg.inv(np.linalg.cholesky(K))
-        alpha = Linv.T @ (Linv @ gp.y)
-    return alpha, Linv
-
-
-def time_ipopt(peer_for, car, problem: Problem, models: DynamicsModels, horizon: int) -> IpoptSolve:
-    """IPOPT on the problem the SCP solves: from each start the controller would run its SCP
-    from, with that start's rows, keeping the lowest merit (as `Controller.plan` does). The timed
-    part is what `plan` does too: choosing the starts, reference and rows, then the solves.
-    `peer_for(mode, H, N, n_pen)` gives the built `IpoptPeer` of that shape."""
-    c0, t0 = time.process_time(), time.perf_counter()
-    prep = prepared_starts(car, problem, models, horizon)
-    ctrl = Controller(car=car)
-    best, best_merit, iterations, success = None, None, 0, True
-    for start in prep.starts:
-        peer = peer_for(prep.config.mode, horizon, models.n_data, start.rows.e.size)
-        result = peer.solve(problem.state, models, prep.config, prep.problem.reference, start, car)
-        merit = merit_at(ctrl, result.inputs, prep, start)
-        iterations += result.iterations
-        success &= result.success
-        if best is None or merit < best_merit:
-            best, best_merit = result, merit
-    return IpoptSolve(best, best_merit, iterations, success, len(prep.starts),
-                      wall_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0)
+        return IpoptResult(inputs=np.clip(x[: 2 * H].reshape(H, 2), car.u_min, car.u_max), objective=float(sol["f"]),
+                           iterations=int(stats.get("iter_count", -1)), status=str(stats.get("return_status", "")),
+                           success=bool(stats.get("success", False)))

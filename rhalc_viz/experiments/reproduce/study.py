@@ -7,25 +7,21 @@ from typing import get_args
 
 from ...control import DEFAULT_KAPPA
 from ...control.config import Objective
-from ..stats import GPS, METRICS  # noqa: F401  (re-exported: the tables' GPs and errors)
 from ..sweep.grid import Cell, Study
 
 MODEL_TYPES = {"OE": "oed", "RE": "random", "AL": "online-al", "non-AL": "online-noal"}
 """Paper Table I label -> scenario (objective logdet)."""
-PAPER_INPUTS = " (paper inputs)"
-"""Suffix of the Table I rows whose GPs take the paper's inputs (v_k instead of v_mid)."""
-TABLE_I = {**{label: sc for label, sc in MODEL_TYPES.items()},
-           **{label + PAPER_INPUTS: f"{sc}-paper-inputs" for label, sc in MODEL_TYPES.items()}}
-"""Table I row -> variant name."""
+TABLE_I = {**MODEL_TYPES, **{f"{label} (paper inputs)": f"{sc}-paper-inputs" for label, sc in MODEL_TYPES.items()}}
+"""Table I row -> variant name; the rows marked (paper inputs) take the paper's v_k instead of v_mid."""
 FRESH_FIT_RESTARTS = 20
 """The Table I runs' datasets are refitted from scratch with this many fresh restarts, to compare the
 in-loop models with the best optimum the data support (fresh_fit.json beside metrics.json)."""
-ABLATION: tuple[str, ...] = get_args(Objective)
-"""Information objectives compared on the online scenario (logdet = online-al itself)."""
-TRACKS = {"oed": ("upenn", "ucb"), "random": ("upenn", "ucb"), "online-al": ("upenn", "ucb"), "online-noal": ("upenn", "ucb")}
-"""The race tracks of each scenario."""
-SAFETY_TRACKS = ("upenn", "ucb")
-"""Learning tracks of the kappa ablation: upenn (the online scenario's) and the Berkeley L-shape."""
+ABLATION = {obj: {"logdet": "online-al", "none": "online-noal"}.get(obj, f"online-al-{obj}") for obj in get_args(Objective)}
+"""Information objective compared on the online scenario -> its variant. With no information term gamma
+weighs nothing: objective none *is* online-noal (the same configuration, bit for bit), so it is not rerun."""
+TRACKS = ("upenn", "ucb")
+"""The race tracks of every scenario, and the learning tracks of the kappa ablation: upenn (the online
+scenario's) and the Berkeley L-shape."""
 
 
 def variant(scenario: str, objective: str = "logdet", kappa: float = DEFAULT_KAPPA, track: str | None = None,
@@ -68,22 +64,12 @@ def kappa_list(kappas) -> list[float]:
     return sorted({float(k) for k in (*kappas, 0.0, DEFAULT_KAPPA)})
 
 
-def variants(kappas=()) -> tuple[Cell, ...]:
-    """The main runs, then the kappa ablation's (AL and non-AL on each safety track, each kappa)."""
-    out = list(MAIN_VARIANTS)
-    for kappa in kappa_list(kappas):
-        for track in SAFETY_TRACKS:
-            for scenario in ("online-al", "online-noal"):
-                v = safety_variant(scenario, track, kappa)
-                if v not in out:
-                    out.append(v)
-    return tuple(out)
-
-
-VARIANTS = variants()
-"""The runs of `reproduce` with the default kappas."""
-
-
 def reproduce_study(seeds: int, kappas=()) -> Study:
-    """Every variant x `seeds` seeds."""
-    return Study({}, seeds=seeds, preset=variants(kappas))
+    """The main runs, then the kappa ablation's (AL and non-AL on each track, each kappa) x `seeds` seeds."""
+    cells = list(MAIN_VARIANTS)
+    for kappa in kappa_list(kappas):
+        for track in TRACKS:
+            for scenario in ("online-al", "online-noal"):
+                if (cell := safety_variant(scenario, track, kappa)) not in cells:
+                    cells.append(cell)
+    return Study({}, seeds=seeds, preset=tuple(cells))

@@ -7,43 +7,7 @@ from the statistics of `experiments/stats.py`), `report` (sweep.md), `figures`, 
 and `run_study`, which `reproduce` runs its preset with).
 """
 
-from .driver import StudyRuns, run_study, sweep, tasks
-from .engine import (
-    DaskEngine,
-    Engine,
-    Executed,
-    LocalEngine,
-    Outcome,
-    Task,
-    engine_for,
-    execute,
-    load_metrics,
-    run_tasks,
-)
-from .grid import Cell, Option, Study, options
-from .table import build_sweep_table, flatten, metric_block, versus
+from .driver import sweep
+from .grid import Study, options
 
-__all__ = [
-    "Cell",
-    "DaskEngine",
-    "Engine",
-    "Executed",
-    "LocalEngine",
-    "Option",
-    "Outcome",
-    "Study",
-    "StudyRuns",
-    "Task",
-    "build_sweep_table",
-    "engine_for",
-    "execute",
-    "flatten",
-    "load_metrics",
-    "metric_block",
-    "options",
-    "run_study",
-    "run_tasks",
-    "sweep",
-    "tasks",
-    "versus",
-]
+__all__ = ["Study", "options", "sweep"]

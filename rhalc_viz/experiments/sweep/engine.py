@@ -196,8 +196,11 @@ def _init_worker() -> None:
 
 
 def _stop(pool: ProcessPoolExecutor) -> None:
-    """Drop the queued runs and stop the running ones."""
-    procs = list((getattr(pool, "_processes", None) or {}).values())
+    """Drop the queued runs and stop the running ones (the pool's workers are this process's only
+    multiprocessing children)."""
+    import multiprocessing
+
+    procs = multiprocessing.active_children()
     pool.shutdown(wait=False, cancel_futures=True)
     for proc in procs:
         proc.terminate()

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..run import save_figure
+from ..run import figure, save_figure
 from ..stats import GPS
 from .grid import value_text
 
@@ -34,15 +34,10 @@ def _series(t: dict, axis: str, metric: str) -> dict[str, tuple[list, list, list
 
 def make_axis_figures(out: Path, t: dict) -> list[Path]:
     """fig_<axis>.png for every axis of sweep.json's content `t`; returns the paths."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     paths = []
     for axis, values in t["axes"].items():
         numeric = _numeric(values)
-        fig, axes = plt.subplots(1, len(PANELS), figsize=(4.6 * len(PANELS), 4.2), squeeze=False)
+        fig, axes = figure(1, len(PANELS), figsize=(4.6 * len(PANELS), 4.2))
         for ax, (metric, title) in zip(axes[0], PANELS):
             for i, (label, (xs, means, errs)) in enumerate(_series(t, axis, metric).items()):
                 pos = np.array(xs, float) if numeric else np.array([values.index(x) for x in xs], float)

@@ -86,39 +86,30 @@ def _parse(tp, raw):
         if isinstance(raw, str) and raw.lower() == "none":
             return None
         return _parse(inner[0], raw)
+    text = raw.strip() if isinstance(raw, str) else None
+    number = isinstance(raw, (int, float)) and not isinstance(raw, bool)
     if tp is bool:
-        if isinstance(raw, bool):
-            return raw
-        if isinstance(raw, str) and raw.lower() in _TRUE + _FALSE:
-            return raw.lower() in _TRUE
+        if isinstance(raw, bool) or (text or "").lower() in _TRUE + _FALSE:
+            return raw if isinstance(raw, bool) else text.lower() in _TRUE
         raise ValueError("must be true or false")
     if tp is int:
-        if isinstance(raw, int) and not isinstance(raw, bool):
-            return raw
-        if isinstance(raw, str) and re.fullmatch(r"[+-]?\d+", raw.strip()):
+        if (number and isinstance(raw, int)) or (text is not None and re.fullmatch(r"[+-]?\d+", text)):
             return int(raw)
         raise ValueError("must be a whole number")
     if tp is float:
-        if isinstance(raw, (int, float)) and not isinstance(raw, bool):
-            value = float(raw)
-        elif isinstance(raw, str):
-            try:
-                value = float(raw)
-            except ValueError:
-                raise ValueError("must be a number") from None
-        else:
+        try:
+            value = float(raw) if number or text is not None else None
+        except ValueError:
+            value = None
+        if value is None:
             raise ValueError("must be a number")
         if not math.isfinite(value):
             raise ValueError("must be a finite number")
         return value
-    if tp is str:
-        if isinstance(raw, str) and raw:
-            return raw
-        raise ValueError("must be a non-empty string")
-    if tp is Path:
-        if isinstance(raw, str) and raw:
-            return Path(raw)
-        raise ValueError("must be a file path")
+    if tp in (str, Path):
+        if text:
+            return tp(raw)
+        raise ValueError("must be a non-empty string" if tp is str else "must be a file path")
     raise ValueError(f"a sweep cannot set a value of type {tp}")
 
 
