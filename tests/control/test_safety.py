@@ -23,6 +23,7 @@ from rhalc_viz.control import (
     position_covariance,
 )
 from rhalc_viz.control.margins import penalised_rows
+from rhalc_viz.control.sampling import sample_positions
 from rhalc_viz.models.dynamics import Dataset, DynamicsModels
 from rhalc_viz.sim.config import SimConfig
 from rhalc_viz.sim.simulation import Simulation
@@ -105,6 +106,38 @@ def test_position_covariance_matches_a_finite_difference_jacobian(models, rng):
     full = J @ S @ J.T
     expected = np.array([full[2 * k:2 * k + 2, 2 * k:2 * k + 2] for k in range(H)])
     np.testing.assert_allclose(position_covariance(ev.lin, ev.theta), expected, rtol=1e-5, atol=1e-12)
+
+
+def _sampled_moments(models, state, U, samples=20000):
+    P = sample_positions(models, state, U, 0.2, samples, np.random.default_rng(0))
+    D = P - P.mean(axis=0)
+    return P.mean(axis=0), np.einsum("shi,shj->hij", D, D) / (samples - 1)
+
+
+def test_position_covariance_matches_monte_carlo_rollouts_of_sampled_gp_functions(models, rng):
+    """Independent check of the propagation: joint draws of the three GPs' posterior functions, each
+    rolled out with its own errors fed through the later inputs (`control.sampling`). Where the
+    rollout is nearly linear in the GP errors (these models: position std up to 2 cm) the first order
+    is the exact mean and covariance, to the sampling error (std 0.5 % of itself at 20000 draws)."""
+    ctrl = Controller()
+    cfg = ControllerConfig(mode="oed", engine="numpy")
+    state = np.array([0.1, -0.3, 0.7, 0.6])
+    U = np.column_stack([rng.uniform(-1, 1, 5), rng.uniform(-0.4, 0.4, 5)])
+    ev = ctrl.rollout(ctrl.problem(state, models, cfg), U)
+    first = position_covariance(ev.lin, ev.theta)
+    mean, cov = _sampled_moments(models, state, U)
+    var, var_mc = np.diagonal(first, axis1=1, axis2=2), np.diagonal(cov, axis1=1, axis2=2)
+    assert np.all(np.abs(mean - ev.pos[1:]) <= 4 * np.sqrt(var / 20000))
+    np.testing.assert_allclose(np.sqrt(var_mc / var), 1.0, atol=0.03)
+    corr = first[:, 0, 1] / np.sqrt(var.prod(axis=1))
+    np.testing.assert_allclose(cov[:, 0, 1] / np.sqrt(var_mc.prod(axis=1)), corr, atol=0.03)
+    # Far from linear (heading errors of radians) the sampled spread is no longer the first order's:
+    # the draws' own headings turn their later increments, which a linearisation cannot follow.
+    wild = models.scaled([1.0, 1.0, 1e4])
+    ev = ctrl.rollout(ctrl.problem(state, wild, cfg), U)
+    _, cov = _sampled_moments(wild, state, U, samples=4000)
+    ratio = np.sqrt(np.diagonal(cov, axis1=1, axis2=2) / np.diagonal(position_covariance(ev.lin, ev.theta), axis1=1, axis2=2))
+    assert np.abs(ratio[-1] - 1).max() > 0.5
 
 
 def test_tightened_half_planes_lie_inside_the_untightened(models, ucb):
