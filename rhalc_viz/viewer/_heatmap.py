@@ -14,47 +14,65 @@ ALPHA_RANGE = (CarParams().steer_min, CarParams().steer_max)
 
 def std_grid(gp, n: int = 48) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(v (n,), alpha (n,), std (n, n) indexed [alpha, v]) of the latent predictive std of `gp`."""
-    v = np.linspace(*V_RANGE, n)
-    alpha = np.linspace(*ALPHA_RANGE, n)
+    v, alpha = std_grid_axes(n)
     V, A = np.meshgrid(v, alpha)
     var = gp.var(np.column_stack([V.ravel(), A.ravel()]))
     return v, alpha, np.sqrt(np.maximum(var, 0.0)).reshape(n, n)
 
 
-def render(gp, data_xa: np.ndarray, collected: np.ndarray, width_px: int = 420,
-           height_px: int = 300) -> np.ndarray:
+class Picture:
     """An (H, W, 3) uint8 picture of std(dtheta) over (v, alpha) with the training inputs on it.
 
-    Drawn with matplotlib's Agg canvas directly (no pyplot), so it is safe off the main thread.
+    The figure is built once and redrawn with each model's numbers (`draw`): building its axes,
+    ticks and labels afresh was half of a 110 ms picture, drawn on the render thread under the GIL,
+    which the simulation thread waits for meanwhile. Drawn with matplotlib's Agg canvas directly (no
+    pyplot), so it is safe off the main thread.
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
 
-    dpi = 100
-    fig = Figure(figsize=(width_px / dpi, height_px / dpi), dpi=dpi)
-    canvas = FigureCanvasAgg(fig)
-    ax = fig.add_axes((0.14, 0.16, 0.66, 0.74))
-    cax = fig.add_axes((0.83, 0.16, 0.035, 0.74))
-    if gp is not None:
-        v, alpha, std = std_grid(gp)
-        mesh = ax.pcolormesh(v, np.degrees(alpha), std, shading="auto", cmap="viridis")
-        fig.colorbar(mesh, cax=cax).ax.tick_params(labelsize=7)
-        ax.set_title("GP_theta predictive std (rad)", fontsize=9)
-    else:
-        cax.set_axis_off()
-        ax.set_title("GP_theta: no model yet", fontsize=9)
-    xa = np.asarray(data_xa, dtype=float).reshape(-1, 2)
-    col = np.asarray(collected, dtype=bool).reshape(-1)
-    if len(xa):
-        ax.scatter(xa[~col, 0], np.degrees(xa[~col, 1]), s=7, c="white", edgecolors="black",
-                   linewidths=0.4, label="initial")
-        ax.scatter(xa[col, 0], np.degrees(xa[col, 1]), s=9, c="#ff4fa0", edgecolors="black",
-                   linewidths=0.4, label="collected")
-        ax.legend(loc="upper right", fontsize=6, framealpha=0.7)
-    ax.set_xlim(*V_RANGE)
-    ax.set_ylim(np.degrees(ALPHA_RANGE[0]), np.degrees(ALPHA_RANGE[1]))
-    ax.set_xlabel("v (m/s)", fontsize=8)
-    ax.set_ylabel("steering alpha (deg)", fontsize=8)
-    ax.tick_params(labelsize=7)
-    canvas.draw()
-    return np.asarray(canvas.buffer_rgba())[:, :, :3].copy()
+    def __init__(self, width_px: int = 420, height_px: int = 300) -> None:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        dpi = 100
+        self.fig = Figure(figsize=(width_px / dpi, height_px / dpi), dpi=dpi)
+        self.canvas = FigureCanvasAgg(self.fig)
+        ax = self.fig.add_axes((0.14, 0.16, 0.66, 0.74))
+        self.cax = self.fig.add_axes((0.83, 0.16, 0.035, 0.74))
+        v, alpha = std_grid_axes()
+        dv, da = v[1] - v[0], np.degrees(alpha[1] - alpha[0])
+        # cells centred on the grid's points, as pcolormesh's shading="auto" draws them
+        extent = (v[0] - dv / 2, v[-1] + dv / 2, np.degrees(alpha[0]) - da / 2, np.degrees(alpha[-1]) + da / 2)
+        self.mesh = ax.imshow(np.zeros((len(alpha), len(v))), origin="lower", extent=extent, aspect="auto",
+                              interpolation="nearest", cmap="viridis")
+        self.fig.colorbar(self.mesh, cax=self.cax).ax.tick_params(labelsize=7)
+        self.initial = ax.scatter([], [], s=7, c="white", edgecolors="black", linewidths=0.4, label="initial")
+        self.collected = ax.scatter([], [], s=9, c="#ff4fa0", edgecolors="black", linewidths=0.4, label="collected")
+        self.legend = ax.legend(loc="upper right", fontsize=6, framealpha=0.7)
+        ax.set_xlim(*V_RANGE)
+        ax.set_ylim(np.degrees(ALPHA_RANGE[0]), np.degrees(ALPHA_RANGE[1]))
+        ax.set_xlabel("v (m/s)", fontsize=8)
+        ax.set_ylabel("steering alpha (deg)", fontsize=8)
+        ax.tick_params(labelsize=7)
+        self.ax = ax
+
+    def draw(self, gp, data_xa: np.ndarray, collected: np.ndarray) -> np.ndarray:
+        """The picture of `gp` (None: no model yet) with the training inputs `data_xa` (N, 2)."""
+        if gp is not None:
+            std = std_grid(gp)[2]
+            self.mesh.set_data(std)
+            self.mesh.set_clim(std.min(), std.max())
+        self.mesh.set_visible(gp is not None)
+        self.cax.set_visible(gp is not None)
+        self.ax.set_title("GP_theta predictive std (rad)" if gp is not None else "GP_theta: no model yet", fontsize=9)
+        xa = np.asarray(data_xa, dtype=float).reshape(-1, 2)
+        col = np.asarray(collected, dtype=bool).reshape(-1)
+        self.initial.set_offsets(np.column_stack([xa[~col, 0], np.degrees(xa[~col, 1])]))
+        self.collected.set_offsets(np.column_stack([xa[col, 0], np.degrees(xa[col, 1])]))
+        self.legend.set_visible(len(xa) > 0)
+        self.canvas.draw()
+        return np.asarray(self.canvas.buffer_rgba())[:, :, :3].copy()
+
+
+def std_grid_axes(n: int = 48) -> tuple[np.ndarray, np.ndarray]:
+    """The (v, alpha) axes of `std_grid`."""
+    return np.linspace(*V_RANGE, n), np.linspace(*ALPHA_RANGE, n)

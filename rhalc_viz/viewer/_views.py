@@ -153,14 +153,15 @@ class LivePlots:
 
 
 class ModelPicture:
-    """GP_theta's predictive std over (v, alpha) with the data on it (`_heatmap.render`)."""
+    """GP_theta's predictive std over (v, alpha) with the data on it (`_heatmap.Picture`)."""
 
     def __init__(self, gui: viser.GuiApi, drawn_later: bool = False) -> None:
         """`drawn_later`: start with a blank picture (the first `update` draws it), so that building
         the panel does not wait for matplotlib."""
-        blank = np.full((300, 420, 3), 255, np.uint8) if drawn_later else None
-        self.image = gui.add_image(blank if drawn_later else _heatmap.render(None, np.zeros((0, 2)), np.zeros(0, bool)),
-                                   label="std of dtheta over (v, alpha)", format="png")
+        self._picture = None if drawn_later else _heatmap.Picture()
+        first = (np.full((300, 420, 3), 255, np.uint8) if drawn_later
+                 else self._picture.draw(None, np.zeros((0, 2)), np.zeros(0, bool)))
+        self.image = gui.add_image(first, label="std of dtheta over (v, alpha)", format="png")
         self._drawn: tuple | None = None
         """(models, rows) drawn last."""
 
@@ -170,7 +171,9 @@ class ModelPicture:
             return
         self._drawn = (snap.models, snap.n_data)
         gp = None if snap.models is None else snap.models.gp_theta
-        self.image.image = _heatmap.render(gp, snap.data.xa, snap.data.collected)
+        if self._picture is None:
+            self._picture = _heatmap.Picture()
+        self.image.image = self._picture.draw(gp, snap.data.xa, snap.data.collected)
 
 
 def record_series(records, key: str) -> np.ndarray:
