@@ -15,7 +15,8 @@ import json
 from pathlib import Path
 
 from rhalc_viz.experiments.stats import GPS, METRICS, safety_block
-from rhalc_viz.experiments.sweep.table import metric_block, versus
+from rhalc_viz.experiments.sweep.report import metric_block, versus
+from rhalc_viz.sim.metrics import RunMetrics
 
 TOLERANCE = 0.25
 """The paired difference's interval must lie within this fraction of the before mean."""
@@ -23,7 +24,7 @@ TOLERANCE = 0.25
 
 def runs(folder: Path) -> dict[tuple[str, str], dict]:
     """{(cell, seed folder): metrics} of a sweep's output folder."""
-    return {(str(p.parent.parent.relative_to(folder / "runs")), p.parent.name): json.loads(p.read_text())
+    return {(str(p.parent.parent.relative_to(folder / "runs")), p.parent.name): RunMetrics.from_dict(json.loads(p.read_text()))
             for p in sorted((folder / "runs").glob("**/seed*/metrics.json"))}
 
 

@@ -103,7 +103,7 @@ def test_every_simconfig_field_is_an_option_parsed_by_its_type():
     assert set(opts) == names | scp
     hints = typing.get_type_hints(SimConfig)
     for name in names:
-        assert opts[name].type == hints[name]
+        assert opts[name] == hints[name]
     study = S.Study.from_options(
         grid=["objective=logdet,marginal", "track=ucb,none", "recalibrate=false,true", "rho0=0.1,0.2"],
         fixed=["v-ref=0.8", "max_data=200", "steps=none"], seeds=1)
@@ -139,7 +139,7 @@ def test_bad_grid_is_one_line_naming_it(argv, named, capsys, tmp_path):
 
 
 def test_study_file_schema_and_errors(tmp_path):
-    study = S.Study.from_file(REPO / "studies" / "objective_horizon.toml")
+    study = S.Study.from_options(grid_file=REPO / "studies" / "objective_horizon.toml")
     assert study.axes == {"objective": ("logdet", "marginal", "variance"), "horizon": (5, 10, 20),
                           "track": ("upenn", "ucb")}
     assert study.fixed == {"scenario": "online-al", "learning_only": True} and study.seeds == 20 and study.baseline == {"objective": "logdet"}
@@ -157,7 +157,7 @@ def test_study_file_schema_and_errors(tmp_path):
                         ("seeds = 3\n[fixed]\nkappa = 1\n", "grid is empty")]:
         bad.write_text(text)
         with pytest.raises(ValueError, match=named) as exc:
-            S.Study.from_file(bad)
+            S.Study.from_options(grid_file=bad)
         assert "\n" not in str(exc.value) and (str(bad) in str(exc.value) or named == "grid is empty")
 
 
@@ -217,12 +217,11 @@ def test_stopping_early_stops_the_running_workers(env):
     """A consumer that stops (Ctrl-C does the same) leaves no worker running its run."""
     import multiprocessing
 
-    from rhalc_viz.experiments.sweep.driver import tasks
-    from rhalc_viz.experiments.sweep.engine import LocalEngine
+    from rhalc_viz.experiments.sweep.engine import Engine, tasks
 
-    outcomes = LocalEngine(2, "fork").outcomes(_slow_unless_seed0, tasks(_study(seeds=2)))
+    outcomes = Engine(2, mp_context="fork").outcomes(_slow_unless_seed0, tasks(_study(seeds=2)))
     task, outcome = next(outcomes)
-    assert task.config.seed == 0 and outcome.ok
+    assert task.config.seed == 0 and outcome.error is None
     wait_for(lambda: len(_calls(env)) >= 2, timeout=30, what="a second run to start")
     t0 = time.monotonic()
     outcomes.close()

@@ -7,8 +7,7 @@ from pathlib import Path
 
 from ...control import DEFAULT_KAPPA
 from ...files import atomic_write, write_json
-from ..sweep.driver import run_study
-from ..sweep.engine import RunFn, engine_for
+from ..sweep.engine import Engine, RunFn, run_study
 from .figures import make_figures
 from .report import render_markdown
 from .study import reproduce_study
@@ -29,9 +28,9 @@ def reproduce(seeds: int, jobs: int, out: Path, *, run_fn: RunFn | None = None, 
     if any(not (math.isfinite(k) and k >= 0) for k in kappas):
         raise ValueError(f"--kappas must be finite numbers >= 0, got {list(kappas)}")
     out = Path(out)
-    result = run_study(reproduce_study(seeds, kappas), out, engine_for(jobs, scheduler, mp_context), run_fn, "reproduce")
+    result = run_study(reproduce_study(seeds, kappas), out, Engine(jobs, scheduler, mp_context), run_fn, "reproduce")
     table = build_table(result, kappas)
-    table["this_call"] = {**result.this_call(scheduler or f"{jobs} local processes"), "jobs": jobs}
+    table["this_call"] = {**result.this_call, "jobs": jobs}
     write_json(out / "table.json", table)
     with atomic_write(out / "table.md") as f:
         f.write(render_markdown(table))

@@ -10,7 +10,7 @@ from ...files import read_json
 from ...sim.metrics import ModelError
 from ..stats import (GPS, METRICS, T_INTERVAL, calibration_block, compare, fresh_fit_block, percentile, quality_block,
                      race_counts, safety_block, scp_median)
-from ..sweep.driver import StudyRuns
+from ..sweep.engine import StudyRuns
 from .claims import claims
 from .study import (ABLATION, FRESH_FIT_RESTARTS, MODEL_TYPES, TRACKS, TABLE_I, kappa_list,
                     safety_variant)

@@ -2,9 +2,9 @@
 metric per cell against a baseline cell (sweep.json, sweep.md) and a figure per axis.
 
 Modules: `grid` (the `Study` and its cells, from the command line or a TOML file), `engine` (the
-runs: local processes or Dask, resume, failures; `reproduce` runs on it too), `table` (sweep.json,
-from the statistics of `experiments/stats.py`), `report` (sweep.md), `figures`, `driver` (the command,
-and `run_study`, which `reproduce` runs its preset with).
+runs: local processes or Dask, resume, failures; `run_study`, which `reproduce` runs its preset
+with), `report` (sweep.json from the statistics of `experiments/stats.py`, sweep.md and the
+figures), `driver` (the command).
 """
 
 from .driver import sweep

@@ -1,10 +1,10 @@
-"""Running a list of runs, in local processes (the default) or on a Dask cluster, resuming finished ones.
+"""Running a study's runs, in local processes (the default) or on a Dask cluster, resuming finished ones.
 
-A run is a `Task`: its configuration and its folder under the output folder. `execute` runs it in a
-temporary folder on whichever machine gets it and returns the files' bytes (an `Outcome`); the
-client writes them with `store`, metrics.json last. So no shared file system is needed, and a run
-folder whose metrics.json exists, parses and belongs to the task's configuration is finished
-(`load_metrics`) and not redone; any other run folder is wiped and redone.
+A run is a `Task`: a cell of the study with one seed, in its folder runs/<cell name>/seed<s>.
+`execute` runs it in a temporary folder on whichever machine gets it and returns the files' bytes
+(an `Outcome`); the client writes them with `store`, metrics.json last. So no shared file system is
+needed, and a run folder whose metrics.json exists, parses and belongs to the task's configuration
+is finished (`load_metrics`) and not redone; any other run folder is wiped and redone.
 
 A failing run returns its traceback (error.txt in its folder) and the others go on. On Dask, a run
 whose worker dies is rescheduled by the scheduler on another worker (up to
@@ -15,65 +15,56 @@ next call redoes them.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import multiprocessing
 import shutil
+import signal
 import sys
 import tempfile
 import time
 import traceback
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from functools import partial
 from pathlib import Path, PurePosixPath
-from typing import Callable, Protocol
+from typing import Callable
 
 from ...files import atomic_write, jsonable, read_json, write_json
 from ...sim.config import SimConfig
 from ...sim.metrics import RunMetrics
+from .grid import Cell, Study
 
 RunFn = Callable[[SimConfig, Path], object]
-"""`run_fn(config, run_dir)`: one run into its folder (`run_scenario` or a test's fake); a
-picklable top-level function."""
+"""`run_fn(config, run_dir)`: one run into its folder; `run_scenario`, or a test's fake (picklable, top-level)."""
 CONNECT_TIMEOUT_S = 10
 """How long the client waits for a Dask scheduler to answer."""
 
 
 @dataclasses.dataclass(frozen=True)
 class Task:
-    """One run: its configuration and where its files go."""
+    """One run: a cell with one seed."""
 
+    cell: Cell
     config: SimConfig
-    folder: str
-    """The run's folder relative to the output folder, '/'-separated (runs/<name>/seed<s>)."""
-    label: str
-    """How messages name the run ("online-al (objective marginal) seed 3")."""
-    fresh_restarts: int = 0
-    """After the run, refit its dataset from scratch with this many restarts (fresh_fit.json); 0 = no."""
+    """The cell's configuration with the run's seed."""
 
     def path(self, out: Path) -> Path:
-        return Path(out).joinpath(*PurePosixPath(self.folder).parts)
+        return Path(out, "runs", self.cell.name, f"seed{self.config.seed}")
 
 
 @dataclasses.dataclass(frozen=True)
 class Outcome:
-    """What a run sends back to the client: its files, or the reason it failed."""
+    """What a run sends back to the client: its files, and why it failed."""
 
-    ok: bool
     files: dict[str, bytes]
     """File name ('/'-separated, relative to the run folder) -> content; error.txt for a failed run."""
     error: str | None = None
-    """One line: the exception of a failed run."""
-    wall_s: float | None = None
+    """One line: the exception of a failed run; None for a finished one."""
 
 
-@dataclasses.dataclass(frozen=True)
-class Executed:
-    """What one call of `run_tasks` did."""
-
-    runs_done: int
-    """Runs started (the unfinished ones)."""
-    failures: dict[Task, str]
-    """The error of each failed run."""
-    wall_s: float
+def tasks(study: Study) -> list[Task]:
+    return [Task(cell, study.config(cell, s)) for cell in study.cells() for s in range(study.seeds)]
 
 
 def _agrees(recorded, expected) -> bool:
@@ -86,61 +77,27 @@ def _agrees(recorded, expected) -> bool:
 
 def load_metrics(path: Path, config: SimConfig | None = None) -> RunMetrics | None:
     """The run's metrics.json if it exists, parses and belongs to `config`; else None."""
-    values = read_json(Path(path) / "metrics.json")
     try:
-        m = RunMetrics.from_dict(values)
+        m = RunMetrics.from_dict(read_json(Path(path) / "metrics.json"))
     except (TypeError, AttributeError):  # not a run's metrics
         return None
     if m is None or config is None:
         return m
-    if (m.scenario, m.seed, m.objective, m.kappa, m.track, m.gp_inputs) != (
-            config.scenario, config.seed, config.objective, config.kappa, config.track, config.gp_inputs):
-        return None
-    if m.config is not None and not _agrees(m.config, jsonable(dataclasses.asdict(config))):
-        return None
-    return m
+    same = (m.scenario, m.seed, m.objective, m.kappa, m.track, m.gp_inputs) == (
+        config.scenario, config.seed, config.objective, config.kappa, config.track, config.gp_inputs)
+    return m if same and (m.config is None or _agrees(m.config, jsonable(dataclasses.asdict(config)))) else None
 
 
 def read_wall(path: Path) -> dict:
     """{"wall_s", "cpu_s"} of a run (None where unknown)."""
     w = read_json(Path(path) / "wall.json")
-
-    def get(k):
-        return float(w[k]) if isinstance(w, dict) and isinstance(w.get(k), (int, float)) else None
-
-    return {"wall_s": get("wall_s"), "cpu_s": get("cpu_s")}
-
-
-def pending(tasks: list[Task], out: Path) -> list[Task]:
-    """The tasks without a finished run in `out`."""
-    return [t for t in tasks if load_metrics(t.path(out), t.config) is None]
-
-
-def run_scenario_quietly(config: SimConfig, out: Path) -> None:
-    """The default `RunFn`: `run_scenario` without its progress bar."""
-    from ..run import run_scenario
-
-    run_scenario(config, out, progress=False)
-
-
-def _fresh_fit(path: Path, restarts: int, seed: int) -> None:
-    """Refit the run's dataset from scratch (fresh_fit.json beside metrics.json)."""
-    from ...models.dynamics import Dataset
-    from ...models.quality import fresh_fit_quality
-
-    t1 = time.perf_counter()
-    quality = fresh_fit_quality(Dataset.load(path / "dataset.npz"), restarts, seed=seed)
-    write_json(path / "fresh_fit.json", {"restarts": restarts, "model_quality": quality,
-                                         "seconds": time.perf_counter() - t1})
-
-
-def _read_files(root: Path) -> dict[str, bytes]:
-    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+    w = w if isinstance(w, dict) else {}
+    return {k: float(w[k]) if isinstance(w.get(k), (int, float)) else None for k in ("wall_s", "cpu_s")}
 
 
 def execute(run_fn: RunFn, task: Task) -> Outcome:
-    """Run `task` from scratch in a temporary folder and return its files; never raises for a
-    failing run (ok False, error.txt holds the traceback). Runs on a local worker or a Dask worker."""
+    """Run `task` from scratch in a temporary folder and return its files; a failing run does not
+    raise (error.txt holds the traceback). Runs on a local worker or a Dask worker."""
     from ...threads import limit_blas_threads
 
     limit_blas_threads(1)  # the workers already share the cores
@@ -152,13 +109,18 @@ def execute(run_fn: RunFn, task: Task) -> Outcome:
             if load_metrics(path, task.config) is None:
                 raise RuntimeError("the run finished without a readable metrics.json")
         except Exception as exc:  # report it; the other runs go on
-            return Outcome(False, {"error.txt": traceback.format_exc().encode()}, f"{type(exc).__name__}: {exc}",
-                           time.perf_counter() - t0)
-        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-        write_json(path / "wall.json", {"wall_s": wall, "cpu_s": cpu})
-        if task.fresh_restarts and (path / "dataset.npz").exists():
-            _fresh_fit(path, task.fresh_restarts, task.config.seed)
-        return Outcome(True, _read_files(path), wall_s=wall)
+            return Outcome({"error.txt": traceback.format_exc().encode()}, f"{type(exc).__name__}: {exc}")
+        write_json(path / "wall.json", {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0})
+        restarts = task.cell.fresh_restarts
+        if restarts and (path / "dataset.npz").exists():  # refit the run's dataset from scratch
+            from ...models.dynamics import Dataset
+            from ...models.quality import fresh_fit_quality
+
+            t1 = time.perf_counter()
+            quality = fresh_fit_quality(Dataset.load(path / "dataset.npz"), restarts, seed=task.config.seed)
+            write_json(path / "fresh_fit.json", {"restarts": restarts, "model_quality": quality,
+                                                 "seconds": time.perf_counter() - t1})
+        return Outcome({p.relative_to(path).as_posix(): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()})
 
 
 def store(outcome: Outcome, path: Path) -> None:
@@ -176,127 +138,126 @@ def store(outcome: Outcome, path: Path) -> None:
             f.write(outcome.files[name])
 
 
-def _failed(exc: BaseException) -> Outcome:
-    """The outcome of a run whose worker could not return one (it died, or the result did not arrive)."""
-    error = f"{type(exc).__name__}: {' '.join(str(exc).split())}"  # one line
-    return Outcome(False, {"error.txt": (error + "\n").encode()}, error)
-
-
-class Engine(Protocol):
-    """Where the runs run: `outcomes` yields each task with its outcome as the runs finish."""
-
-    def outcomes(self, run_fn: RunFn, tasks: list[Task]) -> Iterator[tuple[Task, Outcome]]: ...
-
-
-def _init_worker() -> None:
-    """Pool initializer: Ctrl-C ignored (the parent handles it and then stops the workers)."""
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
-def _stop(pool: ProcessPoolExecutor) -> None:
-    """Drop the queued runs and stop the running ones (the pool's workers are this process's only
-    multiprocessing children)."""
-    import multiprocessing
-
-    procs = multiprocessing.active_children()
-    pool.shutdown(wait=False, cancel_futures=True)
-    for proc in procs:
-        proc.terminate()
-    for proc in procs:
-        proc.join(timeout=5)
-
-
 @dataclasses.dataclass(frozen=True)
-class LocalEngine:
-    """`jobs` worker processes on this machine."""
+class Engine:
+    """Where the runs run: `jobs` processes on this machine, or the workers of the Dask scheduler at
+    `scheduler` (tcp://HOST:PORT; needs the `cluster` extra)."""
 
-    jobs: int
+    jobs: int = 2
+    scheduler: str | None = None
     mp_context: str = "spawn"
-    """multiprocessing start method; tests use fork."""
+    """multiprocessing start method of the local processes; tests use fork."""
+
+    def __post_init__(self) -> None:
+        if self.scheduler is not None and not self.scheduler.strip():
+            raise ValueError("--scheduler must be an address like tcp://HOST:8786")
+        if self.scheduler is None and self.jobs < 1:
+            raise ValueError(f"--jobs must be >= 1, got {self.jobs}")
+
+    @contextlib.contextmanager
+    def _executor(self, runs: int):
+        if self.scheduler is None:
+            # the workers ignore Ctrl-C: the parent handles it, then stops them
+            with ProcessPoolExecutor(min(self.jobs, runs), mp_context=multiprocessing.get_context(self.mp_context),
+                                     initializer=signal.signal, initargs=(signal.SIGINT, signal.SIG_IGN)) as pool:
+                yield pool
+            return
+        try:
+            import distributed
+        except ImportError:
+            raise ValueError(f"--scheduler {self.scheduler} needs Dask's distributed: pip install -e '.[cluster]'") from None
+        try:
+            client = distributed.Client(self.scheduler, timeout=CONNECT_TIMEOUT_S)
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise OSError(f"--scheduler {self.scheduler}: no Dask scheduler answers there ({exc}); start one with "
+                          "`dask scheduler` and workers with `dask worker ADDRESS`") from None
+        # pure=False: a run is never taken from a cache; a lost worker's run is rescheduled by Dask
+        with client, client.get_executor(pure=False) as pool:
+            yield pool
 
     def outcomes(self, run_fn: RunFn, tasks: list[Task]) -> Iterator[tuple[Task, Outcome]]:
-        import multiprocessing
-
-        ctx = multiprocessing.get_context(self.mp_context)
-        pool = ProcessPoolExecutor(max_workers=min(self.jobs, len(tasks)), mp_context=ctx, initializer=_init_worker)
-        with pool:
+        """Each task with its outcome, as the runs finish."""
+        if not tasks:
+            return
+        with self._executor(len(tasks)) as pool:
             futures = {pool.submit(execute, run_fn, t): t for t in tasks}
             try:
                 for fut in as_completed(futures):
                     try:
                         outcome = fut.result()
-                    except Exception as exc:  # e.g. the worker process died
-                        outcome = _failed(exc)
-                    yield futures[fut], outcome
-            except BaseException:  # Ctrl-C, or the consumer stopped early
-                _stop(pool)
+                    except Exception as exc:  # no outcome: the worker died (on Dask: too often, KilledWorker)
+                        error = f"{type(exc).__name__}: {' '.join(str(exc).split())}"  # one line
+                        outcome = Outcome({"error.txt": (error + "\n").encode()}, error)
+                    yield futures.pop(fut), outcome  # popped: the client keeps no run's files
+            except BaseException:  # Ctrl-C, or the consumer stopped early: drop the queued runs, stop the others
+                if self.scheduler is not None:
+                    pool.shutdown(wait=False)  # cancels the cluster's runs
+                else:  # the pool's workers are this process's only children; the pool reaps them as it exits
+                    for proc in multiprocessing.active_children():
+                        proc.terminate()
                 raise
 
 
 @dataclasses.dataclass(frozen=True)
-class DaskEngine:
-    """The workers of the Dask scheduler at `address` (tcp://HOST:PORT); needs the `cluster` extra."""
+class StudyRuns:
+    """What `run_study` left in the output folder, by cell name and seed."""
 
-    address: str
+    study: Study
+    desc: str
+    """The command's name in messages."""
+    metrics: dict[str, list[RunMetrics | None]]
+    """Cell name -> each seed's metrics (None: the run is missing)."""
+    walls: dict[str, list[dict]]
+    """Cell name -> each seed's wall.json ({"wall_s", "cpu_s"}, None where unknown)."""
+    folders: dict[str, list[Path]]
+    """Cell name -> each seed's run folder."""
+    missing: list[dict]
+    """{cell, seed, reason} of every run without metrics."""
+    this_call: dict
+    """What this call did: {runs_done, runs_failed, wall_s, engine} (the tables' `this_call`)."""
 
-    def _client(self):
-        try:
-            import distributed
-        except ImportError:
-            raise ValueError(f"--scheduler {self.address} needs Dask's distributed: pip install -e '.[cluster]'") from None
-        try:
-            return distributed.Client(self.address, timeout=CONNECT_TIMEOUT_S)
-        except (OSError, TimeoutError, ValueError) as exc:
-            raise OSError(f"--scheduler {self.address}: no Dask scheduler answers there ({exc}); start one with "
-                          "`dask scheduler` and workers with `dask worker ADDRESS`") from None
-
-    def outcomes(self, run_fn: RunFn, tasks: list[Task]) -> Iterator[tuple[Task, Outcome]]:
-        import distributed
-
-        with self._client() as client:
-            # pure=False: a run is never taken from a cache; a lost worker's run is rescheduled by Dask
-            futures = {client.submit(execute, run_fn, t, pure=False): t for t in tasks}
-            try:
-                for fut in distributed.as_completed(futures):
-                    try:
-                        outcome = fut.result()
-                    except Exception as exc:  # e.g. KilledWorker: its workers died too often
-                        outcome = _failed(exc)
-                    yield futures.pop(fut), outcome
-                    fut.release()
-            except BaseException:
-                client.cancel(list(futures))
-                raise
+    def report(self, *results: Path) -> None:
+        """The closing lines on stderr: failures, how many runs finished, where the results are."""
+        runs = sum(len(ms) for ms in self.metrics.values())
+        if self.this_call["runs_failed"]:
+            print(f"{self.desc}: {self.this_call['runs_failed']} of {self.this_call['runs_done']} runs failed; see "
+                  f"{results[0]} (missing runs)", file=sys.stderr)
+        print(f"{self.desc}: {runs - len(self.missing)} of {runs} runs finished; results in "
+              f"{' and '.join(map(str, results))}", file=sys.stderr)
 
 
-def engine_for(jobs: int, scheduler: str | None = None, mp_context: str = "spawn") -> Engine:
-    """The Dask cluster at `scheduler` if given, else `jobs` local processes."""
-    if scheduler is not None:
-        if not scheduler.strip():
-            raise ValueError("--scheduler must be an address like tcp://HOST:8786")
-        return DaskEngine(scheduler)
-    if jobs < 1:
-        raise ValueError(f"--jobs must be >= 1, got {jobs}")
-    return LocalEngine(jobs, mp_context)
-
-
-def run_tasks(tasks: list[Task], out: Path, engine: Engine, run_fn: RunFn | None = None, *, desc: str) -> Executed:
-    """Run the unfinished `tasks` on `engine` into `out` with a progress bar (on stderr, named
-    `desc`); each run's files are written as it finishes."""
+def run_study(study: Study, out: Path, engine: Engine, run_fn: RunFn | None, desc: str) -> StudyRuns:
+    """Run every unfinished run of `study` into `out` on `engine` with a progress bar on stderr named
+    `desc` (each run's files are written as it finishes), then read every run's files back."""
     from tqdm import tqdm
 
-    todo = pending(tasks, out)
-    failures: dict[Task, str] = {}
+    from ...track import Track
+    from ..run import run_scenario
+
+    for track in ({study.fixed.get("track")} | {cell.settings.get("track") for cell in study.cells()}) - {None}:
+        Track.from_name(track)  # raises a TrackFileError / ValueError that names the problem
+    all_tasks = tasks(study)
+    todo = [t for t in all_tasks if load_metrics(t.path(out), t.config) is None]
+    failures: dict[Path, str] = {}
     t0 = time.perf_counter()
-    with tqdm(total=len(tasks), initial=len(tasks) - len(todo), desc=desc, unit="run", file=sys.stderr) as bar:
-        if todo:
-            for task, outcome in engine.outcomes(run_fn or run_scenario_quietly, todo):
-                store(outcome, task.path(out))
-                if not outcome.ok:
-                    failures[task] = outcome.error
-                    tqdm.write(f"{desc}: run failed: {task.label}: {outcome.error}", file=sys.stderr)
-                bar.update(1)
-                bar.set_postfix(failed=len(failures), refresh=False)
-    return Executed(len(todo), failures, time.perf_counter() - t0)
+    with tqdm(total=len(all_tasks), initial=len(all_tasks) - len(todo), desc=desc, unit="run", file=sys.stderr) as bar:
+        for task, outcome in engine.outcomes(run_fn or partial(run_scenario, progress=False), todo):
+            store(outcome, task.path(out))
+            if outcome.error is not None:
+                failures[task.path(out)] = outcome.error
+                tqdm.write(f"{desc}: run failed: {task.cell.label or task.cell.name} seed {task.config.seed}: "
+                           f"{outcome.error}", file=sys.stderr)
+            bar.update(1)
+            bar.set_postfix(failed=len(failures), refresh=False)
+    this_call = {"runs_done": len(todo), "runs_failed": len(failures), "wall_s": time.perf_counter() - t0,
+                 "engine": engine.scheduler or f"{engine.jobs} local processes"}
+    metrics, walls, folders, missing = {}, {}, {}, []
+    for task in all_tasks:
+        path, name, m = task.path(out), task.cell.name, load_metrics(task.path(out), task.config)
+        metrics.setdefault(name, []).append(m)
+        walls.setdefault(name, []).append(read_wall(path))
+        folders.setdefault(name, []).append(path)
+        if m is None:
+            missing.append({"cell": task.cell.label or name, "seed": task.config.seed,
+                            "reason": failures.get(path, "no metrics.json (not run or interrupted)")})
+    return StudyRuns(study, desc, metrics, walls, folders, missing, this_call)

@@ -39,33 +39,16 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
-NOT_SWEPT = {
-    "seed": "seeds are given by --seeds (or `seeds =` in the file)",
-    "endless": "an endless run never finishes",
-}
+NOT_SWEPT = {"seed": "seeds are given by --seeds (or `seeds =` in the file)",
+             "endless": "an endless run never finishes"}
 """SimConfig fields a sweep cannot set, and why."""
 DEFAULT_SEEDS = 10
 FILE_KEYS = ("seeds", "fixed", "grid", "baseline")
+TABLES = ("grid", "fixed", "baseline")
+"""The tables of a study file, as --grid, --fixed and --baseline on the command line."""
 _TRUE, _FALSE = ("true", "yes", "on", "1"), ("false", "no", "off", "0")
-
-
-@dataclasses.dataclass(frozen=True)
-class Option:
-    """A setting a sweep can fix or vary."""
-
-    name: str
-    """Its name in a sweep: the field's, `scp.<field>` for a nested dataclass's."""
-    path: tuple[str, ...]
-    """The attribute path from `SimConfig` ("scp", "rho0")."""
-    type: Any
-    """The field's resolved type."""
-
-    def parse(self, raw, where: str):
-        """`raw` (a string from the command line, or a TOML value) as a value of this option's type."""
-        try:
-            return _parse(self.type, raw)
-        except ValueError as exc:
-            raise ValueError(f"{where}: {self.name}={_show(raw)}: {exc}") from None
+PARSE_ERRORS = {bool: "must be true or false", int: "must be a whole number", float: "must be a number",
+                str: "must be a non-empty string", Path: "must be a file path"}
 
 
 def _show(raw) -> str:
@@ -73,96 +56,74 @@ def _show(raw) -> str:
 
 
 def _parse(tp, raw):
-    origin = typing.get_origin(tp)
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
     if origin is Literal:
-        choices = typing.get_args(tp)
-        if raw in choices:
+        if raw in args:
             return raw
-        raise ValueError(f"must be one of {', '.join(map(str, choices))}")
-    if origin in (Union, types.UnionType):
-        inner = [a for a in typing.get_args(tp) if a is not type(None)]
-        if len(inner) == len(typing.get_args(tp)) or len(inner) != 1:
-            raise ValueError(f"a sweep cannot set a value of type {tp}")
-        if isinstance(raw, str) and raw.lower() == "none":
-            return None
-        return _parse(inner[0], raw)
+        raise ValueError(f"must be one of {', '.join(map(str, args))}")
+    inner = [a for a in args if a is not type(None)]
+    if origin in (Union, types.UnionType) and len(inner) == 1 < len(args):  # Optional
+        return None if isinstance(raw, str) and raw.lower() == "none" else _parse(inner[0], raw)
     text = raw.strip() if isinstance(raw, str) else None
     number = isinstance(raw, (int, float)) and not isinstance(raw, bool)
-    if tp is bool:
-        if isinstance(raw, bool) or (text or "").lower() in _TRUE + _FALSE:
-            return raw if isinstance(raw, bool) else text.lower() in _TRUE
-        raise ValueError("must be true or false")
-    if tp is int:
-        if (number and isinstance(raw, int)) or (text is not None and re.fullmatch(r"[+-]?\d+", text)):
-            return int(raw)
-        raise ValueError("must be a whole number")
-    if tp is float:
+    if tp is bool and (isinstance(raw, bool) or (text or "").lower() in _TRUE + _FALSE):
+        return raw if isinstance(raw, bool) else text.lower() in _TRUE
+    if tp is int and ((number and isinstance(raw, int)) or re.fullmatch(r"[+-]?\d+", text or "")):
+        return int(raw)
+    if tp is float and (number or text is not None):
         try:
-            value = float(raw) if number or text is not None else None
+            value = float(raw)
         except ValueError:
-            value = None
-        if value is None:
-            raise ValueError("must be a number")
+            raise ValueError("must be a number") from None
         if not math.isfinite(value):
             raise ValueError("must be a finite number")
         return value
-    if tp in (str, Path):
-        if text:
-            return tp(raw)
-        raise ValueError("must be a non-empty string" if tp is str else "must be a file path")
-    raise ValueError(f"a sweep cannot set a value of type {tp}")
+    if tp in (str, Path) and text:
+        return tp(raw)
+    raise ValueError(PARSE_ERRORS.get(tp, f"a sweep cannot set a value of type {tp}"))
 
 
-def _fields(cls, prefix: tuple[str, ...]) -> list[Option]:
+def _fields(cls, prefix: str = "") -> dict[str, Any]:
     hints = typing.get_type_hints(cls)
-    out = []
+    out = {}
     for f in dataclasses.fields(cls):
-        tp = hints[f.name]
-        if dataclasses.is_dataclass(tp):
-            out += _fields(tp, prefix + (f.name,))
-        elif not prefix and f.name in NOT_SWEPT:
-            continue
-        else:
-            out.append(Option(".".join(prefix + (f.name,)), prefix + (f.name,), tp))
+        if dataclasses.is_dataclass(hints[f.name]):
+            out.update(_fields(hints[f.name], f"{prefix}{f.name}."))
+        elif prefix or f.name not in NOT_SWEPT:
+            out[prefix + f.name] = hints[f.name]
     return out
 
 
 @cache
-def options() -> dict[str, Option]:
-    """Every setting by name (`SimConfig`'s fields, nested ones as `scp.<field>`)."""
-    return {o.name: o for o in _fields(SimConfig, ())}
+def options() -> dict[str, Any]:
+    """Every setting's type by its name (`SimConfig`'s fields, nested ones as `scp.<field>`)."""
+    return _fields(SimConfig)
 
 
-def _aliases() -> dict[str, str]:
-    """Other spellings: the flag's (`v-ref`) and, where no other option has it, a nested field's own
-    name (`rho0` for `scp.rho0`)."""
-    opts = options()
-    leaves: dict[str, list[str]] = {}
-    for name in opts:
-        leaves.setdefault(name.rsplit(".", 1)[-1], []).append(name)
-    out = {leaf: names[0] for leaf, names in leaves.items() if len(names) == 1 and leaf not in opts}
-    return {**out, **{k.replace("_", "-"): v for k, v in {**out, **{n: n for n in opts}}.items()}}
+@cache
+def _spellings() -> dict[str, str]:
+    """Every spelling -> its option's name: the name, the flag's (`v-ref`) and, where no other option
+    has it, a nested field's own name (`rho0` for `scp.rho0`)."""
+    leaves = [name.rsplit(".", 1)[-1] for name in options()]
+    names = {**{leaf: n for leaf, n in zip(leaves, options()) if leaves.count(leaf) == 1}, **{n: n for n in options()}}
+    return {**names, **{k.replace("_", "-"): v for k, v in names.items()}}
 
 
-def option(name: str, where: str) -> Option:
-    """The option called `name`, or a ValueError naming it and the closest ones."""
-    opts = options()
+def option(name: str, where: str) -> str:
+    """The name of the option spelt `name`, or a ValueError naming it and the closest ones."""
     key = name.strip()
-    key = key if key in opts else _aliases().get(key, key)
-    if key in opts:
-        return opts[key]
+    if key in _spellings():
+        return _spellings()[key]
     if key in NOT_SWEPT:
         raise ValueError(f"{where}: {key} cannot be set by a sweep: {NOT_SWEPT[key]}")
-    close = list(dict.fromkeys(difflib.get_close_matches(key, list(dict.fromkeys([*opts, *_aliases()])), n=3)))
-    hint = f"did you mean {' or '.join(close)}?" if close else f"choose from {', '.join(opts)}"
+    close = difflib.get_close_matches(key, list(_spellings()), n=3)
+    hint = f"did you mean {' or '.join(close)}?" if close else f"choose from {', '.join(options())}"
     raise ValueError(f"{where}: unknown option {name!r} (a run option, a field of SimConfig); {hint}")
 
 
 def value_text(value) -> str:
     """A value as it appears in a cell's name."""
-    if value is None:
-        return "none"
-    if isinstance(value, bool):
+    if value is None or isinstance(value, bool):
         return str(value).lower()
     if isinstance(value, float):
         short = f"{value:g}"
@@ -183,8 +144,7 @@ class Cell:
     label: str | None = None
     """How messages name the cell ("online-al (objective marginal)"); default: its name."""
     fresh_restarts: int = 0
-    """After each of its runs, refit the run's dataset from scratch with this many restarts
-    (fresh_fit.json); 0 = no."""
+    """After each run, refit its dataset from scratch with this many restarts (fresh_fit.json); 0 = no."""
 
     @property
     def name(self) -> str:
@@ -240,54 +200,13 @@ class Study:
                      grid_file: Path | None = None) -> "Study":
         """From the command line (`NAME=V1,V2` axes, `NAME=V` fixed and baseline settings), added to
         (and overriding) `grid_file`'s."""
-        base = cls.file_parts(grid_file) if grid_file is not None else {}
-        axes = dict(base.get("axes", {}))
-        for item in grid:
-            name, values = _split(item, "--grid")
-            opt = option(name, "--grid")
-            axes[opt.name] = tuple(opt.parse(v.strip(), "--grid") for v in values.split(",") if v.strip())
-        fixed_settings = dict(base.get("fixed", {}))
-        fixed_settings.update(_assignments(fixed, "--fixed"))
-        base_cell = dict(base.get("baseline", {}))
-        base_cell.update(_assignments(baseline, "--baseline"))
-        n = seeds if seeds is not None else base.get("seeds", DEFAULT_SEEDS)
-        return cls(axes, fixed_settings, n, base_cell)
-
-    @classmethod
-    def from_file(cls, path: Path) -> "Study":
-        return cls.from_options(grid_file=path)
-
-    @staticmethod
-    def file_parts(path: Path) -> dict:
-        """{"axes", "fixed", "baseline", "seeds"} of a TOML study file (the module docstring's schema)."""
-        path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise ValueError(f"--grid-file {path}: cannot read it ({exc.strerror or exc})") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ValueError(f"{path}: not valid TOML: {exc}") from None
-        for key in data:
-            if key not in FILE_KEYS:
-                raise ValueError(f"{path}: unknown key {key!r}; a study file has {', '.join(FILE_KEYS)}")
-        for key in ("fixed", "grid", "baseline"):
-            if not isinstance(data.get(key, {}), dict):
-                raise ValueError(f"{path}: {key} must be a table ([{key}])")
-        out: dict = {"axes": {}, "fixed": {}, "baseline": {}}
-        for name, values in data.get("grid", {}).items():
-            where = f"{path} [grid]"
-            opt = option(name, where)
-            if not isinstance(values, list):
-                raise ValueError(f"{where}: {name} must be a list of values, e.g. {name} = [{_show(values)}]")
-            out["axes"][opt.name] = tuple(opt.parse(v, where) for v in values)
-        for key in ("fixed", "baseline"):
-            where = f"{path} [{key}]"
-            for name, value in data.get(key, {}).items():
-                opt = option(name, where)
-                out[key][opt.name] = opt.parse(value, where)
-        if "seeds" in data:
-            out["seeds"] = data["seeds"]
-        return out
+        file = _study_file(grid_file) if grid_file is not None else {}
+        parts = {}
+        for key, items in zip(TABLES, (grid, fixed, baseline)):
+            where = f"--{key}"
+            parts[key] = {**file.get(key, {}), **_parsed((_split(i, where) for i in items), where, key == "grid")}
+        seeds = file.get("seeds", DEFAULT_SEEDS) if seeds is None else seeds
+        return cls(parts["grid"], parts["fixed"], seeds, parts["baseline"])
 
     def cells(self) -> list[Cell]:
         """The preset's cells, or every combination of the axes' values, the last axis varying fastest."""
@@ -299,45 +218,77 @@ class Study:
         """The cell `cell` is compared with: the baseline's values on its axes, `cell`'s on the others."""
         if self.preset:
             return cell
-        first = {name: values[0] for name, values in self.axes.items()}
-        ref = first if not self.baseline else self.baseline
+        ref = self._baseline()
         return Cell({name: ref.get(name, value) for name, value in cell.settings.items()})
 
     def config(self, cell: Cell, seed: int) -> SimConfig:
         """The run of `cell` with `seed`; a bad combination is a ValueError naming the cell."""
-        settings = {**self.fixed, **cell.settings}
-        by_parent: dict[tuple[str, ...], dict[str, Any]] = {}
-        for name, value in settings.items():
-            path = options()[name].path
-            by_parent.setdefault(path[:-1], {})[path[-1]] = value
-        top = dict(by_parent.pop((), {}))
+        top: dict[str, Any] = {}
+        nested: dict[str, dict[str, Any]] = {}
+        for name, value in {**self.fixed, **cell.settings}.items():
+            *parent, field = name.split(".")
+            (nested.setdefault(parent[0], {}) if parent else top)[field] = value
         try:
-            for parent, values in by_parent.items():  # the nested dataclasses (scp)
-                top[parent[0]] = dataclasses.replace(getattr(SimConfig(), parent[0]), **values)
+            for name, values in nested.items():  # the nested dataclasses (scp)
+                top[name] = dataclasses.replace(getattr(SimConfig(), name), **values)
             return SimConfig(**top, seed=seed)
         except ValueError as exc:
             raise ValueError(f"sweep cell {cell.name or 'of the fixed settings'}: {exc}") from None
 
+    def _baseline(self) -> dict[str, Any]:
+        """The baseline's values: the given ones, or the first value of every axis."""
+        return dict(self.baseline) or {name: values[0] for name, values in self.axes.items()}
+
     def describe(self) -> dict:
         """The study as JSON values (sweep.json)."""
         out = {"axes": {k: list(v) for k, v in self.axes.items()}, "fixed": dict(self.fixed), "seeds": self.seeds,
-               "baseline": dict(self.baseline) or {k: v[0] for k, v in self.axes.items()}}
+               "baseline": self._baseline()}
         if self.preset:
             out["cells"] = {c.name: dict(c.settings) for c in self.preset}
         return out
 
 
-def _split(item: str, where: str) -> tuple[str, str]:
+def _study_file(path: Path) -> dict:
+    """The parsed tables and the seeds of a TOML study file (the module docstring's schema)."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ValueError(f"--grid-file {path}: cannot read it ({exc.strerror or exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML: {exc}") from None
+    for key in data:
+        if key not in FILE_KEYS:
+            raise ValueError(f"{path}: unknown key {key!r}; a study file has {', '.join(FILE_KEYS)}")
+    for key in TABLES:
+        if not isinstance(data.get(key, {}), dict):
+            raise ValueError(f"{path}: {key} must be a table ([{key}])")
+    parts = {key: _parsed(data.get(key, {}).items(), f"{path} [{key}]", key == "grid") for key in TABLES}
+    return {**parts, "seeds": data.get("seeds", DEFAULT_SEEDS)}
+
+
+def _split(item: str, where: str) -> tuple[str, str | list[str]]:
+    """`NAME=VALUE` as (name, value); on --grid `NAME=V1,V2` as (name, [values])."""
     name, sep, value = item.partition("=")
     if not sep or not name.strip():
         raise ValueError(f"{where} {item!r}: expected NAME=VALUE" + ("S (comma-separated)" if where == "--grid" else ""))
-    return name.strip(), value
+    return name.strip(), [v.strip() for v in value.split(",") if v.strip()] if where == "--grid" else value.strip()
 
 
-def _assignments(items, where: str) -> dict[str, Any]:
+def _parsed(items, where: str, axis: bool) -> dict[str, Any]:
+    """(name, value) pairs as option name -> parsed value; an axis's value is a list (a tuple parsed)."""
     out = {}
-    for item in items:
-        name, value = _split(item, where)
-        opt = option(name, where)
-        out[opt.name] = opt.parse(value.strip(), where)
+    for name, raw in items:
+        key = option(name, where)
+        if axis and not isinstance(raw, list):
+            raise ValueError(f"{where}: {name} must be a list of values, e.g. {name} = [{_show(raw)}]")
+        out[key] = tuple(_value(key, v, where) for v in raw) if axis else _value(key, raw, where)
     return out
+
+
+def _value(name: str, raw, where: str):
+    """`raw` (a string from the command line, or a TOML value) as a value of option `name`'s type."""
+    try:
+        return _parse(options()[name], raw)
+    except ValueError as exc:
+        raise ValueError(f"{where}: {name}={_show(raw)}: {exc}") from None
