@@ -119,7 +119,7 @@ class StackLinearization:
     @functools.cached_property
     def Wt(self) -> np.ndarray:
         """(G, M, N) K(X*, X) K^-1."""
-        return self._Vt @ self._stack._Linv
+        return self._Vt @ self._stack.Linv
 
     @functools.cached_property
     def B(self) -> np.ndarray:
@@ -128,12 +128,12 @@ class StackLinearization:
 
     @functools.cached_property
     def _Xs_l2(self) -> np.ndarray:
-        return self.Xs * self._stack._il2[:, None, :]
+        return self.Xs * self._stack.il2[:, None, :]
 
     def _weighted_grad(self, P: np.ndarray) -> np.ndarray:
         """T(P, X)_i = sum_n P_in dk(x_i, x_n)/dx_i = (P X - rowsum(P) x_i) / l^2 for weights P
         (..., G, M, N) on k(x_i, x_n)."""
-        return P @ self._stack._X_l2 - P.sum(axis=-1)[..., None] * self._Xs_l2
+        return P @ self._stack.X_l2 - P.sum(axis=-1)[..., None] * self._Xs_l2
 
     @functools.cached_property
     def mean_grad(self) -> np.ndarray:
@@ -190,17 +190,20 @@ class GPStack:
         self._X = X
         self._inv_l = np.zeros((G, d))
         self._Zt = np.zeros((G, d, N))
-        self._X_l2 = np.zeros((G, N, d))
+        self.X_l2 = np.zeros((G, N, d))
+        """(G, N, d) each GP's training inputs over its squared length scales (0 on columns it does not see)."""
         posts = [gp.posterior for gp in gps]
         for g, (post, cols) in enumerate(zip(posts, self.dims)):
             self._inv_l[g, cols] = post.inv_l
             self._Zt[g, cols] = post.Zt
-            self._X_l2[g][:, cols] = post.X_l2
-        self._il2 = self._inv_l**2
-        self._diag_il2 = self._il2[:, None, :] * np.eye(d)  # (G, d, d)
+            self.X_l2[g][:, cols] = post.X_l2
+        self.il2 = self._inv_l**2
+        """(G, d) each GP's 1 / l^2 (0 on columns it does not see)."""
+        self._diag_il2 = self.il2[:, None, :] * np.eye(d)  # (G, d, d)
         self._c = np.stack([post.c for post in posts])[:, None, :]  # (G, 1, N)
-        self._Linv = np.stack([post.Linv for post in posts])
-        self._LinvT = np.swapaxes(self._Linv, 1, 2)
+        self.Linv = np.stack([post.Linv for post in posts])
+        """(G, N, N) each GP's L^-1."""
+        self._LinvT = np.swapaxes(self.Linv, 1, 2)
         self.alpha = np.stack([post.alpha for post in posts])[:, :, None]
         """(G, N, 1) each GP's (K + sn2 I)^-1 y."""
         self._sf2 = np.array([gp.params.signal_var for gp in gps])[:, None, None]
@@ -210,8 +213,8 @@ class GPStack:
     @functools.cached_property
     def kernel_arrays(self) -> KernelArrays:
         """The stack's arrays for compiled code (`KernelArrays`)."""
-        arrays = (self._X, self._inv_l, self._Zt, self._c[:, 0, :], self._Linv, self._LinvT, self.alpha[:, :, 0],
-                  self._sf2[:, 0, 0], self.noise_var, self._il2)
+        arrays = (self._X, self._inv_l, self._Zt, self._c[:, 0, :], self.Linv, self._LinvT, self.alpha[:, :, 0],
+                  self._sf2[:, 0, 0], self.noise_var, self.il2)
         return KernelArrays(*(np.ascontiguousarray(a, dtype=float) for a in arrays))
 
     def linearize(self, Xs: np.ndarray) -> StackLinearization:
@@ -243,12 +246,12 @@ class GPStack:
         d/dx_i = 2 w_i [sum_j w_j dk(x_i, x_j)/dx_i - sum_n u_n dk(x_i, x_n)/dx_i],  u = K^-1 K(X, X*) w
         (dk(x_i, x_i)/dx_i = 0 for the stationary kernel)."""
         w = weights
-        Xs_l2 = (lin.Xs * self._il2[:, None, :])[:, None]  # (G, 1, M, d)
+        Xs_l2 = (lin.Xs * self.il2[:, None, :])[:, None]  # (G, 1, M, d)
         u = w @ lin.Wt  # (G, R, N): rows of w^T K(X*, X) K^-1
         P_ss = w[..., :, None] * w[..., None, :] * lin.Kss[:, None]
         P_sx = w[..., :, None] * u[..., None, :] * lin.Ksx[:, None]
         G_ss = P_ss @ Xs_l2 - P_ss.sum(axis=3)[..., None] * Xs_l2
-        G_sx = P_sx @ self._X_l2[:, None] - P_sx.sum(axis=3)[..., None] * Xs_l2
+        G_sx = P_sx @ self.X_l2[:, None] - P_sx.sum(axis=3)[..., None] * Xs_l2
         return 2.0 * (G_ss - G_sx)
 
     def _second_derivatives(self, lin: StackLinearization):
@@ -258,7 +261,7 @@ class GPStack:
         Xs, Ksx = lin.Xs, lin.Ksx
         G, m, N = Ksx.shape
         d = Xs.shape[1]
-        Rt = (Xs[:, :, None] - self._X.T[None]) * self._il2[:, None, :, None]  # (G, M, d, N): (x_i - x_n) / l^2
+        Rt = (Xs[:, :, None] - self._X.T[None]) * self.il2[:, None, :, None]  # (G, M, d, N): (x_i - x_n) / l^2
         D = -Ksx[:, :, None, :] * Rt  # (G, M, d, N)
         E = D.reshape(G, m * d, N) @ self._LinvT
         DKD = (E @ np.swapaxes(E, 1, 2)).reshape(G, m, d, m, d)
@@ -267,7 +270,7 @@ class GPStack:
             wk = w * Ksx
             return (Rt * wk[:, :, None, :]) @ np.swapaxes(Rt, 2, 3) - wk.sum(axis=2)[:, :, None, None] * self._diag_il2[:, None]
 
-        Rs = (Xs[:, None, :] - Xs[None, :, :]) * self._il2[:, None, None, :]  # (G, M, M, d)
+        Rs = (Xs[:, None, :] - Xs[None, :, :]) * self.il2[:, None, None, :]  # (G, M, M, d)
         return Rs, D, DKD, weighted_d2k
 
     def entropy_hessian(self, lin: StackLinearization) -> np.ndarray:

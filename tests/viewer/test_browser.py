@@ -189,6 +189,6 @@ def test_the_camera_buttons_show_the_whole_track_and_follow_the_car(app, page):
     page.get_by_role("button", name="Whole track", exact=True).click()
     wait_for(lambda: aimed_at(app.scene.track_points), what="the camera on the whole track")
     page.get_by_role("button", name="Follow the car", exact=True).click()
-    car = app.snapshot().state[:2]
-    wait_for(lambda: aimed_at(car + FOLLOW_BOX / 2 * np.array([[-1.0, -1.0], [1.0, 1.0]])),
-             what="the camera on the car")
+    box = FOLLOW_BOX / 2 * np.array([[-1.0, -1.0], [1.0, 1.0]])
+    # where the car is now: a step an earlier test asked for may still come
+    wait_for(lambda: aimed_at(app.snapshot().state[:2] + box), what="the camera on the car")
