@@ -28,11 +28,12 @@ INSIDE = 2.0
 """The ellipse graded: 2 sigma."""
 
 
-def plan_errors(replay: Replay) -> list[tuple[str, np.ndarray]]:
-    """(phase, z_k^2 for k = 1..H) of every plan with a position covariance, in step order."""
+def graded_plans(replay: Replay, every: int = 1):
+    """(step index, phase, plan, the true car's positions p_1..p_H) of every `every`-th plan with a
+    position covariance: the true car driven open loop with the plan's inputs from the state the plan
+    was made at (as `Learner.grade` does)."""
     car = CarParams()
-    out = []
-    for i in range(1, replay.n):
+    for i in range(1, replay.n, every):
         frame = replay.frame(i, models=False)
         plan = frame.plan
         if plan is None or plan.position_cov is None or plan.status == "fallback":
@@ -42,9 +43,28 @@ def plan_errors(replay: Replay) -> list[tuple[str, np.ndarray]]:
         for u in plan.inputs:
             state = car_step(state, admissible(state, u, car), DT, car)
             positions.append(state[[X, Y]])
-        out.append((frame.records[-1].phase, horizon_squared(np.array(positions), plan.states[1:, :2],
-                                                               plan.position_cov)))
-    return out
+        yield i, frame.records[-1].phase, plan, np.array(positions)
+
+
+def plan_errors(replay: Replay) -> list[tuple[str, np.ndarray]]:
+    """(phase, z_k^2 for k = 1..H) of every plan with a position covariance, in step order."""
+    return [(phase, horizon_squared(truth, plan.states[1:, :2], plan.position_cov))
+            for _, phase, plan, truth in graded_plans(replay)]
+
+
+def print_grades(label: str, sq: np.ndarray, gaps: list) -> None:
+    """One line: the share of the plans' z_k^2 (n, H) inside the ellipse and their mean, per k; the
+    shares' gaps from the calibrated value are added to `gaps`."""
+    inside = (sq <= INSIDE**2).mean(axis=0)
+    print(f"{label} n={len(sq):3d} inside {' '.join(f'{c:.2f}' for c in inside)}"
+          f"  mean z^2 {' '.join(f'{m:.1f}' for m in sq.mean(axis=0))}")
+    gaps.append(np.abs(inside - expected_coverage(INSIDE, 2)))
+
+
+def print_gaps(gaps: dict) -> None:
+    print(f"\nmean |share inside - {expected_coverage(INSIDE, 2):.3f}| over runs and k (worst):")
+    for key, g in sorted(gaps.items()):
+        print(f"  {' '.join(f'{k:13s}' for k in key)} {np.mean(np.concatenate(g)):.3f} ({np.max(np.concatenate(g)):.3f})")
 
 
 CHI2_2_MEDIAN = 2.0 * np.log(2.0)
@@ -89,18 +109,13 @@ def main() -> None:
     args = parser.parse_args()
     target = expected_coverage(INSIDE, 2)
     print(f"share inside the {INSIDE:g}-sigma ellipse at k = 1..H (calibrated: {target:.3f}); mean z^2 (calibrated: 2)")
-    pooled: dict[tuple[str, str], list] = collections.defaultdict(list)
+    gaps: dict[tuple[str, str], list] = collections.defaultdict(list)
     for folder in args.folders:
         replay = Replay.load(folder)
         for phase, e in graded(plan_errors(replay), args.window, args.prior, args.per_phase, args.median).items():
             for kind, sq in e.items():
-                inside = (sq <= INSIDE**2).mean(axis=0)
-                print(f"{folder} {phase:9s} {kind:6s} n={len(sq):3d} inside {' '.join(f'{c:.2f}' for c in inside)}"
-                      f"  mean z^2 {' '.join(f'{m:.1f}' for m in sq.mean(axis=0))}")
-                pooled[(phase, kind)].append(np.abs(inside - target))
-    print(f"\nmean |share inside - {target:.3f}| over runs and k:")
-    for (phase, kind), gaps in sorted(pooled.items()):
-        print(f"  {phase:9s} {kind:6s} {np.mean(np.concatenate(gaps)):.3f} (worst {np.max(np.concatenate(gaps)):.3f})")
+                print_grades(f"{folder} {phase:9s} {kind:6s}", sq, gaps[(phase, kind)])
+    print_gaps(gaps)
 
 
 if __name__ == "__main__":

@@ -28,14 +28,12 @@ import collections
 
 import numpy as np
 
-from rhalc_viz.car import DT, X, Y, CarParams, step as car_step
+from horizon_calibration import graded_plans, print_gaps, print_grades
+
+from rhalc_viz.car import DT
 from rhalc_viz.control.sampling import sample_positions
 from rhalc_viz.models.calibration import expected_coverage, horizon_squared
-from rhalc_viz.sim.drivers import admissible
 from rhalc_viz.sim.replay import Replay
-
-INSIDE = 2.0
-"""The ellipse graded: 2 sigma."""
 
 
 def exact_moments(models, state: np.ndarray, U: np.ndarray, samples: int, rng) -> tuple[np.ndarray, np.ndarray]:
@@ -47,19 +45,9 @@ def exact_moments(models, state: np.ndarray, U: np.ndarray, samples: int, rng) -
 
 def graded(replay: Replay, S: int, every: int, rng) -> dict[str, dict[str, list]]:
     """{phase: {"first order" | "exact moments": [z_k^2 (H,) per plan]}}."""
-    car = CarParams()
     out: dict[str, dict[str, list]] = collections.defaultdict(lambda: collections.defaultdict(list))
-    for i in range(1, replay.n, every):
-        frame = replay.frame(i, models=False)
-        plan = frame.plan
-        if plan is None or plan.position_cov is None or plan.status == "fallback":
-            continue
-        before = replay.frame(i - 1)
-        state, positions = before.state, []
-        for u in plan.inputs:
-            state = car_step(state, admissible(state, u, car), DT, car)
-            positions.append(state[[X, Y]])
-        truth, phase = np.array(positions), frame.records[-1].phase
+    for i, phase, plan, truth in graded_plans(replay, every):
+        before = replay.frame(i - 1)  # the state and the models the plan was made with
         out[phase]["first order"].append(horizon_squared(truth, plan.states[1:, :2], plan.position_cov))
         mean, cov = exact_moments(before.models, before.state, plan.inputs, S, rng)
         out[phase]["exact moments"].append(horizon_squared(truth, mean, cov))
@@ -74,21 +62,14 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     rng = np.random.default_rng(args.seed)
-    target = expected_coverage(INSIDE, 2)
-    print(f"share inside the {INSIDE:g}-sigma ellipse at k = 1..H (calibrated: {target:.3f}); "
+    print(f"share inside the 2-sigma ellipse at k = 1..H (calibrated: {expected_coverage(2.0, 2):.3f}); "
           "mean z^2 (calibrated: 2)")
     gaps: dict[tuple[str, str], list] = collections.defaultdict(list)
     for folder in args.folders:
         for phase, kinds in graded(Replay.load(folder), args.samples, args.every, rng).items():
             for kind, rows in kinds.items():
-                sq = np.array(rows)
-                inside = (sq <= INSIDE**2).mean(axis=0)
-                print(f"{folder} {phase:9s} {kind:13s} n={len(sq):3d} inside "
-                      f"{' '.join(f'{c:.2f}' for c in inside)}  mean z^2 {' '.join(f'{m:.1f}' for m in sq.mean(axis=0))}")
-                gaps[(phase, kind)].append(np.abs(inside - target))
-    print(f"\nmean |share inside - {target:.3f}| over runs and k (worst):")
-    for (phase, kind), g in sorted(gaps.items()):
-        print(f"  {phase:9s} {kind:13s} {np.mean(np.concatenate(g)):.3f} ({np.max(np.concatenate(g)):.3f})")
+                print_grades(f"{folder} {phase:9s} {kind:13s}", np.array(rows), gaps[(phase, kind)])
+    print_gaps(gaps)
 
 
 if __name__ == "__main__":

@@ -6,7 +6,6 @@ import math
 from pathlib import Path
 
 from ...control import DEFAULT_KAPPA
-from ...files import atomic_write, write_json
 from ..sweep.engine import Engine, RunFn, run_study
 from .figures import make_figures
 from .report import render_markdown
@@ -31,10 +30,4 @@ def reproduce(seeds: int, jobs: int, out: Path, *, run_fn: RunFn | None = None, 
     result = run_study(reproduce_study(seeds, kappas), out, Engine(jobs, scheduler, mp_context), run_fn, "reproduce")
     table = build_table(result, kappas)
     table["this_call"] = {**result.this_call, "jobs": jobs}
-    write_json(out / "table.json", table)
-    with atomic_write(out / "table.md") as f:
-        f.write(render_markdown(table))
-    if figures:
-        make_figures(out, table)
-    result.report(out / "table.md", out / "table.json")
-    return table
+    return result.write(out, "table", table, render_markdown(table), make_figures if figures else None)

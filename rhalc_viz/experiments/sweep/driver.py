@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ...files import atomic_write, write_json
 from .engine import Engine, RunFn, run_study
 from .grid import Study
 from .report import build_sweep_table, make_axis_figures, render_sweep_markdown
@@ -26,10 +25,4 @@ def sweep(study: Study, out: Path, *, jobs: int = 2, scheduler: str | None = Non
     out = Path(out)
     runs = run_study(study, out, Engine(jobs, scheduler, mp_context), run_fn, "sweep")
     table = {**build_sweep_table(runs), "this_call": runs.this_call}
-    write_json(out / "sweep.json", table)
-    with atomic_write(out / "sweep.md") as f:
-        f.write(render_sweep_markdown(table))
-    if figures:
-        make_axis_figures(out, table)
-    runs.report(out / "sweep.md", out / "sweep.json")
-    return table
+    return runs.write(out, "sweep", table, render_sweep_markdown(table), make_axis_figures if figures else None)

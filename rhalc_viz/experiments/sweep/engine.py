@@ -216,14 +216,23 @@ class StudyRuns:
     this_call: dict
     """What this call did: {runs_done, runs_failed, wall_s, engine} (the tables' `this_call`)."""
 
-    def report(self, *results: Path) -> None:
-        """The closing lines on stderr: failures, how many runs finished, where the results are."""
+    def write(self, out: Path, stem: str, table: dict, markdown: str, figures=None) -> dict:
+        """Write `table` as stem.json and `markdown` as stem.md into `out`, `figures(out, table)` when
+        given, then the closing lines on stderr (failures, how many runs finished, where the results
+        are); returns `table`."""
+        json_path, md_path = out / f"{stem}.json", out / f"{stem}.md"
+        write_json(json_path, table)
+        with atomic_write(md_path) as f:
+            f.write(markdown)
+        if figures is not None:
+            figures(out, table)
         runs = sum(len(ms) for ms in self.metrics.values())
         if self.this_call["runs_failed"]:
             print(f"{self.desc}: {self.this_call['runs_failed']} of {self.this_call['runs_done']} runs failed; see "
-                  f"{results[0]} (missing runs)", file=sys.stderr)
-        print(f"{self.desc}: {runs - len(self.missing)} of {runs} runs finished; results in "
-              f"{' and '.join(map(str, results))}", file=sys.stderr)
+                  f"{md_path} (missing runs)", file=sys.stderr)
+        print(f"{self.desc}: {runs - len(self.missing)} of {runs} runs finished; results in {md_path} and "
+              f"{json_path}", file=sys.stderr)
+        return table
 
 
 def run_study(study: Study, out: Path, engine: Engine, run_fn: RunFn | None, desc: str) -> StudyRuns:
