@@ -88,6 +88,8 @@ class Learner:
         """Per phase name: the calibration counts."""
         self.pruned_rows = 0
         """Rows dropped by pruning so far."""
+        self.fits = 0
+        """Hyperparameter fits run on the caller's thread so far (`refit`)."""
         self._since_refit = 0
         self._first_fit_rows = 0
         """Rows of the models' first fit (`FRESH_UNTIL`)."""
@@ -255,6 +257,7 @@ class Learner:
         is dropped)."""
         self.drop_pending()
         self._since_refit = 0
+        self.fits += 1
         if len(self.data) < 3:
             raise ValueError("not enough data to fit the models (need at least 3 rows)")
         data, init = self.data, self.models

@@ -122,6 +122,8 @@ class Simulation:
         self.records: RecordLog[StepRecord] = RecordLog(self._keep)
         self._timings: dict[str, RecordLog[Timing]] = {}
         self.step_index = 0
+        self._grade_owed = False
+        """`quality_every`'s grading of a step that refitted, owed to the next step."""
         self.time = 0.0
         self.state = np.zeros(4)
         self.control = np.zeros(2)
@@ -282,13 +284,14 @@ class Simulation:
         xp = self.learner.data.features(x0, u, DT)
         observed = x1[[X, Y, THETA]] - x0[[X, Y, THETA]] + self.noise_rng.normal(0.0, self.config.noise_std, 3)
         self.learner.grade(phase.name, x0, xp, observed, plan)
+        fits = self.learner.fits
         if self.learning:
             self.learner.collect(phase.name, x0, xp, observed)
         self.state = x1
         self.step_index += 1
         self.time += DT
         where = self.laps.advance(track, x1[[X, Y]], phase.name, self.car.width / 2)
-        self._record(plan, where)
+        self._record(plan, where, refitted=self.learner.fits != fits)
         if where.crashed:
             self._on_crash(track)
         self.laps.watch_stall(self.state[V])
@@ -320,10 +323,14 @@ class Simulation:
         self.plan = None
         self.message = f"step {self.step_index}: crash at s = {s:.1f} m"
 
-    def _record(self, plan: Plan | None, where: Progress) -> None:
+    def _record(self, plan: Plan | None, where: Progress, refitted: bool = False) -> None:
         q, models = self.config.quality_every, self.learner.models
         rmse = float("nan")
-        if q and models is not None and self.step_index % q == 0:
+        due = bool(q) and models is not None and (self.step_index % q == 0 or self._grade_owed)
+        # A step that refitted the models is the longest of the run already: its grading (40-90 ms
+        # at 300 rows) comes one step later, so that the two never add up (the app at 1x).
+        self._grade_owed = due and refitted
+        if due and not refitted:
             rmse = float(np.mean([m["rmse"] for m in model_quality(models, self.car).values()]))
         s, u = self.state, self.control
         self.records.append(

@@ -103,6 +103,27 @@ def test_crash_is_detected_when_driven_off_the_track():
     assert abs(track.project(sim.state[:2], sim.s).lateral) < 1e-6
 
 
+def test_the_periodic_grading_never_falls_on_a_step_that_refitted():
+    """`quality_every`'s grading of a step whose data update refitted the models comes one step later
+    (in the app at 1x the two would add up to the longest interval between steps)."""
+    sim = Simulation(SimConfig(steps=60, quality_every=10, learning_only=True))
+    refitted, collect = set(), sim.learner.collect
+
+    def recording(*args):
+        before = sim.learner.fits
+        collect(*args)
+        if sim.learner.fits != before:
+            refitted.add(sim.step_index + 1)  # the step being taken
+
+    sim.learner.collect = recording
+    sim.run()
+    graded = [r.step for r in sim.records if np.isfinite(r.model_rmse)]
+    assert refitted and not refitted & set(graded)
+    due = range(graded[0] // 10 * 10, sim.step_index, 10)
+    assert graded == [k + 1 if k in refitted else k for k in due]
+    assert any(k in refitted for k in due)  # the case happened: refits every 10 rows fall on due steps
+
+
 def test_greedy_subset_beats_random_and_newest_subsets(rng):
     from helpers import dense_models
 
