@@ -9,13 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..car import THETA, V, X, Y, feature_speed, features_p
-
-
-def _kernel_rows(gp, Xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(K(X*, X), the scaled query inputs) from the GP's public posterior arrays."""
-    post = gp.posterior
-    Zs = Xs * post.inv_l
-    return np.exp(Zs @ post.Zt - 0.5 * np.einsum("sd,sd->s", Zs, Zs)[:, None] + post.c), Zs
+from ..models.gp import se_kernel
 
 
 def sample_along(gp, inputs_at, samples: int, steps: int, rng: np.random.Generator) -> np.ndarray:
@@ -26,14 +20,15 @@ def sample_along(gp, inputs_at, samples: int, steps: int, rng: np.random.Generat
     f = np.zeros((samples, steps))
     means, Vs, Zs = [], [], []
     for k in range(steps):
-        Kst, Z = _kernel_rows(gp, inputs_at(k, f[:, :k]))
+        Xk = inputs_at(k, f[:, :k])
+        Kst = gp.cross_kernel(Xk)
         means.append(Kst @ post.alpha)
         Vs.append(Kst @ post.Linv.T)  # rows (L^-1 k(X, z_k^s))^T
-        Zs.append(Z)
+        Zs.append(Xk * post.inv_l)
         C = np.empty((samples, k + 1, k + 1))  # the posterior covariance of f at z_0^s .. z_k^s, per draw
         for i in range(k + 1):
             for j in range(i + 1):
-                prior = sf2 * np.exp(-0.5 * np.sum((Zs[i] - Zs[j]) ** 2, axis=1))
+                prior = se_kernel(np.sum((Zs[i] - Zs[j]) ** 2, axis=1), sf2)
                 C[:, i, j] = C[:, j, i] = prior - np.einsum("sn,sn->s", Vs[i], Vs[j])
         mean, var = means[k], C[:, k, k]
         if k:

@@ -242,6 +242,10 @@ class GP:
         stays in this form to keep the GP's numbers)."""
         return np.exp(Zs @ self._Zt - 0.5 * np.einsum("mc,mc->m", Zs, Zs)[:, None] + self._c)
 
+    def cross_kernel(self, Xs) -> np.ndarray:
+        """K(X*, X), shape (M, N)."""
+        return self._kcross(self._inputs(Xs) * self._inv_l)
+
     def mean(self, Xs) -> np.ndarray:
         """mu(X*) = K(X*, X) alpha (RW2006 eq. 2.25), shape (M,)."""
         Xs = self._inputs(Xs)
