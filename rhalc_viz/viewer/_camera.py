@@ -7,6 +7,8 @@ the box around the track and stays there.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import viser
 
@@ -18,6 +20,9 @@ FOLLOW_BOX = 4.0
 """Side (m) of the box around the car that a following camera first shows: a 0.4 m car is then
 about a twelfth of the canvas's height, its horizon and ellipses readable."""
 CAMERA_MODES = ("Follow the car", "Whole track")
+AIM_SECONDS = 1.0
+"""How long an aim is repeated: a camera report the tab sent before it applied the aim would
+otherwise replace it (a following camera would then keep the old pose's zoom)."""
 
 
 class Cameras:
@@ -38,8 +43,9 @@ class Cameras:
         """Where the car was at the last `follow`."""
         self._whole_track: set[int] = set()
         """Ids of the tabs showing the whole track; every other tab follows the car."""
-        self._aimed: set[int] = set()
-        """Ids of the tabs whose camera was aimed once."""
+        self._aimed: dict[int, float] = {}
+        """Id -> when (time.monotonic) each tab's camera was aimed last; it is aimed again every tick
+        for `AIM_SECONDS`."""
 
     def start(self, car_xy: np.ndarray) -> None:
         """Before any tab connects: the initial camera looks at the car as a following tab does (on
@@ -65,14 +71,14 @@ class Cameras:
                 self._whole_track.discard(event.client.client_id)
             else:
                 self._whole_track.add(event.client.client_id)
-            self._aimed.discard(event.client.client_id)  # aimed afresh at the next `follow`
+            self._aimed.pop(event.client.client_id, None)  # aimed afresh at the next `follow`
 
         buttons.on_click(on_click)
         return buttons
 
     def on_disconnect(self, client: viser.ClientHandle) -> None:
         self._whole_track.discard(client.client_id)
-        self._aimed.discard(client.client_id)
+        self._aimed.pop(client.client_id, None)
 
     def aim(self, client: viser.ClientHandle) -> None:
         """Aim at the whole track or at the car, as the tab chose; AssertionError before the tab's
@@ -86,22 +92,25 @@ class Cameras:
             camera.look_at = look_at
 
     def follow(self, car_xy: np.ndarray) -> None:
-        """Aim new tabs, and every following tab's camera at the car again keeping its orbit and zoom.
+        """Aim new tabs (and again for `AIM_SECONDS`), and every following tab's camera at the car
+        again keeping its orbit and zoom.
 
         The look-at point is set from the car each time, not moved by the car's step: a tab's
         camera state lags our updates by a round trip, and steps added to it would be lost."""
         self.car_xy = np.array(car_xy, dtype=float)
+        now = time.monotonic()
         for client in list(self.server.get_clients().values()):
             try:
-                if client.client_id not in self._aimed:
-                    self.aim(client)
-                    self._aimed.add(client.client_id)
+                aimed = self._aimed.get(client.client_id)
+                if aimed is None or now - aimed < AIM_SECONDS:
+                    self.aim(client)  # no message when the tab's camera is there already
+                    self._aimed.setdefault(client.client_id, now)
                 elif client.client_id not in self._whole_track:
                     self._move_with_the_car(client)
             except AssertionError:  # no camera message from this tab yet: aimed at a later tick
                 pass
             except Exception as exc:
-                self._aimed.add(client.client_id)  # one report, not one per tick
+                self._aimed[client.client_id] = -np.inf  # one report, not one per tick
                 self.report_error(f"aiming the camera: {exc}", client=client, count="callback_errors")
 
     def _move_with_the_car(self, client: viser.ClientHandle) -> None:
@@ -115,7 +124,8 @@ class Cameras:
 
     def track_changed(self) -> None:
         """A new track is drawn: the tabs showing the whole track are aimed at it."""
-        self._aimed -= self._whole_track
+        for client_id in self._whole_track:
+            self._aimed.pop(client_id, None)
 
 
 def _canvas(camera: viser.CameraHandle) -> tuple[float, float, float]:
