@@ -249,30 +249,33 @@ def log_marginal_likelihood(theta, X, y) -> tuple[float, np.ndarray]:
     """
     params = GPParams.from_log(theta)
     X, y = _check_data(X, y, params.dim)
-    return _lml(params, X, y)
+    return _lml(params.length_scales, params.signal_var, params.noise_var, X, y)
 
 
-def _lml(params: GPParams, X: np.ndarray, y: np.ndarray) -> tuple[float, np.ndarray]:
-    """`log_marginal_likelihood` on checked data: K^-1 from the Cholesky factor (dpotri), no other
-    inverse."""
+def _lml(length_scales: np.ndarray, sf2: float, sn2: float, X: np.ndarray, y: np.ndarray) -> tuple[float, np.ndarray]:
+    """`log_marginal_likelihood` on checked data, at hyperparameters taken as valid (the fit's inner
+    loop stays in its box): K^-1 from the Cholesky factor (dpotri), no other inverse."""
     n = X.shape[0]
-    sf2, sn2 = params.signal_var, params.noise_var
-    Z = X / params.length_scales
+    Z = X / length_scales
     Kf = se_kernel(sq_dist(Z, Z), sf2)
     L, _ = _jittered_cholesky(Kf, sn2, sf2)
     alpha, _ = lapack.dpotrs(L, y, lower=1)
     Kinv, info = lapack.dpotri(L, lower=1)
     if info != 0:
         raise GPNumericalError(f"the inverse of K from its Cholesky factor failed (dpotri info {info}); {_FIX_HINT}.")
-    Kinv += np.tril(Kinv, -1).T  # dpotri fills the lower triangle
+    # dpotri fills the lower triangle and leaves the upper one as L's (zero): add the transpose and
+    # halve the doubled diagonal (exact in binary)
+    Kinv = Kinv + Kinv.T
+    Kinv.flat[:: n + 1] *= 0.5
     lml = -0.5 * float(y @ alpha) - float(np.log(L.diagonal()).sum()) - 0.5 * n * _LOG_2PI
-    R = (np.outer(alpha, alpha) - Kinv) * Kf
+    R = np.outer(alpha, alpha)
+    R -= Kinv
+    R *= Kf
     # dKf/dlog l_c = Kf o (z_nc - z_mc)^2; sum_nm R_nm (z_nc - z_mc)^2 = 2 (rs . z_c^2 - z_c . R z_c)
     grad_l = R.sum(axis=1) @ (Z * Z) - np.einsum("nc,nc->c", Z, R @ Z)
     grad_sf2 = 0.5 * R.sum()
     grad_sn2 = 0.5 * sn2 * (float(alpha @ alpha) - np.trace(Kinv))
     return lml, np.concatenate([grad_l, [grad_sf2, grad_sn2]])
-
 
 
 def _fit_data(X, y) -> tuple[np.ndarray, np.ndarray]:
@@ -309,7 +312,7 @@ def fit_params(X, y, *, init: GPParams | None = None, bounds: GPBounds = GPBound
 
     def neg_lml(theta):
         try:
-            lml, grad = _lml(GPParams.from_log(theta), X, y)
+            lml, grad = _lml(np.exp(theta[:-2]), float(np.exp(theta[-2])), float(np.exp(theta[-1])), X, y)
         except GPNumericalError:
             return np.inf, np.zeros_like(theta)
         return -lml, -grad
