@@ -15,6 +15,7 @@ from __future__ import annotations
 import collections
 import copy
 import math
+from statistics import NormalDist
 
 import numpy as np
 
@@ -132,6 +133,34 @@ def step_factors(scale: tuple[float, ...], horizon: int) -> np.ndarray:
     n = min(horizon, len(scale))
     out[:n] = scale[:n]
     return out
+
+
+def coverage_band(hits, p: float, level: float = 0.99) -> tuple[float, float, float]:
+    """(low, high, tau): the `level` band around the calibrated share `p` for the share of hits (1 =
+    inside the region) in one run's sequence of steps, and the variance inflation tau it allows for.
+
+    Consecutive plans share most of their horizon and meet the same model errors, so their hits are
+    correlated and the share varies tau times more than n independent steps' would (a binomial band
+    for n steps is too narrow by sqrt(tau)): tau = 1 + 2 sum_l rho_l over the hits' autocorrelations
+    rho_1, rho_2, ... up to the first that is not positive (Geyer 1992, Practical Markov Chain Monte
+    Carlo: the initial positive sequence), at lags below n / 4. A run whose hits do not vary (all
+    inside or all outside) shows no correlation: tau = 1. The band is p +- z sqrt(p (1 - p) tau / n),
+    z the normal quantile of (1 + level) / 2."""
+    h = np.asarray(hits, dtype=float).reshape(-1)
+    n = h.size
+    if n == 0:
+        raise ValueError("coverage_band needs at least one step")
+    d = h - h.mean()
+    var = float(d @ d)
+    tau = 1.0
+    if var > 0:
+        for lag in range(1, n // 4):
+            rho = float(d[:-lag] @ d[lag:]) / var
+            if rho <= 0:
+                break
+            tau += 2.0 * rho
+    half = NormalDist().inv_cdf(0.5 + 0.5 * level) * math.sqrt(p * (1.0 - p) * tau / n)
+    return p - half, p + half, tau
 
 
 def one_step_squared(models, xp: np.ndarray, observed) -> dict[str, float]:

@@ -1,0 +1,63 @@
+"""`coverage_band`: the band for one run's share of hits allows for hits correlated over steps,
+and still flags a miscalibrated forecaster."""
+
+import numpy as np
+import pytest
+from scipy.signal import lfilter
+from scipy.stats import binom
+
+from rhalc_viz.models.calibration import coverage_band, expected_coverage
+
+P = expected_coverage(2.0, 2)
+"""The calibrated share inside the 2-sigma ellipse, 0.865."""
+
+
+def _hits(rng, n: int, rho: float, scale: float) -> np.ndarray:
+    """One run of a forecaster whose 2-D errors are AR(1) with unit marginal variance (consecutive
+    steps correlated by rho), `scale` times what it predicts: inside its 2-sigma ellipse or not."""
+    noise = rng.normal(size=(n + 100, 2)) * np.sqrt(1.0 - rho**2)
+    errors = lfilter([1.0], [1.0, -rho], noise, axis=0)[100:]  # 100 steps of burn-in: stationary
+    return np.sum((scale * errors) ** 2, axis=1) <= 4.0
+
+
+def _rejected(rng, runs: int, n: int, rho: float, scale: float = 1.0) -> tuple[float, float]:
+    """The share of runs outside the binomial 99 % band for n independent steps, and outside
+    `coverage_band`'s."""
+    low, high = binom.interval(0.99, n, P)
+    binomial = widened = 0
+    for _ in range(runs):
+        hits = _hits(rng, n, rho, scale)
+        binomial += not low <= hits.sum() <= high
+        lo, hi, _ = coverage_band(hits, P)
+        widened += not lo <= hits.mean() <= hi
+    return binomial / runs, widened / runs
+
+
+def test_tau_of_repeated_blocks():
+    # each independent hit repeated 5 times: the share varies 5 times more than n independent hits'
+    hits = np.repeat(np.random.default_rng(0).random(4000) < P, 5)
+    assert coverage_band(hits, P)[2] == pytest.approx(5.0, rel=0.1)
+
+
+def test_independent_steps_keep_the_binomial_rate():
+    binomial, widened = _rejected(np.random.default_rng(1), 600, 200, rho=0.0)
+    assert binomial < 0.03 and widened < 0.03  # 1 % expected of each (0.5 and 0.8 % here)
+
+
+def test_correlated_calibrated_runs_pass():
+    # a calibrated forecaster whose errors persist over steps: the binomial band rejects it often
+    binomial, widened = _rejected(np.random.default_rng(2), 300, 350, rho=0.9)
+    assert widened < 0.06
+    assert binomial > 3 * max(widened, 0.02)
+
+
+@pytest.mark.parametrize("scale", [0.7, 1.4])
+def test_correlated_miscalibrated_runs_are_flagged(scale):
+    # ellipses too wide (errors 0.7 of the predicted: 98 % inside) or too narrow (1.4: 64 % inside)
+    _, widened = _rejected(np.random.default_rng(3), 200, 300, rho=0.9, scale=scale)
+    assert widened > 0.5
+
+
+def test_needs_steps():
+    with pytest.raises(ValueError, match="at least one step"):
+        coverage_band([], P)
