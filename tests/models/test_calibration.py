@@ -1,12 +1,12 @@
-"""`coverage_band`: the band for one run's share of hits allows for hits correlated over steps,
-and still flags a miscalibrated forecaster."""
+"""`HorizonScale` corrects a planted miscalibration; `coverage_band`, the band for one run's share of
+hits, allows for hits correlated over steps and still flags a miscalibrated forecaster."""
 
 import numpy as np
 import pytest
 from scipy.signal import lfilter
 from scipy.stats import binom
 
-from rhalc_viz.models.calibration import coverage_band, expected_coverage
+from rhalc_viz.models.calibration import HorizonScale, coverage_band, expected_coverage
 
 P = expected_coverage(2.0, 2)
 """The calibrated share inside the 2-sigma ellipse, 0.865."""
@@ -31,6 +31,23 @@ def _rejected(rng, runs: int, n: int, rho: float, scale: float = 1.0) -> tuple[f
         lo, hi, _ = coverage_band(hits, P)
         widened += not lo <= hits.mean() <= hi
     return binomial / runs, widened / runs
+
+
+@pytest.mark.parametrize("true_over_predicted", [3.0, 0.3])
+def test_the_horizon_scale_corrects_a_planted_miscalibration(true_over_predicted):
+    """Covariances 3x too small (0.3x: too large) at every step of a 2-step horizon: the scale finds
+    the ratio (pulled towards 1 by its prior), and each plan graded under the scale fitted on the plans
+    before it holds 0.865 of the positions once the window is full (unscaled: 0.49 and 1.00)."""
+    rng = np.random.default_rng(4)
+    scale, factors, inside = HorizonScale(), [], []
+    for _ in range(300):
+        squared = true_over_predicted * np.sum(rng.normal(size=(2, 2)) ** 2, axis=1)  # chi^2_2 times the ratio
+        factors.append(np.array(scale.value) if scale.value else np.ones(2))
+        inside.append(squared / factors[-1] <= 4.0)
+        scale.add(squared)
+    pulled = (3.0 + 50 * true_over_predicted) / (3.0 + 50)  # the default prior's 3 pseudo-observations at 1
+    np.testing.assert_allclose(np.mean(factors[50:], axis=0), pulled, rtol=0.1)
+    np.testing.assert_allclose(np.mean(inside[50:], axis=0), P, atol=0.06)  # 3.3 standard errors
 
 
 def test_tau_of_repeated_blocks():
