@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
-import io
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +32,35 @@ def run_scenario(config: SimConfig, out: str | Path, progress: bool = False, *, 
     out = Path(out)
     sim = Simulation(config)  # a bad config or dataset fails here, before any folder is made
     with _folder(out):
-        return _run(config, sim, out, progress, record)
+        recorder = ReplayRecorder(sim.snapshot()) if record else None
+        if not record:
+            (out / REPLAY_FILE).unlink(missing_ok=True)  # a replay of an earlier run would not match
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=None, desc=f"{config.scenario} seed {config.seed}", unit="step", leave=False)
+
+        def tick(s: Simulation) -> None:
+            if recorder is not None:
+                recorder.add(s.snapshot())
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(phase=s.phase.name, data=len(s.data), crashes=len(s.crashes), refresh=False)
+
+        try:
+            sim.run(progress=tick)
+        finally:
+            if bar is not None:
+                bar.close()
+        metrics = dataclasses.replace(sim.metrics(), config=jsonable(dataclasses.asdict(config)))
+        sim.data.save(out / "dataset.npz")
+        write_trajectory_csv(sim.records, out / "trajectory.csv")
+        plot_trajectory(sim, out / "trajectory.png")
+        if recorder is not None:
+            recorder.save(out / REPLAY_FILE)
+        write_json(out / "metrics.json", metrics.to_dict())
+        return metrics
 
 
 @contextlib.contextmanager
@@ -53,91 +80,42 @@ def _folder(out: Path):
         raise
 
 
-def _run(config: SimConfig, sim: Simulation, out: Path, progress: bool, record: bool) -> RunMetrics:
-    recorder = ReplayRecorder(sim.snapshot()) if record else None
-    if not record:
-        (out / REPLAY_FILE).unlink(missing_ok=True)  # a replay of an earlier run would not match
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=None, desc=f"{config.scenario} seed {config.seed}", unit="step", leave=False)
-
-    def tick(s: Simulation) -> None:
-        if recorder is not None:
-            recorder.add(s.snapshot())
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(phase=s.phase.name, data=len(s.data), crashes=len(s.crashes), refresh=False)
-
-    try:
-        sim.run(progress=tick)
-    finally:
-        if bar is not None:
-            bar.close()
-    metrics = dataclasses.replace(sim.metrics(), config=jsonable(dataclasses.asdict(config)))
-    sim.data.save(out / "dataset.npz")
-    write_trajectory_csv(sim.records, out / "trajectory.csv")
-    plot_trajectory(sim, out / "trajectory.png")
-    if recorder is not None:
-        recorder.save(out / REPLAY_FILE)
-    write_json(out / "metrics.json", metrics.to_dict())
-    return metrics
-
-
 def write_trajectory_csv(records: list[StepRecord], path: Path) -> None:
-    buf = io.StringIO()
-    w = csv.writer(buf)
-    w.writerow(TRAJECTORY_COLUMNS)
-    for r in records:
-        values = (getattr(r, c) for c in TRAJECTORY_COLUMNS)
-        w.writerow([f"{v:.6g}" if isinstance(v, float) else v for v in values])
     with atomic_write(path) as f:
-        f.write(buf.getvalue())
+        w = csv.writer(f)
+        w.writerow(TRAJECTORY_COLUMNS)
+        for r in records:
+            w.writerow([f"{v:.6g}" if isinstance(v, float) else v for v in (getattr(r, c) for c in TRAJECTORY_COLUMNS)])
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class TrajectoryPath:
-    """A run's path on one track, coloured by phase in the figures of `run` and `reproduce`."""
-
-    x: np.ndarray
-    y: np.ndarray
-    phase: list[str]
-    crashes: np.ndarray
-    """(K, 2) crash points."""
-
-    @classmethod
-    def from_steps(cls, x, y, phase, crashed) -> "TrajectoryPath":
-        """From the per-step columns. The row of a crash holds the crash point (it is recorded before
-        the car is put back on the centre line); the path breaks (NaN) after it, so that no line joins
-        it to where the car went on."""
-        xs, ys, ph, crash_pts = [], [], [], []
-        for xi, yi, name, hit in zip(x, y, phase, crashed):
-            xs.append(float(xi))
-            ys.append(float(yi))
+def plot_path(ax, x, y, phase, crashed, colour_by_phase: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """A run's path on one track from its per-step columns (each phase in its colour, joined to the next
+    phase's first point, or one colour), the crashes as crosses; returns the path's x and y. The row of
+    a crash holds the crash point (it is recorded before the car is put back on the centre line); the
+    path breaks (NaN) after it, so that no line joins it to where the car went on."""
+    xs, ys, ph, crashes = [], [], [], []
+    for xi, yi, name, hit in zip(x, y, phase, crashed):
+        xs.append(float(xi))
+        ys.append(float(yi))
+        ph.append(name)
+        if hit:
+            crashes.append((xs[-1], ys[-1]))
+            xs.append(np.nan)
+            ys.append(np.nan)
             ph.append(name)
-            if hit:
-                crash_pts.append((xs[-1], ys[-1]))
-                xs.append(np.nan)
-                ys.append(np.nan)
-                ph.append(name)
-        return cls(np.array(xs), np.array(ys), ph, np.array(crash_pts).reshape(-1, 2))
-
-    def plot(self, ax, colour_by_phase: bool = True) -> None:
-        """The path (each phase in its colour, joined to the next phase's first point, or one colour)
-        and the crashes as crosses."""
-        if colour_by_phase:
-            for name in dict.fromkeys(self.phase):
-                mask = np.array([p == name for p in self.phase])
-                ext = mask.copy()
-                ext[1:] |= mask[:-1]
-                ax.plot(np.where(ext, self.x, np.nan), np.where(ext, self.y, np.nan),
-                        color=PHASE_COLOURS.get(name, "C0"), lw=1.3, label=name)
-        else:
-            ax.plot(self.x, self.y, color="#1f77b4", lw=1.3, label="car")
-        if len(self.crashes):
-            ax.plot(self.crashes[:, 0], self.crashes[:, 1], "x", color="black", ms=9, mew=2,
-                    label=f"crash ({len(self.crashes)})")
+    xs, ys = np.array(xs), np.array(ys)
+    if colour_by_phase:
+        for name in dict.fromkeys(ph):
+            mask = np.array([p == name for p in ph])
+            ext = mask.copy()
+            ext[1:] |= mask[:-1]
+            ax.plot(np.where(ext, xs, np.nan), np.where(ext, ys, np.nan), color=PHASE_COLOURS.get(name, "C0"),
+                    lw=1.3, label=name)
+    else:
+        ax.plot(xs, ys, color="#1f77b4", lw=1.3, label="car")
+    if crashes:
+        ax.plot(*np.array(crashes).T, "x", color="black", ms=9, mew=2, label=f"crash ({len(crashes)})")
+    return xs, ys
 
 
 def plot_trajectory(sim: Simulation, path: Path) -> None:
@@ -149,8 +127,7 @@ def plot_trajectory(sim: Simulation, path: Path) -> None:
         track = sim.track_named(name) if name != "free-area" else None
         draw_track(ax, track)
         rows = [r for r in records if r.track == name]
-        TrajectoryPath.from_steps([r.x for r in rows], [r.y for r in rows], [r.phase for r in rows],
-                                  [r.crashed for r in rows]).plot(ax)
+        plot_path(ax, [r.x for r in rows], [r.y for r in rows], [r.phase for r in rows], [r.crashed for r in rows])
         # a track file's name, not its path, so that the title fits
         ax.set_title(f"{sim.config.scenario}, seed {sim.config.seed}: {name if track is None else track.name}")
         ax.set_aspect("equal")

@@ -59,28 +59,18 @@ def quality_value(quality: Mapping[str, ModelError] | None, gp: str, metric: str
 
 def quality_block(metrics: list[RunMetrics | None]) -> dict:
     """{gp: {rmse|mae: {mean, lo, hi, per_seed}}}; per_seed is aligned with the seeds (None = missing)."""
-    out = {}
-    for gp in GPS:
-        out[gp] = {}
-        for metric in METRICS:
-            per_seed = [quality_value(m and m.model_quality, gp, metric) for m in metrics]
-            out[gp][metric] = {**t_interval(per_seed), "per_seed": per_seed}
-    return out
-
-
-def _learning_safety(m: RunMetrics | None, key: str):
-    st = None if m is None else m.safety.get("learning")
-    return None if st is None else getattr(st, key)  # None: a run without the learning phase's counts
+    per_seed = {(gp, k): [quality_value(m and m.model_quality, gp, k) for m in metrics] for gp in GPS for k in METRICS}
+    return {gp: {k: {**t_interval(per_seed[gp, k]), "per_seed": per_seed[gp, k]} for k in METRICS} for gp in GPS}
 
 
 def safety_block(ms: list) -> dict:
     """The learning phase's safety over runs: crashes (the car's centre left the track; it is put
     back on the centre line), steps with part of the body beyond a border, and the worst clearance
     (distance of the centre from the nearer border; negative = outside)."""
-    per_seed = {key: [_learning_safety(m, key) for m in ms] for key in ("crashes", "steps_body_outside", "min_clearance")}
-    crashes = [c for c in per_seed["crashes"] if c is not None]
-    body = [b for b in per_seed["steps_body_outside"] if b is not None]
-    clearance = [c for c in per_seed["min_clearance"] if c is not None]
+    learning = [None if m is None else m.safety.get("learning") for m in ms]  # None: no learning phase's counts
+    keys = ("crashes", "steps_body_outside", "min_clearance")
+    per_seed = {key: [None if st is None else getattr(st, key) for st in learning] for key in keys}
+    crashes, body, clearance = ([x for x in per_seed[key] if x is not None] for key in keys)
     return {
         "crashes": sum(crashes), "runs_with_crash": sum(c > 0 for c in crashes), "runs": len(crashes),
         "steps_body_outside": sum(body), "runs_with_body_outside": sum(b > 0 for b in body),
@@ -135,45 +125,21 @@ def fresh_fit_block(ms: list, fresh: list) -> dict:
     return out
 
 
-@dataclasses.dataclass(frozen=True)
-class Paired:
-    """Seeds where a < b, out of the seeds where both exist."""
-
-    wins: int
-    pairs: int
-
-
-def paired(a: list, b: list) -> Paired:
+def paired(a: list, b: list) -> tuple[int, int]:
+    """(seeds where a < b, seeds where both exist)."""
     pairs = [(x, y) for x, y in zip(a, b) if x is not None and y is not None]
-    return Paired(sum(x < y for x, y in pairs), len(pairs))
+    return sum(x < y for x, y in pairs), len(pairs)
 
 
-@dataclasses.dataclass(frozen=True)
-class Comparison:
-    """Whether one set of runs is more accurate than another (`compare`), and why."""
-
-    holds: bool
-    parts: tuple[str, ...]
-    """One line of evidence per GP."""
-    data: dict
-    """Per GP: mean_a, mean_b, wins, pairs, holds."""
-
-    @property
-    def evidence(self) -> str:
-        return "; ".join(self.parts)
-
-    def as_dict(self) -> dict:
-        return {"holds": self.holds, "evidence": self.evidence, "data": self.data}
-
-
-def compare(a: dict, b: dict, name_a: str, name_b: str) -> Comparison:
-    """Quality block a more accurate than b: lower mean RMSE on every GP and lower in most paired seeds."""
+def compare(a: dict, b: dict, name_a: str) -> dict:
+    """Whether quality block a is more accurate than b (lower mean RMSE on every GP and lower in most
+    paired seeds): {"holds", "evidence" (a part per GP), "data" (per GP: mean_a, mean_b, wins, pairs, holds)}."""
     ok, parts, data = True, [], {}
     for gp in GPS:
         ma, mb = a[gp]["rmse"]["mean"], b[gp]["rmse"]["mean"]
-        p = paired(a[gp]["rmse"]["per_seed"], b[gp]["rmse"]["per_seed"])
-        good = ma is not None and mb is not None and ma < mb and p.pairs > 0 and p.wins > p.pairs / 2
+        wins, pairs = paired(a[gp]["rmse"]["per_seed"], b[gp]["rmse"]["per_seed"])
+        good = ma is not None and mb is not None and ma < mb and pairs > 0 and wins > pairs / 2
         ok &= good
-        parts.append(f"{gp}: mean RMSE {fmt(ma)} vs {fmt(mb)}, {name_a} lower in {p.wins}/{p.pairs} seeds")
-        data[gp] = {"mean_a": ma, "mean_b": mb, "wins": p.wins, "pairs": p.pairs, "holds": good}
-    return Comparison(ok, tuple(parts), data)
+        parts.append(f"{gp}: mean RMSE {fmt(ma)} vs {fmt(mb)}, {name_a} lower in {wins}/{pairs} seeds")
+        data[gp] = {"mean_a": ma, "mean_b": mb, "wins": wins, "pairs": pairs, "holds": good}
+    return {"holds": ok, "evidence": "; ".join(parts), "data": data}

@@ -106,7 +106,7 @@ def test_solvers_change_only_what_they_name():
 def test_rows_have_the_documented_keys(problems):
     with_casadi = casadi_available()
     settings = BenchSettings(seeds=(0,), per_seed=1, configs=((5, 25),), ipopt_configs=((5, 25),))
-    rows = bench_rows(problems, settings, with_casadi).rows
+    rows, _, _ = bench_rows(problems, settings, with_casadi)
     groups = row_groups(problems, settings, with_casadi)
     assert {g.mode for g in groups} == set(MODES) and all(("ipopt" in g.solvers) == with_casadi for g in groups)
     assert {(r["mode"], r["backend"]) for r in rows} == {(g.mode, s) for g in groups for s in g.solvers}

@@ -280,21 +280,11 @@ def rows_for(mode: str, H: int, N: int, records: dict[str, list[Record]], build_
     return rows
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class BenchRows:
-    """The rows of every group (`rows_for`) and the untimed build costs."""
-
-    rows: list[dict]
-    model_build_s: float
-    """Conditioning the problems' models at every N."""
-    ipopt_build_s: dict[str, float]
-    """IPOPT build time by 'mode/H/N/rows'."""
-
-
 def bench_rows(problems: dict[str, list[Problem]], settings: BenchSettings, with_casadi: bool,
-               progress=None) -> BenchRows:
-    """Rows for every (mode, H, N) of `settings` over the captured `problems`; `progress` is a
-    tqdm bar or None."""
+               progress=None) -> tuple[list[dict], float, dict[str, float]]:
+    """Rows (`rows_for`) for every (mode, H, N) of `settings` over the captured `problems`, and the
+    untimed build costs: seconds conditioning the problems' models at every N, IPOPT build seconds
+    by 'mode/H/N/rows'. `progress` is a tqdm bar or None."""
     cache = ModelCache()
     ctrls = {b: Controller(b) for b in get_args(Backend)}
     car = ctrls["native"].car
@@ -336,4 +326,4 @@ def bench_rows(problems: dict[str, list[Problem]], settings: BenchSettings, with
                 if progress is not None:
                     progress.update()
         rows += rows_for(mode, H, N, records, build_s)
-    return BenchRows(rows, cache.seconds, {"/".join(map(str, k)): v.build_seconds for k, v in peers.items()})
+    return rows, cache.seconds, {"/".join(map(str, k)): v.build_seconds for k, v in peers.items()}

@@ -18,10 +18,9 @@ def claims(table: dict) -> dict:
     out = {}
     q, races = table["model_quality"], table["races"]
     for a, b in (("OE", "RE"), ("AL", "non-AL")):
-        c = compare(q[a], q[b], a, b)
         out[f"a_{a}_vs_{b.replace('-', '')}"] = {
             "claim": f"{a} models are more accurate than {b} (RMSE, each GP, in the mean and in most paired seeds)",
-            "holds": c.holds, "evidence": c.evidence, "data": c.data}
+            **compare(q[a], q[b], a)}
     for label in ("OE", "AL"):
         c = _laps(races[label])
         out[f"b_{label}_finish"] = {
@@ -55,10 +54,11 @@ def claims(table: dict) -> dict:
                          f"(kappa 0: {kappa0['runs_with_crash']}/{kappa0['runs']}); "
                          f"vs gamma 0 at kappa {DEFAULT_KAPPA:g}: {versus['evidence']}")}
     abl = table["ablation"]
-    m, v, n = (compare(abl["logdet"], abl[other], "logdet", other) for other in ("marginal", "variance", "none"))
+    m, v, n = (compare(abl["logdet"], abl[other], "logdet") for other in ("marginal", "variance", "none"))
     out["c_logdet_best"] = {
         "claim": "the exact joint entropy (logdet) gives better data than marginal and variance (online-al, RMSE each GP)",
-        "holds": m.holds and v.holds,
-        "evidence": f"vs marginal: {m.evidence}. vs variance: {v.evidence}. (for reference, vs none: {n.evidence})",
-        "data": {"marginal": m.data, "variance": v.data, "none": n.data}}
+        "holds": m["holds"] and v["holds"],
+        "evidence": (f"vs marginal: {m['evidence']}. vs variance: {v['evidence']}. "
+                     f"(for reference, vs none: {n['evidence']})"),
+        "data": {"marginal": m["data"], "variance": v["data"], "none": n["data"]}}
     return out

@@ -7,7 +7,7 @@ import csv
 from pathlib import Path
 
 from ...track import Track
-from ..run import TrajectoryPath, draw_track, figure, save_figure
+from ..run import draw_track, figure, plot_path, save_figure
 from ..stats import GPS
 from ..sweep.engine import load_metrics
 from .study import MODEL_TYPES
@@ -23,11 +23,10 @@ def _panel(ax, rows: list[dict] | None, track: str, title: str, phases, stalled:
         ax.text(0.5, 0.5, "run missing" if rows is None else "no laps on this track", transform=ax.transAxes,
                 ha="center", va="center", color="red")
         return
-    path = TrajectoryPath.from_steps([r["x"] for r in rows], [r["y"] for r in rows], [r["phase"] for r in rows],
-                                     [r["crashed"] == "True" for r in rows])  # csv's text of a bool
-    path.plot(ax, colour_by_phase=phases is None)
+    xs, ys = plot_path(ax, [r["x"] for r in rows], [r["y"] for r in rows], [r["phase"] for r in rows],
+                       [r["crashed"] == "True" for r in rows], colour_by_phase=phases is None)  # csv's text of a bool
     if stalled:
-        ax.plot(path.x[-1], path.y[-1], "s", color="#ff7f0e", ms=8, mfc="none", mew=2, label="end (lap given up)")
+        ax.plot(xs[-1], ys[-1], "s", color="#ff7f0e", ms=8, mfc="none", mew=2, label="end (lap given up)")
     ax.plot([], [], color="#bbbbbb", ls="--", lw=0.8, label="reference (centre line)")
     ax.legend(loc="best", fontsize=7)
 

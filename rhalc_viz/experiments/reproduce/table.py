@@ -10,7 +10,7 @@ from ...files import read_json
 from ...sim.metrics import ModelError
 from ..stats import (GPS, METRICS, T_INTERVAL, calibration_block, compare, fresh_fit_block, percentile, quality_block,
                      race_counts, safety_block, scp_median)
-from ..sweep.engine import StudyRuns
+from ..sweep.engine import StudyRuns, read_wall
 from .claims import claims
 from .study import (ABLATION, FRESH_FIT_RESTARTS, MODEL_TYPES, TRACKS, TABLE_I, kappa_list,
                     safety_variant)
@@ -48,7 +48,7 @@ def _kappa_ablation(by_name: dict, kappas: list[float]) -> dict:
         for kappa in kappas:
             al, nal = (arm(by_name[safety_variant(sc, track, kappa).name]) for sc in ("online-al", "online-noal"))
             out[track][f"{kappa:g}"] = {"kappa": kappa, "AL": al, "non-AL": nal,
-                                        "AL_vs_nonAL": compare(al["quality"], nal["quality"], "AL", "non-AL").as_dict()}
+                                        "AL_vs_nonAL": compare(al["quality"], nal["quality"], "AL")}
     return out
 
 
@@ -64,15 +64,16 @@ def _scp_blocks(by_name: dict) -> dict:
     return {"scp_ms": scp_ms, "scp_ms_detail": scp_detail}
 
 
-def _wall_blocks(walls: dict) -> dict:
-    """Wall and cpu time per variant, and what K seeds on J jobs would take."""
+def _wall_blocks(folders: dict) -> dict:
+    """Wall and cpu time per variant (its runs' wall.json), and what K seeds on J jobs would take."""
     wall = {}
-    for name, ws in walls.items():
-        w, c = ([x[k] for x in ws if x[k] is not None] for k in ("wall_s", "cpu_s"))
+    for name, runs in folders.items():
+        walls = [read_wall(run) for run in runs]
+        w, c = ([x[k] for x in walls if x[k] is not None] for k in ("wall_s", "cpu_s"))
         wall[name] = {"median": percentile(w, 50), "max": max(w) if w else None, "runs": len(w),
                       "cpu_median": percentile(c, 50), "cpu_max": max(c) if c else None}
-    per_seed_cost = sum(w["median"] for w in wall.values() if w["median"] is not None)
-    per_seed_cpu = sum(w["cpu_median"] for w in wall.values() if w["cpu_median"] is not None)
+    per_seed_cost, per_seed_cpu = (sum(w[k] for w in wall.values() if w[k] is not None)
+                                   for k in ("median", "cpu_median"))
     return {
         "wall_s": wall,
         "projection": {
@@ -114,7 +115,7 @@ def build_table(runs: StudyRuns, kappas) -> dict:
         "ablation_learning_safety": {obj: safety_block(m[name]) for obj, name in ABLATION.items()},
         "default_kappa": DEFAULT_KAPPA,
         "kappa_ablation": _kappa_ablation(m, kappa_list(kappas)),
-        **_wall_blocks(runs.walls),
+        **_wall_blocks(runs.folders),
         "missing": runs.missing,
         "paper": {"table_I": {label: dict(zip([f"{gp}.{e}" for gp in GPS for e in METRICS], v))
                               for label, v in PAPER_TABLE_I.items()},

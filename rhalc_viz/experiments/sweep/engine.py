@@ -207,8 +207,6 @@ class StudyRuns:
     """The command's name in messages."""
     metrics: dict[str, list[RunMetrics | None]]
     """Cell name -> each seed's metrics (None: the run is missing)."""
-    walls: dict[str, list[dict]]
-    """Cell name -> each seed's wall.json ({"wall_s", "cpu_s"}, None where unknown)."""
     folders: dict[str, list[Path]]
     """Cell name -> each seed's run folder."""
     missing: list[dict]
@@ -260,13 +258,12 @@ def run_study(study: Study, out: Path, engine: Engine, run_fn: RunFn | None, des
             bar.set_postfix(failed=len(failures), refresh=False)
     this_call = {"runs_done": len(todo), "runs_failed": len(failures), "wall_s": time.perf_counter() - t0,
                  "engine": engine.scheduler or f"{engine.jobs} local processes"}
-    metrics, walls, folders, missing = {}, {}, {}, []
+    metrics, folders, missing = {}, {}, []
     for task in all_tasks:
         path, name, m = task.path(out), task.cell.name, load_metrics(task.path(out), task.config)
         metrics.setdefault(name, []).append(m)
-        walls.setdefault(name, []).append(read_wall(path))
         folders.setdefault(name, []).append(path)
         if m is None:
             missing.append({"cell": task.cell.label or name, "seed": task.config.seed,
                             "reason": failures.get(path, "no metrics.json (not run or interrupted)")})
-    return StudyRuns(study, desc, metrics, walls, folders, missing, this_call)
+    return StudyRuns(study, desc, metrics, folders, missing, this_call)

@@ -201,10 +201,8 @@ class Study:
         """From the command line (`NAME=V1,V2` axes, `NAME=V` fixed and baseline settings), added to
         (and overriding) `grid_file`'s."""
         file = _study_file(grid_file) if grid_file is not None else {}
-        parts = {}
-        for key, items in zip(TABLES, (grid, fixed, baseline)):
-            where = f"--{key}"
-            parts[key] = {**file.get(key, {}), **_parsed((_split(i, where) for i in items), where, key == "grid")}
+        parts = {key: {**file.get(key, {}), **_parsed(items, f"--{key}", key == "grid")}
+                 for key, items in zip(TABLES, (grid, fixed, baseline))}
         seeds = file.get("seeds", DEFAULT_SEEDS) if seeds is None else seeds
         return cls(parts["grid"], parts["fixed"], seeds, parts["baseline"])
 
@@ -267,18 +265,18 @@ def _study_file(path: Path) -> dict:
     return {**parts, "seeds": data.get("seeds", DEFAULT_SEEDS)}
 
 
-def _split(item: str, where: str) -> tuple[str, str | list[str]]:
-    """`NAME=VALUE` as (name, value); on --grid `NAME=V1,V2` as (name, [values])."""
-    name, sep, value = item.partition("=")
-    if not sep or not name.strip():
-        raise ValueError(f"{where} {item!r}: expected NAME=VALUE" + ("S (comma-separated)" if where == "--grid" else ""))
-    return name.strip(), [v.strip() for v in value.split(",") if v.strip()] if where == "--grid" else value.strip()
-
-
 def _parsed(items, where: str, axis: bool) -> dict[str, Any]:
-    """(name, value) pairs as option name -> parsed value; an axis's value is a list (a tuple parsed)."""
+    """A file table's (name, value) pairs, or the command line's `NAME=VALUE` (on an axis `NAME=V1,V2`),
+    as option name -> parsed value; an axis's value is a list (a tuple parsed)."""
     out = {}
-    for name, raw in items:
+    for item in items:
+        if isinstance(item, str):  # from the command line
+            name, sep, raw = item.partition("=")
+            if not sep or not name.strip():
+                raise ValueError(f"{where} {item!r}: expected NAME=VALUE" + ("S (comma-separated)" if axis else ""))
+            name, raw = name.strip(), [v.strip() for v in raw.split(",") if v.strip()] if axis else raw.strip()
+        else:
+            name, raw = item
         key = option(name, where)
         if axis and not isinstance(raw, list):
             raise ValueError(f"{where}: {name} must be a list of values, e.g. {name} = [{_show(raw)}]")

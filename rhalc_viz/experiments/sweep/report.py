@@ -61,8 +61,8 @@ def versus(a: dict, b: dict) -> dict:
     for name in [n for n in a if n in b]:  # in a's order
         xs, ys = a[name]["per_seed"], b[name]["per_seed"]
         diffs = [x - y for x, y in zip(xs, ys) if x is not None and y is not None]
-        lower, higher = paired(xs, ys), paired(ys, xs)
-        out[name] = {"diff": t_interval(diffs), "lower": lower.wins, "higher": higher.wins, "pairs": lower.pairs}
+        (lower, pairs), (higher, _) = paired(xs, ys), paired(ys, xs)
+        out[name] = {"diff": t_interval(diffs), "lower": lower, "higher": higher, "pairs": pairs}
     return out
 
 
@@ -83,7 +83,7 @@ def build_sweep_table(runs: StudyRuns) -> dict:
             "learning_safety": safety_block(m[cell.name]),
             "vs_baseline": None if own else versus(blocks[cell.name], blocks[ref]),
             "quality_vs_baseline": None if own else compare(quality_block(m[cell.name]), quality_block(m[ref]),
-                                                            cell.name, ref).as_dict(),
+                                                            cell.name),
         })
     return {**study.describe(), "interval": T_INTERVAL, "cells": cells, "missing": runs.missing}
 
