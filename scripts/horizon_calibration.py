@@ -53,37 +53,41 @@ def plan_errors(replay: Replay) -> list[tuple[str, np.ndarray]]:
             for _, phase, plan, truth in graded_plans(replay)]
 
 
-def print_grades(label: str, sq: np.ndarray, gaps: list, outside: list) -> None:
-    """One line: the share of the plans' z_k^2 (n, H) inside the ellipse and their mean, per k; the
-    shares' gaps from the calibrated value are added to `gaps`, and whether each k's count is outside
-    its binomial 99 % band around the calibrated share to `outside`."""
-    inside = (sq <= INSIDE**2).mean(axis=0)
-    print(f"{label} n={len(sq):3d} inside {' '.join(f'{c:.2f}' for c in inside)}"
-          f"  mean z^2 {' '.join(f'{m:.1f}' for m in sq.mean(axis=0))}")
-    gaps.append(np.abs(inside - expected_coverage(INSIDE, 2)))
-    target = expected_coverage(INSIDE, 2)
-    low, high = binom.interval(0.99, len(sq), target)
+def print_grades(label: str, sq: np.ndarray) -> np.ndarray:
+    """One line: the share of the plans' z_k^2 (n, H) inside the ellipse and their mean, per k.
+    Returns the hits (n, H)."""
     hits = sq <= INSIDE**2
-    count = hits.sum(axis=0)
-    bands = [coverage_band(h, target) for h in hits.T]
-    outside.append(np.array([(count < low) | (count > high),
-                             [not lo <= c <= hi for (lo, hi, _), c in zip(bands, inside)]], dtype=float))
+    print(f"{label} n={len(sq):3d} inside {' '.join(f'{c:.2f}' for c in hits.mean(axis=0))}"
+          f"  mean z^2 {' '.join(f'{m:.1f}' for m in sq.mean(axis=0))}")
+    return hits
 
 
-def print_gaps(gaps: dict, outside: dict) -> None:
-    print(f"\nmean |share inside - {expected_coverage(INSIDE, 2):.3f}| over runs and k (worst); the (run, k) cells"
-          " outside the 99 % band of a binomial for their count of steps, and outside `coverage_band`'s (the"
-          " binomial's widened by the hits' correlation over steps):")
-
-    def counts(blocks: list) -> str:
-        out = np.concatenate(blocks, axis=1)
-        return f"{int(out[0].sum())}/{out.shape[1]} = {out[0].mean():.0%}, {int(out[1].sum())} = {out[1].mean():.0%}"
-
-    for key, g in sorted(gaps.items()):
-        print(f"  {' '.join(f'{k:13s}' for k in key)} {np.mean(np.concatenate(g)):.3f} ({np.max(np.concatenate(g)):.3f})"
-              f"  outside {counts(outside[key])}")
-    for kind in sorted({k[1] for k in outside}):
-        print(f"  all phases {kind:6s} outside {counts([b for k, v in outside.items() if k[1] == kind for b in v])}")
+def print_summary(hits: dict[tuple[str, str], list[np.ndarray]]) -> None:
+    """Per phase and kind, over the runs' hits (n, H): the mean and worst gap of the runs' shares from
+    the calibrated one over runs and k; the worst gap of the share pooled over the runs; and the
+    (run, k) cells outside the 99 % band of a binomial for their count of steps and outside
+    `coverage_band`'s (the binomial's widened by the hits' correlation over steps)."""
+    target = expected_coverage(INSIDE, 2)
+    print(f"\nper phase: |share inside - {target:.3f}| over runs and k, mean (worst); the pooled share's worst gap"
+          " over k; the (run, k) cells outside the binomial 99 % band, and outside coverage_band's")
+    total = collections.defaultdict(lambda: np.zeros(3))
+    for (phase, kind), runs in sorted(hits.items()):
+        gaps = np.concatenate([np.abs(h.mean(axis=0) - target) for h in runs])
+        H = min(h.shape[1] for h in runs)
+        pooled = np.concatenate([h[:, :H] for h in runs]).mean(axis=0)
+        binomial = widened = cells = 0
+        for h in runs:
+            low, high = binom.interval(0.99, len(h), target)
+            for column in h.T:
+                lo, hi, _ = coverage_band(column, target)
+                binomial += not low <= column.sum() <= high
+                widened += not lo <= column.mean() <= hi
+                cells += 1
+        total[kind] += (binomial, widened, cells)
+        print(f"  {phase:9s} {kind:6s} {gaps.mean():.3f} ({gaps.max():.3f})  pooled {np.abs(pooled - target).max():.3f}"
+              f"  outside {binomial}/{cells} = {binomial / cells:.0%}, {widened} = {widened / cells:.0%}")
+    for kind, (binomial, widened, cells) in sorted(total.items()):
+        print(f"  all phases {kind:6s} outside {binomial:.0f}/{cells:.0f} = {binomial / cells:.0%}, {widened:.0f} = {widened / cells:.0%}")
 
 
 def graded(errors, window: int, prior: float, per_phase: bool, quantile: float | None = None) -> dict[str, dict[str, np.ndarray]]:
@@ -125,14 +129,13 @@ def main() -> None:
     args = parser.parse_args()
     target = expected_coverage(INSIDE, 2)
     print(f"share inside the {INSIDE:g}-sigma ellipse at k = 1..H (calibrated: {target:.3f}); mean z^2 (calibrated: 2)")
-    gaps: dict[tuple[str, str], list] = collections.defaultdict(list)
-    outside: dict[tuple[str, str], list] = collections.defaultdict(list)
+    hits: dict[tuple[str, str], list[np.ndarray]] = collections.defaultdict(list)
     for folder in args.folders:
         replay = Replay.load(folder)
         for phase, e in graded(plan_errors(replay), args.window, args.prior, args.per_phase, args.quantile).items():
             for kind, sq in e.items():
-                print_grades(f"{folder} {phase:9s} {kind:6s}", sq, gaps[(phase, kind)], outside[(phase, kind)])
-    print_gaps(gaps, outside)
+                hits[phase, kind].append(print_grades(f"{folder} {phase:9s} {kind:6s}", sq))
+    print_summary(hits)
 
 
 if __name__ == "__main__":
