@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import argparse
 import collections
+import json
+from pathlib import Path
 
 import numpy as np
 from scipy.stats import binom
@@ -62,8 +64,8 @@ def print_grades(label: str, sq: np.ndarray) -> np.ndarray:
     return hits
 
 
-def print_summary(hits: dict[tuple[str, str], list[np.ndarray]]) -> None:
-    """Per phase and kind, over the runs' hits (n, H): the mean and worst gap of the runs' shares from
+def print_summary(hits: dict[tuple[str, str, str], list[np.ndarray]]) -> None:
+    """Per group of runs, phase and kind, over the runs' hits (n, H): the mean and worst gap of the runs' shares from
     the calibrated one over runs and k; the worst gap of the share pooled over the runs; and the
     (run, k) cells outside the 99 % band of a binomial for their count of steps and outside
     `coverage_band`'s (the binomial's widened by the hits' correlation over steps)."""
@@ -71,7 +73,7 @@ def print_summary(hits: dict[tuple[str, str], list[np.ndarray]]) -> None:
     print(f"\nper phase: |share inside - {target:.3f}| over runs and k, mean (worst); the pooled share's worst gap"
           " over k; the (run, k) cells outside the binomial 99 % band, and outside coverage_band's")
     total = collections.defaultdict(lambda: np.zeros(3))
-    for (phase, kind), runs in sorted(hits.items()):
+    for (group, phase, kind), runs in sorted(hits.items()):
         gaps = np.concatenate([np.abs(h.mean(axis=0) - target) for h in runs])
         H = min(h.shape[1] for h in runs)
         pooled = np.concatenate([h[:, :H] for h in runs]).mean(axis=0)
@@ -84,16 +86,18 @@ def print_summary(hits: dict[tuple[str, str], list[np.ndarray]]) -> None:
                 widened += not lo <= column.mean() <= hi
                 cells += 1
         total[kind] += (binomial, widened, cells)
-        print(f"  {phase:9s} {kind:6s} {gaps.mean():.3f} ({gaps.max():.3f})  pooled {np.abs(pooled - target).max():.3f}"
+        print(f"  {group:12s} {phase:9s} {kind:6s} {gaps.mean():.3f} ({gaps.max():.3f})  pooled {np.abs(pooled - target).max():.3f}"
               f"  outside {binomial}/{cells} = {binomial / cells:.0%}, {widened} = {widened / cells:.0%}")
     for kind, (binomial, widened, cells) in sorted(total.items()):
         print(f"  all phases {kind:6s} outside {binomial:.0f}/{cells:.0f} = {binomial / cells:.0%}, {widened:.0f} = {widened / cells:.0%}")
 
 
-def graded(errors, window: int, prior: float, per_phase: bool, quantile: float | None = None) -> dict[str, dict[str, np.ndarray]]:
+def graded(errors, window: int, prior: float, per_phase: bool, quantile: float | None = None,
+           at_least: bool = False) -> dict[str, dict[str, np.ndarray]]:
     """{phase: {"raw": z^2 (n, H), "scaled": z^2 / s (n, H)}} with the prequential scales (the mean of
     z^2 / 2 with `prior` pseudo-observations at 1, or with `quantile` q the q-quantile of z^2 over its
-    calibrated value, -2 ln(1 - q): 2 ln 2 for the median, 4 for q = 0.865, the 2-sigma ellipse's)."""
+    calibrated value, -2 ln(1 - q): 2 ln 2 for the median, 4 for q = 0.865, the 2-sigma ellipse's;
+    with `at_least` the larger of the two)."""
     recent: collections.deque = collections.deque(maxlen=window)
     out: dict[str, dict[str, list]] = {}
     last_phase = None
@@ -105,10 +109,11 @@ def graded(errors, window: int, prior: float, per_phase: bool, quantile: float |
             past = np.array([r for r in recent if len(r) == len(sq)])
             if not len(past):
                 scale = np.ones(len(sq))
-            elif quantile is not None:
-                scale = np.quantile(past, quantile, axis=0) / (-2.0 * np.log1p(-quantile))
             else:
                 scale = (prior + past.sum(axis=0) / 2.0) / (prior + len(past))
+                if quantile is not None:
+                    by_quantile = np.quantile(past, quantile, axis=0) / (-2.0 * np.log1p(-quantile))
+                    scale = np.maximum(scale, by_quantile) if at_least else by_quantile
         else:
             scale = np.ones(len(sq))
         entry = out.setdefault(phase, {"raw": [], "scaled": []})
@@ -126,15 +131,18 @@ def main() -> None:
     parser.add_argument("--per-phase", action="store_true", help="start the scales again at each phase")
     parser.add_argument("--quantile", type=float, default=None,
                         help="scale by this quantile of z^2 (0.5: the median; 0.865: the 2-sigma share), not the mean")
+    parser.add_argument("--by-scenario", action="store_true", help="pool the runs of each scenario apart")
+    parser.add_argument("--at-least", action="store_true", help="with --quantile: the larger of the two scales")
     args = parser.parse_args()
     target = expected_coverage(INSIDE, 2)
     print(f"share inside the {INSIDE:g}-sigma ellipse at k = 1..H (calibrated: {target:.3f}); mean z^2 (calibrated: 2)")
-    hits: dict[tuple[str, str], list[np.ndarray]] = collections.defaultdict(list)
+    hits: dict[tuple[str, str, str], list[np.ndarray]] = collections.defaultdict(list)
     for folder in args.folders:
         replay = Replay.load(folder)
-        for phase, e in graded(plan_errors(replay), args.window, args.prior, args.per_phase, args.quantile).items():
+        group = json.loads((Path(folder) / "metrics.json").read_text())["scenario"] if args.by_scenario else "all"
+        for phase, e in graded(plan_errors(replay), args.window, args.prior, args.per_phase, args.quantile, args.at_least).items():
             for kind, sq in e.items():
-                hits[phase, kind].append(print_grades(f"{folder} {phase:9s} {kind:6s}", sq))
+                hits[group, phase, kind].append(print_grades(f"{folder} {phase:9s} {kind:6s}", sq))
     print_summary(hits)
 
 
