@@ -8,8 +8,11 @@ covariance. Printed per run and phase: the share of steps inside the 2-sigma ell
 calibrated Gaussian: 0.865) and the mean z_k^2 (calibrated: 2), first as recorded, then with each
 step's covariance multiplied by a prequential scale s_k: the mean of z_k^2 / 2 over the last
 `--window` earlier plans of the run (with `--prior` pseudo-observations at 1, in both directions,
-so too wide ellipses shrink as too narrow ones widen), reset at each phase when `--per-phase`.
-A scale is only ever fitted on plans before the one it grades.
+so too wide ellipses shrink as too narrow ones widen), reset at each phase when `--per-phase`;
+or a quantile of z_k^2 (`--quantile`, the larger of the two with `--at-least`). A scale is only ever
+fitted on plans before the one it grades. Then per phase (and per scenario with `--by-scenario`):
+the runs' gaps from 0.865, the pooled share's, and the (run, k) cells outside the binomial 99 % band
+for their count of steps and outside `coverage_band`'s, which allows for steps correlated in time.
 """
 
 from __future__ import annotations
@@ -65,8 +68,8 @@ def print_grades(label: str, sq: np.ndarray) -> np.ndarray:
 
 
 def print_summary(hits: dict[tuple[str, str, str], list[np.ndarray]]) -> None:
-    """Per group of runs, phase and kind, over the runs' hits (n, H): the mean and worst gap of the runs' shares from
-    the calibrated one over runs and k; the worst gap of the share pooled over the runs; and the
+    """Per group of runs, phase and kind, over the runs' hits (n, H): the mean and worst gap of the runs'
+    shares from the calibrated one over runs and k; the worst gap of the share pooled over the runs; and the
     (run, k) cells outside the 99 % band of a binomial for their count of steps and outside
     `coverage_band`'s (the binomial's widened by the hits' correlation over steps)."""
     target = expected_coverage(INSIDE, 2)
@@ -86,10 +89,12 @@ def print_summary(hits: dict[tuple[str, str, str], list[np.ndarray]]) -> None:
                 widened += not lo <= column.mean() <= hi
                 cells += 1
         total[kind] += (binomial, widened, cells)
-        print(f"  {group:12s} {phase:9s} {kind:6s} {gaps.mean():.3f} ({gaps.max():.3f})  pooled {np.abs(pooled - target).max():.3f}"
+        print(f"  {group:12s} {phase:9s} {kind:6s} {gaps.mean():.3f} ({gaps.max():.3f})"
+              f"  pooled {np.abs(pooled - target).max():.3f}"
               f"  outside {binomial}/{cells} = {binomial / cells:.0%}, {widened} = {widened / cells:.0%}")
     for kind, (binomial, widened, cells) in sorted(total.items()):
-        print(f"  all phases {kind:6s} outside {binomial:.0f}/{cells:.0f} = {binomial / cells:.0%}, {widened:.0f} = {widened / cells:.0%}")
+        print(f"  all phases {kind:6s} outside {binomial:.0f}/{cells:.0f} = {binomial / cells:.0%},"
+              f" {widened:.0f} = {widened / cells:.0%}")
 
 
 def graded(errors, window: int, prior: float, per_phase: bool, quantile: float | None = None,
@@ -140,7 +145,8 @@ def main() -> None:
     for folder in args.folders:
         replay = Replay.load(folder)
         group = json.loads((Path(folder) / "metrics.json").read_text())["scenario"] if args.by_scenario else "all"
-        for phase, e in graded(plan_errors(replay), args.window, args.prior, args.per_phase, args.quantile, args.at_least).items():
+        errors = plan_errors(replay)
+        for phase, e in graded(errors, args.window, args.prior, args.per_phase, args.quantile, args.at_least).items():
             for kind, sq in e.items():
                 hits[group, phase, kind].append(print_grades(f"{folder} {phase:9s} {kind:6s}", sq))
     print_summary(hits)
