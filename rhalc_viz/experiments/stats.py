@@ -95,15 +95,19 @@ def race_counts(ms: list, tracks) -> dict:
 
 
 def calibration_block(ms: list) -> dict:
-    """The runs' calibration counts pooled: {phase: {"one_step": {gp: coverage}, "horizon": {k: coverage}}}
-    (`rhalc_viz.models.calibration.pooled`), for the phases the runs have."""
+    """The runs' calibration counts pooled: {phase: {"one_step": {gp: coverage}, "horizon": {k: coverage},
+    "horizon_bands": {"cells", "outside"}}} (`rhalc_viz.models.calibration.pooled`), for the phases the
+    runs have; horizon_bands counts the (run, k) cells whose 2-sigma share is outside its own band
+    (`CoverageCounts.band`; runs recorded before it are left out)."""
     out = {}
     for phase in CALIBRATION_PHASES:
         cals = [dataclasses.asdict(m.calibration[phase]) for m in ms if m is not None and phase in m.calibration]
         if cals:
             steps = sorted({k for c in cals for k in c["horizon"]}, key=int)
+            bands = [b["band"] for c in cals for b in c["horizon"].values() if b.get("band")]
             out[phase] = {"one_step": {gp: pooled([c["one_step"].get(gp) for c in cals]) for gp in GPS},
-                          "horizon": {k: pooled([c["horizon"].get(k) for c in cals]) for k in steps}}
+                          "horizon": {k: pooled([c["horizon"].get(k) for c in cals]) for k in steps},
+                          "horizon_bands": {"cells": len(bands), "outside": sum(not b["holds"] for b in bands)}}
     return out
 
 

@@ -21,6 +21,8 @@ import numpy as np
 
 LEVELS = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
 """The k of the k-sigma regions counted (the reliability plot's points)."""
+BAND_SIGMA = 2.0
+"""The region whose share `Coverage.to_dict` judges against `coverage_band`: 2 sigma."""
 
 
 def expected_coverage(k: float, dim: int) -> float:
@@ -44,13 +46,19 @@ class Coverage:
         self.n = 0
         self.inside = np.zeros(len(LEVELS), dtype=int)
         self.sum_sq = 0.0
+        self._hits: list[bool] = []
+        """Inside the BAND_SIGMA region, error by error; the copies `added` makes share the list and
+        each reads its first n."""
 
     def add(self, squared: float) -> None:
         if not math.isfinite(squared):
             return
+        if len(self._hits) != self.n:  # another copy of this one has counted more errors
+            self._hits = self._hits[: self.n]
         self.n += 1
         self.inside += squared <= np.square(LEVELS)
         self.sum_sq += squared
+        self._hits.append(squared <= BAND_SIGMA**2)
 
     def added(self, squared: float) -> "Coverage":
         """A copy that has counted one more error (this one may be shared, e.g. by a snapshot)."""
@@ -60,15 +68,23 @@ class Coverage:
         return new
 
     def to_dict(self) -> dict:
-        """{"n", "inside": {k: count}, "coverage": {k: share}, "expected": {k: share}, "mean_sq"};
-        mean_sq is the mean squared standardised error, `dim` when calibrated."""
+        """{"n", "inside": {k: count}, "coverage": {k: share}, "expected": {k: share}, "mean_sq",
+        "band"}; mean_sq is the mean squared standardised error, `dim` when calibrated; band judges
+        the share inside BAND_SIGMA: {"sigma", "low", "high", "tau", "holds"} (`coverage_band` at
+        99 %, the steps' correlation allowed for), None before the first error."""
         keys = [f"{k:g}" for k in LEVELS]
+        band = None
+        if self.n:
+            low, high, tau = coverage_band(self._hits[: self.n], expected_coverage(BAND_SIGMA, self.dim))
+            share = sum(self._hits[: self.n]) / self.n
+            band = {"sigma": BAND_SIGMA, "low": low, "high": high, "tau": tau, "holds": bool(low <= share <= high)}
         return {
             "n": self.n,
             "inside": dict(zip(keys, self.inside.tolist())),
             "coverage": {k: (c / self.n if self.n else None) for k, c in zip(keys, self.inside.tolist())},
             "expected": {k: expected_coverage(level, self.dim) for k, level in zip(keys, LEVELS)},
             "mean_sq": self.sum_sq / self.n if self.n else None,
+            "band": band,
         }
 
 

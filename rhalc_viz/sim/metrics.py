@@ -81,6 +81,10 @@ class CoverageCounts:
     """The shares a calibrated Gaussian has."""
     mean_sq: float | None
     """Mean squared standardised error (its dimension when calibrated)."""
+    band: dict | None = None
+    """Whether this run's share inside 2 sigma is within its 99 % band, the steps' correlation
+    allowed for: {"sigma", "low", "high", "tau", "holds"} (`models.calibration.coverage_band`);
+    None before the first error and in files written before it was recorded."""
 
 
 @dataclasses.dataclass(frozen=True)

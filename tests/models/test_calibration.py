@@ -78,3 +78,27 @@ def test_correlated_miscalibrated_runs_are_flagged(scale):
 def test_needs_steps():
     with pytest.raises(ValueError, match="at least one step"):
         coverage_band([], P)
+
+
+def test_a_coverage_judges_its_own_errors_in_order():
+    """`Coverage.to_dict`'s band is `coverage_band` over the 2-sigma hits in the order the errors came,
+    for every copy `added` made: a snapshot's copy keeps its own count, and a second copy made from
+    the same one does not see the first copy's later errors."""
+    from rhalc_viz.models.calibration import Coverage
+
+    squared = np.tile([0.5, 0.5, 9.0, 9.0, 0.5], 16)  # inside, inside, outside, outside, inside, ...
+    chain = [Coverage(2)]
+    for sq in squared:
+        chain.append(chain[-1].added(float(sq)))
+    assert squared[40] < 4.0
+    branch = chain[40].added(100.0)  # outside where the chain's 41st error was inside
+    for n in (40, 80):
+        band = chain[n].to_dict()["band"]
+        hits = squared[:n] <= 4.0
+        low, high, tau = coverage_band(hits, P)
+        assert (band["low"], band["high"], band["tau"]) == pytest.approx((low, high, tau))
+        assert band["holds"] == (low <= hits.mean() <= high)
+    own, the_chains = np.append(squared[:40] <= 4.0, False), squared[:41] <= 4.0
+    assert coverage_band(own, P)[2] != pytest.approx(coverage_band(the_chains, P)[2])  # the check can tell
+    assert branch.to_dict()["band"]["tau"] == pytest.approx(coverage_band(own, P)[2])
+    assert Coverage(2).to_dict()["band"] is None

@@ -37,8 +37,9 @@ def _calibration_rows(t: dict):
     for label, by_phase in t["calibration"].items():
         for phase, c in by_phase.items():
             horizon = list(c["horizon"].values()) or [None]
+            bands = c.get("horizon_bands") or {"cells": 0}
             yield [label, phase, *(_coverage(c["one_step"][gp]) for gp in GPS), _coverage(horizon[0]),
-                   _coverage(horizon[-1])]
+                   _coverage(horizon[-1]), f"{bands['outside']} / {bands['cells']}" if bands["cells"] else "—"]
 
 
 def _table_i(t: dict) -> list[str]:
@@ -56,8 +57,11 @@ def _table_i(t: dict) -> list[str]:
         "observed increment against each GP's prediction at the applied inputs, before the GP saw it, noise "
         "included; a calibrated model gives 68 / 95 / 100. Horizon: the true car driven open loop with the "
         "plan's inputs against the predicted position and its first-order covariance, inside the 1 / 2 / 3 "
-        "sigma ellipse; calibrated: 39 / 86 / 99.\n",
-        *markdown_table("model | phase | GP_x | GP_y | GP_θ | horizon step 1 | last horizon step", _calibration_rows(t)),
+        "sigma ellipse; calibrated: 39 / 86 / 99. Runs' steps outside their band: the (run, horizon step) "
+        "cells whose own 2-sigma share is outside its 99 % band, a binomial's widened by the steps' "
+        "correlation (`coverage_band`; a few per cent for calibrated ellipses).\n",
+        *markdown_table("model | phase | GP_x | GP_y | GP_θ | horizon step 1 | last horizon step | "
+                        "runs' steps outside their band", _calibration_rows(t)),
         "", "fig_calibration.png: the reliability curves (observed against expected share at 0.5 .. 3 sigma).", "",
         f"## In-loop models against a fit from scratch ({t['fresh_fit_restarts']} fresh restarts)\n",
         "Table I RMSE of the models a run ends with against the best of a fresh fit to the same dataset "
