@@ -28,7 +28,7 @@ import collections
 
 import numpy as np
 
-from horizon_calibration import graded_plans, print_gaps, print_grades
+from horizon_calibration import graded_plans, print_grades, print_summary
 
 from rhalc_viz.car import DT
 from rhalc_viz.control.sampling import sample_positions
@@ -64,12 +64,12 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     print(f"share inside the 2-sigma ellipse at k = 1..H (calibrated: {expected_coverage(2.0, 2):.3f}); "
           "mean z^2 (calibrated: 2)")
-    gaps: dict[tuple[str, str], list] = collections.defaultdict(list)
+    hits: dict[tuple[str, str, str], list[np.ndarray]] = collections.defaultdict(list)
     for folder in args.folders:
         for phase, kinds in graded(Replay.load(folder), args.samples, args.every, rng).items():
             for kind, rows in kinds.items():
-                print_grades(f"{folder} {phase:9s} {kind:13s}", np.array(rows), gaps[(phase, kind)])
-    print_gaps(gaps)
+                hits["all", phase, kind].append(print_grades(f"{folder} {phase:9s} {kind:13s}", np.array(rows)))
+    print_summary(hits)
 
 
 if __name__ == "__main__":

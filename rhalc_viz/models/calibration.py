@@ -76,7 +76,7 @@ class Coverage:
         band = None
         if self.n:
             low, high, tau = coverage_band(self._hits[: self.n], expected_coverage(BAND_SIGMA, self.dim))
-            share = sum(self._hits[: self.n]) / self.n
+            share = self.inside[LEVELS.index(BAND_SIGMA)] / self.n
             band = {"sigma": BAND_SIGMA, "low": low, "high": high, "tau": tau, "holds": bool(low <= share <= high)}
         return {
             "n": self.n,
