@@ -1,6 +1,7 @@
 """The SCP iteration in compiled code (numba): the GP-mean rollout with its GP quantities, the
 information term with its gradient and Hessian, the uncertainty margins and the QP data, for the
-compiled engine (`engine`).
+compiled engine (`engine`); and the track's queries behind the starts (the reference, the
+pure-pursuit start and the border rows).
 
 Each kernel writes out once more a formula of the numpy reference, which names it, and is tested
 against it (tests/control/test_engine.py: to 1e-10 on well-conditioned models; on ill-conditioned ones to
@@ -560,3 +561,147 @@ def linear_model(U, theta, pos, Xs, Ksx, Vt, Kss, LA, var, mean_grad, weights, s
         for n in range(nd):
             W[4 * H + r, n] = V[n, r] * f
     return W, w0, c, T, Gm, h
+
+
+# The track's queries behind the starts and the reference (`Controller.starts`, `Controller.problem`):
+# `Track.project` with a hint, `Track.point`, `Track.half_planes` and the pure-pursuit driver of
+# `pilot.pursuit_inputs`, written once more on a track's `TrackArrays` (`Track.kernel_arrays`).
+
+@_jit
+def _wrap(s, length):
+    s = s % length
+    return 0.0 if s >= length else s
+
+
+@_jit
+def _piece(breaks, x):
+    """The cubic piece holding x (`FastCubic`): the last breakpoint <= x, within the pieces."""
+    return min(max(np.searchsorted(breaks, x, side="right") - 1, 0), breaks.shape[0] - 2)
+
+
+@_jit
+def _eval1(t, s):
+    """`SegmentGeometry.eval1` / `SplineGeometry.eval1` at a wrapped s: (x, y, tx, ty, curvature)."""
+    if t.kind == 0:
+        seg = t.segments
+        i = min(max(np.searchsorted(seg[0], s, side="right") - 1, 0), seg.shape[1] - 1)
+        ds, k = s - seg[0, i], seg[4, i]
+        half = 0.5 * k * ds
+        chord = ds * (math.sin(half) / half if half != 0.0 else 1.0)
+        th = seg[3, i]
+        x, y = seg[1, i] + chord * math.cos(th + half), seg[2, i] + chord * math.sin(th + half)
+        th = th + k * ds
+        return x, y, math.cos(th), math.sin(th), k
+    i = _piece(t.offset_breaks, s)
+    c = t.offset_coefficients[i]
+    r = s - t.offset_breaks[i]
+    u = s * t.u_per_s + (((c[0] * r + c[1]) * r + c[2]) * r + c[3])
+    i = _piece(t.curve_breaks, u)
+    c = t.curve_coefficients[i]
+    r = u - t.curve_breaks[i]
+    x = ((c[0, 0] * r + c[1, 0]) * r + c[2, 0]) * r + c[3, 0]
+    y = ((c[0, 1] * r + c[1, 1]) * r + c[2, 1]) * r + c[3, 1]
+    dx, dy = (3 * c[0, 0] * r + 2 * c[1, 0]) * r + c[2, 0], (3 * c[0, 1] * r + 2 * c[1, 1]) * r + c[2, 1]
+    ddx, ddy = 6 * c[0, 0] * r + 2 * c[1, 0], 6 * c[0, 1] * r + 2 * c[1, 1]
+    speed = math.hypot(dx, dy)
+    return x, y, dx / speed, dy / speed, (dx * ddy - dy * ddx) / speed**3
+
+
+@_jit
+def _widths1(t, s):
+    """(w_left, w_right) at a wrapped s, linear between the knots."""
+    kn = t.width_knots
+    i = min(max(np.searchsorted(kn, s, side="right") - 1, 0), kn.shape[0] - 2)
+    f = (s - kn[i]) / (kn[i + 1] - kn[i])
+    return t.w_left[i] + f * (t.w_left[i + 1] - t.w_left[i]), t.w_right[i] + f * (t.w_right[i + 1] - t.w_right[i])
+
+
+@_jit
+def _project1(t, px, py, hint):
+    """`Track.project` of one point with a hint: the nearest table point within the hint's window,
+    then the safeguarded Newton steps. Returns the arc length s."""
+    n = t.s_table.shape[0]
+    h = t.length / n
+    half = t.half_window
+    j = round(_wrap(hint, t.length) / h)
+    best, k = np.inf, 0
+    for i in range(2 * half + 1):
+        m = (j - half + i) % n
+        dist = math.hypot(t.p_table[m, 0] - px, t.p_table[m, 1] - py)
+        if dist < best:
+            best, k = dist, i
+    s = ((j - half + k) % n) * h
+    for _ in range(12):
+        x, y, tx, ty, kappa = _eval1(t, s)
+        dx, dy = px - x, py - y
+        along, lateral = tx * dx + ty * dy, tx * dy - ty * dx
+        denom = 1.0 - kappa * lateral
+        step = along / denom if denom > 0.1 else along
+        step = min(max(step, -h), h)
+        s = _wrap(s + step, t.length)
+        if abs(step) < 1e-9:
+            break
+    return s
+
+
+@_jit
+def track_reference(t, px, py, hint, v_ref, dt, horizon):
+    """`Track.reference` from the projection of (px, py) near `hint`: (horizon, 2)."""
+    s0 = _project1(t, px, py, hint)
+    out = np.empty((horizon, 2))
+    for k in range(horizon):
+        x, y, _, _, _ = _eval1(t, _wrap(s0 + (k + 1) * (v_ref * dt), t.length))
+        out[k, 0], out[k, 1] = x, y
+    return out
+
+
+@_jit
+def half_planes(t, positions, hint):
+    """`Track.half_planes` of a trajectory of nominal positions from the car's arc length `hint`:
+    the normals (H, 2), n_k . c_k and the half widths at the projections."""
+    H = positions.shape[0]
+    normal, centre = np.empty((H, 2)), np.empty(H)
+    w_left, w_right = np.empty(H), np.empty(H)
+    tx = ty = 0.0
+    for k in range(H):
+        px, py = positions[k, 0], positions[k, 1]
+        if k > 0:  # the previous row's arc length plus its progress along the previous tangent
+            hint += tx * (px - positions[k - 1, 0]) + ty * (py - positions[k - 1, 1])
+        s = _project1(t, px, py, hint)
+        x, y, tx, ty, _ = _eval1(t, s)
+        normal[k, 0], normal[k, 1] = -ty, tx
+        centre[k] = tx * y - ty * x
+        w_left[k], w_right[k] = _widths1(t, s)
+        hint = s
+    return normal, centre, w_left, w_right
+
+
+@_jit
+def pursuit_inputs(t, state, hint, v_ref, dt, horizon, l_f, l_r, a_min, a_max, steer_min, steer_max):
+    """`pilot.pursuit_inputs` from the car's arc length `hint`: (horizon, 2)."""
+    x, y, theta, v = state[0], state[1], state[2], state[3]
+    inputs = np.empty((horizon, 2))
+    for k in range(horizon):
+        hint = _project1(t, x, y, hint)
+        tx, ty, _, _, _ = _eval1(t, _wrap(hint + (0.4 + 0.4 * max(v, 0.0)), t.length))
+        a = min(max(2.0 * (v_ref - v), a_min), a_max)
+        dx, dy = tx - x, ty - y
+        eta = math.atan2(dy, dx) - theta
+        l_d = max(math.hypot(dx, dy), 1e-6)
+        alpha = min(max(math.atan(2.0 * (l_f + l_r) * math.sin(eta) / l_d), steer_min), steer_max)
+        inputs[k, 0], inputs[k, 1] = a, alpha
+        beta = math.atan(l_r / (l_f + l_r) * math.tan(alpha))
+        turn = math.sin(beta) / l_r
+        h = dt
+        k1x, k1y, k1t = v * math.cos(theta + beta), v * math.sin(theta + beta), v * turn
+        t2, v2 = theta + 0.5 * h * k1t, v + 0.5 * h * a
+        k2x, k2y, k2t = v2 * math.cos(t2 + beta), v2 * math.sin(t2 + beta), v2 * turn
+        t3 = theta + 0.5 * h * k2t
+        k3x, k3y, k3t = v2 * math.cos(t3 + beta), v2 * math.sin(t3 + beta), v2 * turn
+        t4, v4 = theta + h * k3t, v + h * a
+        k4x, k4y, k4t = v4 * math.cos(t4 + beta), v4 * math.sin(t4 + beta), v4 * turn
+        x += h / 6.0 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x)
+        y += h / 6.0 * (k1y + 2.0 * k2y + 2.0 * k3y + k4y)
+        theta += h / 6.0 * (k1t + 2.0 * k2t + 2.0 * k3t + k4t)
+        v = v + h * a
+    return inputs

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import threading
 import time
 from typing import NamedTuple
@@ -34,6 +35,7 @@ from ..models.dynamics import GP_NAMES, DynamicsModels, random_dataset
 from ..models.gp import GPParams
 from ..models.stack import StackLinearization
 from ..threads import one_blas_thread
+from ..track import HalfPlanes, Segment, Track
 from .config import Backend, ControllerConfig, Plan, SCPParams
 from .curvature import psd_factor
 from .dense_qp import DenseQP
@@ -192,7 +194,13 @@ class Controller:
             raise FloatingPointError("the state is not finite")
         reference = None
         if config.mode != "oed":
-            reference = track.reference(track.project(state[[X, Y]], s_hint).s, config.v_ref, config.dt, config.horizon)
+            k = _track_kernels(config, s_hint)
+            if k is None:
+                reference = track.reference(track.project(state[[X, Y]], s_hint).s, config.v_ref, config.dt,
+                                            config.horizon)
+            else:
+                reference = k.track_reference(track.kernel_arrays, state[X], state[Y], float(s_hint), config.v_ref,
+                                              config.dt, config.horizon)
         return StepProblem(state, models, config, reference, track, s_hint,
                            {"gp": 0.0, "qp": 0.0} if timer is None else timer)
 
@@ -205,9 +213,7 @@ class Controller:
         rollouts = [self.rollout(problem, U0) for U0 in inputs]
         baseline = None if pursuit is None else rollouts[pursuit]
         if baseline is not None and config.kappa > 0 and config.allowance_speed < 1:
-            slow = pursuit_inputs(problem.state, problem.track, problem.s_hint, config.allowance_speed * config.v_ref,
-                                  config.dt, config.horizon, self.car)
-            baseline = self.rollout(problem, slow)
+            baseline = self.rollout(problem, self._pursuit(problem, config.allowance_speed * config.v_ref))
         starts = [self.start_at(problem, r, baseline) for r in rollouts]
         if self._start_policy(problem) == "best":
             starts = [min(starts, key=lambda st: st.rollout.merit)]
@@ -277,13 +283,31 @@ class Controller:
         pursuit = None
         if track is not None and config.mode != "oed" and (config.second_start != "never" or not starts):
             pursuit = len(starts)
-            starts.append(pursuit_inputs(state, track, problem.s_hint, config.v_ref, config.dt, H, self.car))
+            starts.append(self._pursuit(problem, config.v_ref))
         if config.mode == "oed" and (config.second_start != "never" or not starts):
             # Among its own data the information term can be stationary in the inputs (at rest, or
             # circling at full lock and top speed): no first-order step leaves, and the car would
             # stay there. The speed loop, straight ahead, starts somewhere else.
             starts.append(drive_off_inputs(state, config.v_ref, config.dt, H, self.car))
         return [np.clip(U, self.car.u_min, self.car.u_max) for U in starts], pursuit
+
+    def _pursuit(self, problem: StepProblem, v_ref: float) -> np.ndarray:
+        """The pure-pursuit driver's inputs at speed v_ref (`pilot.pursuit_inputs`)."""
+        config, car = problem.config, self.car
+        k = _track_kernels(config, problem.s_hint)
+        if k is None:
+            return pursuit_inputs(problem.state, problem.track, problem.s_hint, v_ref, config.dt, config.horizon, car)
+        return k.pursuit_inputs(problem.track.kernel_arrays, problem.state, float(problem.s_hint), v_ref, config.dt,
+                                config.horizon, car.l_f, car.l_r, car.a_min, car.a_max, car.steer_min, car.steer_max)
+
+    def _half_planes(self, problem: StepProblem, positions: np.ndarray) -> HalfPlanes:
+        """The track's border rows linearised at the nominal `positions` (`Track.half_planes`)."""
+        config, track = problem.config, problem.track
+        k = _track_kernels(config, problem.s_hint)
+        if k is None:
+            return track.half_planes(positions, config.margin, problem.s_hint)
+        rows = k.half_planes(track.kernel_arrays, np.ascontiguousarray(positions), float(problem.s_hint))
+        return HalfPlanes.at(*rows, config.margin)
 
     def _with_rows(self, problem: StepProblem, rollout: Rollout, rows: PenalisedRows) -> None:
         """Set the rollout's values of the penalised rows (and their margins) and its merit."""
@@ -436,8 +460,7 @@ class Controller:
         (`baseline`, the pure-pursuit start's rollout, sets how much uncertainty the track itself asks
         for), and its merit with them."""
         config = problem.config
-        planes = None if config.mode == "oed" else problem.track.half_planes(rollout.pos[1:], config.margin,
-                                                                             problem.s_hint)
+        planes = None if config.mode == "oed" else self._half_planes(problem, rollout.pos[1:])
         rows = penalised_rows(config, self.car, planes, baseline)
         self._with_rows(problem, rollout, rows)
         if not np.isfinite(rollout.merit):
@@ -576,6 +599,13 @@ def _check_call(state: np.ndarray, config: ControllerConfig, track, guess) -> No
         raise ValueError(f"guess must have shape (horizon, 2) = ({config.horizon}, 2), got {np.shape(guess)}")
 
 
+def _track_kernels(config: ControllerConfig, s_hint: float | None):
+    """The compiled kernels for the track's queries (projection, reference, border rows, pure
+    pursuit), where the engine is compiled and the car's arc length is known; else None (then
+    `Track` answers them, searching the whole lap without a hint)."""
+    return kernels() if config.engine == "compiled" and s_hint is not None else None
+
+
 @functools.lru_cache(maxsize=64)
 def _zeros(*shape: int) -> np.ndarray:
     """A zero array the compiled kernels take where a part is absent (writable, like the arrays it
@@ -661,7 +691,8 @@ def rejected_radius(rho: float, du: np.ndarray, T: np.ndarray, p: SCPParams) -> 
 
 def warm_up(notify=None, after: float = 1.0) -> float:
     """Compile the kernels, or load them from numba's cache, with one small OED plan (its types are
-    every mode's and objective's, so nothing compiles later). `notify(message)` is called once if this
+    every mode's and objective's) and one RHALC plan on a circle (the track's queries), so that
+    nothing compiles later. `notify(message)` is called once if this
     takes longer than `after` seconds, which only a compile does (a cached load takes well under a
     second). Returns the seconds taken; 0 where numba cannot be imported."""
     if kernels() is None:
@@ -675,6 +706,8 @@ def warm_up(notify=None, after: float = 1.0) -> float:
         timer.start()
     try:
         Controller().plan(np.array([0.0, 0.0, 0.0, 0.5]), models, ControllerConfig(mode="oed"))
+        circle = Track.from_segments([Segment(4 * math.pi, 2.0)], 0.5)
+        Controller().plan(np.array([0.0, 0.0, 0.0, 0.5]), models, ControllerConfig(), track=circle, s_hint=0.0)
     finally:
         if timer is not None:
             timer.cancel()

@@ -89,6 +89,13 @@ class SegmentGeometry:
     def widths1(self, s: float) -> tuple[float, float]:
         return self.w_left, self.w_right
 
+    def kernel_arrays(self) -> tuple:
+        """The arrays of `TrackArrays` that describe this back end (the spline's empty)."""
+        s0, x0, y0, th0, kap = self._arrays
+        ends = np.array([0.0, self.length])
+        return (0, np.stack([s0, x0, y0, th0, kap]), _zeros(0), _zeros(0, 4), _zeros(0), _zeros(0, 4, 2), 0.0,
+                ends, np.full(2, float(self.w_left)), np.full(2, float(self.w_right)))
+
 
 def _advance(x: float, y: float, th: float, k: float, ds: float) -> tuple[float, float, float]:
     """Move ds along a circle of curvature k (k = 0: a straight) from (x, y) at heading th."""
@@ -108,10 +115,13 @@ class FastCubic:
     def __init__(self, pp: PPoly) -> None:
         assert pp.c.shape[0] == 4, "cubic pieces expected"
         n = pp.c.shape[1]
-        self._x = pp.x.tolist()
-        self._last = n - 1
+        self.breaks = np.ascontiguousarray(pp.x, dtype=float)
         # per interval: the coefficients of t^3, t^2, t, 1 for each output dimension
-        self._c = np.moveaxis(pp.c.reshape(4, n, -1), 1, 0).tolist()
+        self.coefficients = np.ascontiguousarray(np.moveaxis(pp.c.reshape(4, n, -1), 1, 0), dtype=float)
+        """(pieces, 4, dims)."""
+        self._x = self.breaks.tolist()
+        self._last = n - 1
+        self._c = self.coefficients.tolist()
 
     def value(self, x: float) -> float:
         """The first output dimension at x."""
@@ -183,3 +193,13 @@ class SplineGeometry:
         f = (s - self._knot_list[i]) / (self._knot_list[i + 1] - self._knot_list[i])
         wl, wr = self._wl_list, self._wr_list
         return wl[i] + f * (wl[i + 1] - wl[i]), wr[i] + f * (wr[i + 1] - wr[i])
+
+    def kernel_arrays(self) -> tuple:
+        """The arrays of `TrackArrays` that describe this back end (the segments' empty)."""
+        off, cur = self._fast_offset, self._fast_curve
+        return (1, _zeros(5, 0), off.breaks, off.coefficients[:, :, 0].copy(), cur.breaks, cur.coefficients,
+                self._u_per_s, self.knot_s, self._w_left, self._w_right)
+
+
+def _zeros(*shape: int) -> np.ndarray:
+    return np.zeros(shape)

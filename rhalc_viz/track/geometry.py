@@ -13,15 +13,17 @@ Two sources (docs/modelling.md, "The track"), read by ``formats``:
   implicitly): a periodic cubic spline re-parameterised by arc length (``_backends``).
 
 The hot paths (``point``, ``frame``, ``project`` with a hint; called a few times per control step)
-evaluate scalars in plain Python floats; array arguments go through numpy and scipy.
+evaluate scalars in plain Python floats; array arguments go through numpy and scipy. The compiled
+controller asks the same of ``kernel_arrays`` (rhalc_viz/control/_kernels.py).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Iterable, NamedTuple, Sequence
 
 import numpy as np
 from scipy.spatial import KDTree
@@ -30,7 +32,7 @@ from . import formats
 from ._backends import SegmentGeometry, SplineGeometry
 from .formats import Segment, TrackFileError
 
-__all__ = ["Frame", "HalfPlanes", "Projection", "Track"]
+__all__ = ["Frame", "HalfPlanes", "Projection", "Track", "TrackArrays"]
 
 _TABLE_SPACING = 0.05  # m, lookup table for the projection's initial guess
 _HINT_WINDOW = 2.0  # m either side of s_hint searched by `project`; > 0.4 m a car moves per step
@@ -75,12 +77,56 @@ class HalfPlanes:
     upper: np.ndarray
     """n_k . c_k + (w_left - margin), shape (H,)."""
 
+    @classmethod
+    def at(cls, normal: np.ndarray, centre: np.ndarray, w_left: np.ndarray, w_right: np.ndarray,
+           margin: float) -> "HalfPlanes":
+        """The rows of projections with left normals `normal`, n_k . c_k = `centre` and half widths
+        `w_left`, `w_right`, each border moved in by `margin`."""
+        if not (math.isfinite(margin) and margin >= 0):
+            raise ValueError(f"margin {margin!r} m; expected a finite margin >= 0 (the car's half width)")
+        if np.any(w_left + w_right < 2 * margin):
+            raise ValueError(f"margin {margin:g} m leaves no room between the borders; expected a "
+                             f"margin <= {np.min(w_left + w_right) / 2:g} m (half the track width)")
+        return cls(normal, centre - (w_right - margin), centre + (w_left - margin))
+
     def tightened(self, by: np.ndarray) -> "HalfPlanes":
         """Both borders of row k moved inwards by by[k] >= 0, at most to the middle of the row."""
         by = np.minimum(np.asarray(by, dtype=float), 0.5 * (self.upper - self.lower))
         if np.any(~(by >= 0)):
             raise ValueError(f"tightening must be finite and >= 0, got {by}")
         return HalfPlanes(self.normal, self.lower + by, self.upper - by)
+
+
+class TrackArrays(NamedTuple):
+    """A track as arrays for compiled code (`Track.kernel_arrays`; the controller's starts in
+    rhalc_viz/control/_kernels.py evaluate, project and bound by them as `Track` does)."""
+
+    kind: int
+    """0: straights and arcs (`segments`), 1: the spline (the `offset_*`, `curve_*` arrays); the
+    other back end's arrays are empty."""
+    segments: np.ndarray
+    """(5, n) each segment's start arc length, x, y, heading and curvature."""
+    offset_breaks: np.ndarray
+    """The spline: breakpoints of u(s) - s U / L, a periodic cubic in s ..."""
+    offset_coefficients: np.ndarray
+    """... (pieces, 4): the coefficients of t^3, t^2, t, 1 on each piece;"""
+    curve_breaks: np.ndarray
+    """breakpoints of the centre line c(u) ..."""
+    curve_coefficients: np.ndarray
+    """... (pieces, 4, 2);"""
+    u_per_s: float
+    """U / L."""
+    width_knots: np.ndarray
+    """Arc lengths at which the half widths are given (linear between them) ..."""
+    w_left: np.ndarray
+    w_right: np.ndarray
+    length: float
+    s_table: np.ndarray
+    """(n,) the projection's table of arc lengths k L / n ..."""
+    p_table: np.ndarray
+    """... (n, 2) and their points;"""
+    half_window: int
+    """table entries searched either side of a hint."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -210,6 +256,14 @@ class Track:
     def from_name(cls, name_or_path: str | Path) -> Track:
         """A shipped track by name (see ``available_tracks()``, e.g. "ucb", "upenn") or a file path."""
         return cls.from_file(formats.resolve_track(name_or_path))
+
+    @functools.cached_property
+    def kernel_arrays(self) -> TrackArrays:
+        """The track as arrays for compiled code (`TrackArrays`)."""
+        kind, *arrays = self._geometry.kernel_arrays()
+        arrays += [self.length, self._s_table, self._p_table]
+        return TrackArrays(kind, *(np.ascontiguousarray(a, dtype=float) if isinstance(a, np.ndarray) else a
+                                   for a in arrays), len(self._window) // 2)
 
     # ---- evaluation --------------------------------------------------------------------------
 
@@ -367,8 +421,6 @@ class Track:
         positions = np.asarray(positions, dtype=float)
         if positions.ndim != 2 or positions.shape[1] != 2:
             raise ValueError(f"positions has shape {positions.shape}; expected (H, 2)")
-        if not (math.isfinite(margin) and margin >= 0):
-            raise ValueError(f"margin {margin!r} m; expected a finite margin >= 0 (the car's half width)")
         rows = len(positions)
         normal, centre = np.empty((rows, 2)), np.empty(rows)
         w_left, w_right = np.empty(rows), np.empty(rows)
@@ -383,10 +435,7 @@ class Track:
             w_left[k], w_right[k] = self._geometry.widths1(s)
             if hint is not None:
                 hint, previous, tangent = s, (px, py), (tx, ty)
-        if np.any(w_left + w_right < 2 * margin):
-            raise ValueError(f"margin {margin:g} m leaves no room between the borders; expected a "
-                             f"margin <= {np.min(w_left + w_right) / 2:g} m (half the track width)")
-        return HalfPlanes(normal, centre - (w_right - margin), centre + (w_left - margin))
+        return HalfPlanes.at(normal, centre, w_left, w_right, margin)
 
     def is_outside(self, p: np.ndarray, s_hint: float | None = None) -> bool | np.ndarray:
         """Crash test: the point's lateral offset is beyond the half width on its side."""

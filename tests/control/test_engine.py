@@ -173,3 +173,29 @@ def test_without_numba_the_numpy_engine_runs_with_a_warning(models, ucb, monkeyp
         engine.kernels.cache_clear()
     np.testing.assert_array_equal(plan.inputs, reference.inputs)
     assert plan.merit == reference.merit
+
+
+@pytest.mark.parametrize("name", ["ucb", "upenn"])
+def test_the_track_queries_agree_with_the_track(name, rng):
+    """The compiled starts' track queries (`Track.kernel_arrays`) against `Track` and `pilot`, on
+    the segment track and the spline one, from random states off the centre line with hints up to
+    0.3 m off: the reference, the pure-pursuit inputs and the border rows agree to rounding."""
+    from rhalc_viz.control.pilot import pursuit_inputs
+    from rhalc_viz.track import HalfPlanes, Track
+
+    track, k, car = Track.from_name(name), kernels(), CarParams()
+    arrays = track.kernel_arrays
+    for _ in range(200):
+        s, lateral = rng.uniform(0, track.length), rng.uniform(-0.3, 0.3)
+        p, hint = track.lift(s, lateral), s + rng.uniform(-0.3, 0.3)
+        heading = np.arctan2(track.frame(s).tangent[1], track.frame(s).tangent[0]) + rng.uniform(-0.5, 0.5)
+        state = np.array([p[0], p[1], heading, rng.uniform(0, 2)])
+        close(k.track_reference(arrays, p[0], p[1], hint, 1.5, 0.2, 5),
+              track.reference(track.project(p, hint).s, 1.5, 0.2, 5), "reference", 1e-12)
+        close(k.pursuit_inputs(arrays, state, hint, 1.5, 0.2, 5, car.l_f, car.l_r, car.a_min, car.a_max,
+                               car.steer_min, car.steer_max),
+              pursuit_inputs(state, track, hint, 1.5, 0.2, 5, car), "pursuit inputs", 1e-12)
+        positions = np.array([track.lift(s + 0.3 * j, lateral + 0.05 * j) for j in range(1, 6)])
+        got, want = HalfPlanes.at(*k.half_planes(arrays, positions, hint), 0.1), track.half_planes(positions, 0.1, hint)
+        for field in ("normal", "lower", "upper"):
+            close(getattr(got, field), getattr(want, field), field, 1e-12)
