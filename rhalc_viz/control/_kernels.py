@@ -705,3 +705,75 @@ def pursuit_inputs(t, state, hint, v_ref, dt, horizon, l_f, l_r, a_min, a_max, s
         theta += h / 6.0 * (k1t + 2.0 * k2t + 2.0 * k3t + k4t)
         v = v + h * a
     return inputs
+
+
+# The dense QP backend's assembly and certificate (`dense_qp.DenseQP.solve`, `DenseQP._kkt_ok`).
+
+@_jit
+def qp_assemble(W, w0, c, lb, ub, T, rho, G, h, A, bu, bl):
+    """P = 2 W^T W and q = 2 W^T w0 + c; DAQP's rows A = [T; G] and bounds bu = [ub; rho; h],
+    bl = [lb; -rho; -inf] written in place; and whether every number of the subproblem is finite."""
+    nq, n = W.shape
+    nt = T.shape[0]
+    P, q = np.empty((n, n)), np.empty(n)
+    finite = math.isfinite(rho)
+    for i in range(n):
+        s = 0.0
+        for r in range(nq):
+            s += W[r, i] * w0[r]
+        q[i] = 2.0 * s + c[i]
+        for j in range(i + 1):
+            s = 0.0
+            for r in range(nq):
+                s += W[r, i] * W[r, j]
+            P[i, j] = P[j, i] = 2.0 * s
+            finite = finite and math.isfinite(P[i, j])
+        bu[i], bl[i] = ub[i], lb[i]
+        finite = finite and math.isfinite(q[i]) and math.isfinite(ub[i]) and math.isfinite(lb[i])
+    for r in range(nt + G.shape[0]):
+        for j in range(n):
+            A[r, j] = T[r, j] if r < nt else G[r - nt, j]
+            finite = finite and math.isfinite(A[r, j])
+        if r < nt:
+            bu[n + r], bl[n + r] = rho, -rho
+        else:
+            bu[n + r] = h[r - nt]
+            finite = finite and math.isfinite(bu[n + r])
+    return P, q, finite
+
+
+@_jit
+def kkt_ok(P, q, A, x, lam, bu, bl, nt, tau, tol_p, tol_d):
+    """`DenseQP._kkt_ok`: the KKT conditions of (x, lam) for the rows [I; A] with bounds bl <= . <= bu,
+    the last rows' multipliers in [0, tau] (tol_d: relative to max(1, tau, |q|))."""
+    n = x.shape[0]
+    tol = 1.0
+    for i in range(n):
+        tol = max(tol, abs(q[i]))
+    tol = tol_d * max(tol, tau)
+    grad = np.empty(n)
+    for i in range(n):
+        s = q[i] + lam[i]
+        for j in range(n):
+            s += P[i, j] * x[j]
+        grad[i] = s
+    for r in range(n + A.shape[0]):
+        if r < n:
+            v = x[r]
+        else:
+            v = 0.0
+            for j in range(n):
+                v += A[r - n, j] * x[j]
+                grad[j] += A[r - n, j] * lam[r]
+        tol_u, tol_l = tol_p * (1.0 + abs(bu[r])), tol_p * (1.0 + abs(bl[r]))
+        slack_u, slack_l = bu[r] - v, v - bl[r]
+        if not (slack_u >= -tol_u and slack_l >= -tol_l):
+            return False
+        if (lam[r] > 0 and not slack_u <= tol_u) or (lam[r] < 0 and not slack_l <= tol_l):
+            return False
+        if r >= n + nt and not -tol <= lam[r] <= tau + tol:
+            return False
+    for i in range(n):
+        if not abs(grad[i]) <= tol:
+            return False
+    return True

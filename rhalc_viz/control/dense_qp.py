@@ -40,6 +40,7 @@ import daqp
 import numpy as np
 
 from ._polish import _POLISH_TOL_D, _POLISH_TOL_P, ActiveSetQP, polish, warm_polish
+from .engine import kernels
 from .qp import NativeQP, QPData, QPResult, _check_shapes, _dpotrf, _expected_shapes, _failed, _finish, _usable
 
 _PRIMAL_TOL = 1e-10
@@ -58,8 +59,10 @@ class DenseQP:
     within 2e-11 of NativeQP's where certified.) The slack form's `NativeQP` has its own warm start.
     """
 
-    def __init__(self, n_du: int, n_quad: int, n_trust: int, n_pen: int) -> None:
+    def __init__(self, n_du: int, n_quad: int, n_trust: int, n_pen: int, compiled: bool = True) -> None:
         self.shape = (n_du, n_quad, n_trust, n_pen)
+        self._kernels = kernels() if compiled else None
+        """The compiled assembly and KKT check (`_kernels.qp_assemble`, `kkt_ok`), or None: numpy's."""
         self._expected = _expected_shapes(self.shape)
         n, nt, m = n_du, n_trust, n_pen
         # DAQP's rows: simple bounds on du, then A = [T; G] with lower bounds [-rho; -inf].
@@ -87,18 +90,26 @@ class DenseQP:
         _check_shapes(data, self._expected)
         n, _, nt, m = self.shape
         A, bu, bl = self._A, self._bu, self._bl
-        W = data.W
-        with np.errstate(all="ignore"):  # non-finite data are caught just below
-            P = 2.0 * (W.T @ W)
-            q = 2.0 * (W.T @ data.w0) + data.c
-        A[:nt] = data.T
-        A[nt:] = data.G
-        bu[:n] = data.ub
-        bl[:n] = data.lb
-        bu[n : n + nt] = data.rho
-        bl[n : n + nt] = -data.rho
-        bu[n + nt :] = data.h
-        if not _usable(data, P, q, A, bu):
+        k = self._kernels
+        if k is not None:
+            P, q, finite = k.qp_assemble(*(np.ascontiguousarray(a, dtype=float) for a in (
+                data.W, data.w0, data.c, data.lb, data.ub, data.T)), float(data.rho),
+                np.ascontiguousarray(data.G, dtype=float), np.ascontiguousarray(data.h, dtype=float), A, bu, bl)
+            usable = finite and _usable(data)
+        else:
+            W = data.W
+            with np.errstate(all="ignore"):  # non-finite data are caught just below
+                P = 2.0 * (W.T @ W)
+                q = 2.0 * (W.T @ data.w0) + data.c
+            A[:nt] = data.T
+            A[nt:] = data.G
+            bu[:n] = data.ub
+            bl[:n] = data.lb
+            bu[n : n + nt] = data.rho
+            bl[n : n + nt] = -data.rho
+            bu[n + nt :] = data.h
+            usable = _usable(data, P, q, A, bu, bl[:n])
+        if not usable:
             return _failed(self.shape, "InvalidData", t0)
         tau = float(data.tau)
         sense = self._sense if self.warm_start and _dpotrf(P)[1] == 0 else None
@@ -144,6 +155,8 @@ class DenseQP:
         active set: measured at H = 5, warm_polish took ~50-90 us, this check ~20 us, DAQP ~7 us."""
         n, nt = self.shape[0], self.shape[2]
         M, bu, bl = self._M, self._bu, self._bl
+        if self._kernels is not None:
+            return self._kernels.kkt_ok(P, q, self._A, x, lam, bu, bl, nt, tau, _POLISH_TOL_P, _POLISH_TOL_D)
         r = M @ x
         tol_u = _POLISH_TOL_P * (1.0 + np.abs(bu))
         tol_l = _POLISH_TOL_P * (1.0 + np.abs(bl))  # inf for the G rows' -inf: no lower bound

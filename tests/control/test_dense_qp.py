@@ -173,15 +173,17 @@ def test_warm_start_gives_the_same_optimum():
             np.testing.assert_allclose(a.du, [0.075, -0.075] * 5, atol=1e-12, rtol=0)
 
 
-def test_invalid_data_is_not_ok():
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "numpy"])
+def test_invalid_data_is_not_ok(compiled):
     rng = np.random.default_rng(31)
     d = random_data(rng, 5)
     h = d.h.copy()
     h[3] = np.nan
     W = d.W.copy()
     W[0, 0] = np.inf
-    qp = DenseQP(*shape_of(d))
+    qp = DenseQP(*shape_of(d), compiled=compiled)
     for name, bad in {"nan_h": dataclasses.replace(d, h=h), "inf_W": dataclasses.replace(d, W=W),
+                      "nan_lb": dataclasses.replace(d, lb=np.full_like(d.lb, np.nan)),
                       "nan_rho": dataclasses.replace(d, rho=float("nan")),
                       "negative_rho": dataclasses.replace(d, rho=-0.1),
                       "negative_tau": dataclasses.replace(d, tau=-1.0)}.items():
@@ -230,3 +232,35 @@ def test_lp_warm_start_is_not_used():
     a, b = qp.solve(d), qp.solve(d)
     assert not qp.warm and a.status == b.status == "Solved"
     np.testing.assert_array_equal(a.du, b.du)
+
+
+@pytest.mark.parametrize("H", [5, 10])
+def test_the_compiled_assembly_and_certificate_agree_with_numpy(H):
+    """The compiled assembly and KKT check (`_kernels.qp_assemble`, `kkt_ok`; the default where numba
+    imports) against numpy's: on random subproblems, least squares and LPs, with and without rows
+    that cannot hold, the same status, form and certificate and the same du; and the same verdict at
+    DAQP's optimum and at points moved off it."""
+    import daqp
+
+    rng = np.random.default_rng(40 + H)
+    for i in range(40):
+        d = random_data(rng, H, lp=i % 4 == 0, feasible=i % 2 == 0)
+        fast, ref = DenseQP(*shape_of(d)), DenseQP(*shape_of(d), compiled=False)
+        a, b = fast.solve(d), ref.solve(d)
+        assert (a.status, fast.slack_form, fast.polished) == (b.status, ref.slack_form, ref.polished)
+        np.testing.assert_allclose(a.du, b.du, atol=1e-12, rtol=0)
+        if fast.slack_form:
+            continue
+        P = 2.0 * d.W.T @ d.W
+        q = 2.0 * d.W.T @ d.w0 + d.c
+        x, _, flag, info = daqp.solve(P, q, ref._A, ref._bu, ref._bl, None, primal_tol=1e-10)
+        lam = info["lam"]
+        inactive = np.flatnonzero(lam == 0)
+        for name, (xi, lam_i, want) in {
+            "optimum": (x, lam, True),
+            "moved": (x + 1e-5, lam, False),
+            "inactive row with a multiplier": (x, np.where(np.arange(lam.size) == inactive[0], 1e-3, lam), False),
+            "penalised row above tau": (x, np.where(np.arange(lam.size) == lam.size - 1, 2 * TAU, lam), False),
+        }.items():
+            verdicts = fast._kkt_ok(P, q, xi, lam_i, TAU), ref._kkt_ok(P, q, xi, lam_i, TAU)
+            assert verdicts == (want, want), name

@@ -155,19 +155,20 @@ def test_whole_plans_reach_the_same_optimum(models, ucb, mode, horizon):
 
 def test_without_numba_the_numpy_engine_runs_with_a_warning(models, ucb, monkeypatch):
     """Where numba cannot be imported (a Python release it does not support yet), a compiled-engine
-    config plans exactly as the numpy engine, after one warning."""
+    config plans exactly as the numpy engine (whose dense QP then assembles and certifies in numpy
+    too), after one warning."""
     import sys
 
     from rhalc_viz.control import engine
 
     state = start_state(ucb, 1.0, 0.7)
-    reference = Controller().plan(state, models, ControllerConfig(engine="numpy"), track=ucb, s_hint=1.0)
     monkeypatch.setitem(sys.modules, "numba", None)  # `import numba` raises ImportError
     monkeypatch.delitem(sys.modules, "rhalc_viz.control._kernels")
     engine.kernels.cache_clear()
     try:
         with pytest.warns(RuntimeWarning, match="numba cannot be imported"):
             assert engine.kernels() is None
+        reference = Controller().plan(state, models, ControllerConfig(engine="numpy"), track=ucb, s_hint=1.0)
         plan = Controller().plan(state, models, ControllerConfig(engine="compiled"), track=ucb, s_hint=1.0)
     finally:
         engine.kernels.cache_clear()
