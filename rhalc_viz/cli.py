@@ -302,8 +302,7 @@ def _dispatch(cmd) -> None:
             raise ValueError(f"--speed must be >= 0 (0 = as fast as possible), got {cmd.speed}")
         from .viewer import check_port_free, serve
 
-        check_port_free(cmd.host, cmd.port)  # a port in use fails at once, not after a first compile
-        _compile_controller()
+        check_port_free(cmd.host, cmd.port)
         serve(config, host=cmd.host, port=cmd.port, speed=cmd.speed, start_now=cmd.start_now)
     elif isinstance(cmd, Run):
         config = cmd.sim.config()

@@ -2,7 +2,9 @@
 
 Three threads, none waiting on another:
 
-- the loop thread (`SimLoop`) steps the simulation at real time x speed or flat out;
+- the loop thread (`SimLoop`) steps the simulation at real time x speed or flat out, once the
+  controller's kernels are compiled (or loaded from numba's cache) by a thread of their own, so that
+  the page is up at once on a first launch;
 - the render thread reads the latest snapshot ~15 times a second and updates the scene handles
   in one `server.atomic()` block, the status panel 4 times a second, the plots twice a second
   and the GP picture every 2 s;
@@ -26,6 +28,7 @@ import traceback
 
 import viser
 
+from ..control import warm_up
 from ..sim.config import SimConfig
 from ..sim.loop import SimLoop
 from ..sim.simulation import Simulation
@@ -119,7 +122,7 @@ class ViewerApp(ServedApp):
     `speed` is simulated seconds per wall-clock second; 0 or inf runs as fast as the controller
     allows. Binds 127.0.0.1 unless `host` says otherwise (port 0 picks a free port). With
     `wait_for_browser` the simulation starts when the first tab connects (`started`), so that it is
-    seen from its first step.
+    seen from its first step; either way not before the controller is compiled (`compiled`).
     """
 
     def __init__(self, sim_config: SimConfig, host: str = "127.0.0.1", port: int = 8080,
@@ -135,7 +138,10 @@ class ViewerApp(ServedApp):
         self.panel: ControlPanel | None = None
         self.wait_for_browser = wait_for_browser
         self.started = threading.Event()
-        """Set once the loop runs: at `start`, or at the first tab's connection with `wait_for_browser`."""
+        """Set once the loop runs: when `compiled`, and with `wait_for_browser` a tab has connected."""
+        self.compiled = threading.Event()
+        """Set once the controller's kernels are compiled or loaded (`control.warm_up`), after `start`."""
+        self._browser_seen = False
         self._start_lock = threading.Lock()
         self._stop = threading.Event()
         self._render_thread: threading.Thread | None = None
@@ -177,8 +183,7 @@ class ViewerApp(ServedApp):
                 self.scene.update(self.snapshot())
             self._render_thread = threading.Thread(target=self._render_loop, name="rhalc-render", daemon=True)
             self._render_thread.start()
-            if not self.wait_for_browser:
-                self._start_loop()
+            threading.Thread(target=self._compile, name="rhalc-compile", daemon=True).start()
         except BaseException:
             self._shutdown_server()
             raise
@@ -211,15 +216,30 @@ class ViewerApp(ServedApp):
 
     # ------------------------------------------------------------------ clients and errors
 
+    def _compile(self) -> None:
+        """The controller's kernels (`control.warm_up`, saying so on the command line when it compiles),
+        then the loop, if nothing else holds it back."""
+        try:
+            warm_up(lambda message: print(f"rhalc viewer: {message}", file=sys.stderr, flush=True))
+        except Exception as exc:  # the controller then falls back on every step, which the status shows
+            self.report_error(f"compiling the controller failed: {exc}")
+        self.compiled.set()
+        self._start_loop()
+
     def _start_loop(self) -> None:
+        """Start the loop once the kernels are compiled and, with `wait_for_browser`, a tab has connected."""
         with self._start_lock:
-            if not self.started.is_set() and not self._stop.is_set():
+            ready = self.compiled.is_set() and (self._browser_seen or not self.wait_for_browser)
+            if ready and not self.started.is_set() and not self._stop.is_set():
                 self.loop.start()
                 self.started.set()
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
-        if not self.started.is_set():
-            print("rhalc viewer: a browser connected; the run starts", file=sys.stderr, flush=True)
+        if not self._browser_seen:
+            self._browser_seen = True
+            if self.wait_for_browser:
+                print("rhalc viewer: a browser connected; the run starts" + (
+                    "" if self.compiled.is_set() else " once the controller is compiled"), file=sys.stderr, flush=True)
             self._start_loop()
 
     def report_error(self, message: str, client: viser.ClientHandle | None = None,

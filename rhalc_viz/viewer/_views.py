@@ -60,13 +60,15 @@ def track_label(track: str | None) -> str:
     return "free area" if track is None else Path(track).name
 
 
-def status_table(snap: Snapshot, paused: bool, rate: float | None) -> str:
-    """The status panel's markdown: a two-column table of the run, then the last message."""
+def status_table(snap: Snapshot, paused: bool, rate: float | None, compiling: bool = False) -> str:
+    """The status panel's markdown: a two-column table of the run, then the last message; `compiling`:
+    the controller's kernels are being compiled, and the run waits for them."""
     plan, settings = snap.plan, snap.settings
     where = track_label(snap.track)
     tightening = None if plan is None or plan.tightening is None or not np.any(plan.tightening) else plan.tightening
     rows = [
-        ("step", f"{snap.step} (t = {snap.time:.1f} s)" + ("  **paused**" if paused else "")),
+        ("step", f"{snap.step} (t = {snap.time:.1f} s)" + ("  **paused**" if paused else "")
+                 + ("  **compiling the controller, first run only (about 20 s)**" if compiling else "")),
         ("phase", f"{snap.phase} on {where}, {snap.lap} lap{'' if snap.lap == 1 else 's'} done"
                   + ("  (the run is over)" if snap.done else "")),
         ("gamma / learning", f"{settings.gamma:g} / {'on' if settings.learning else 'off'} ({settings.objective})"),

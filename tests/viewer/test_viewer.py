@@ -80,6 +80,29 @@ def test_an_app_that_waits_for_a_browser_takes_no_step_before_one():
         app.stop()
 
 
+def test_the_page_is_up_while_the_controller_compiles(monkeypatch):
+    """A first launch compiles the controller's kernels (about 20 s): the server and the scene are up
+    at once, the status says so, and the run starts only when the compile is done."""
+    import threading
+
+    from rhalc_viz.viewer import _app
+
+    release = threading.Event()
+    monkeypatch.setattr(_app, "warm_up", lambda notify=None: release.wait(30))
+    app = ViewerApp(CHEAP, port=0, speed=0).start()
+    try:
+        wait_for(lambda: "compiling the controller" in app.panel.status.content, timeout=10,
+                 what="the status saying so")
+        assert app.scene.node_names()
+        assert app.snapshot().step == 0 and not app.compiled.is_set() and not app.started.is_set()
+        release.set()
+        wait_for(lambda: app.snapshot().step >= 5, timeout=30, what="5 steps after the compile")
+        wait_for(lambda: "compiling" not in app.panel.status.content, timeout=10, what="the status")
+    finally:
+        release.set()
+        app.stop()
+
+
 @pytest.mark.parametrize("args, says", [((), "waiting for a browser"), (("--start-now",), "running")])
 def test_the_command_says_whether_it_waits(args, says):
     root = Path(__file__).resolve().parents[2]
