@@ -692,9 +692,9 @@ def rejected_radius(rho: float, du: np.ndarray, T: np.ndarray, p: SCPParams) -> 
 def warm_up(notify=None, after: float = 1.0) -> float:
     """Compile the kernels, or load them from numba's cache, with one small OED plan (its types are
     every mode's and objective's) and one RHALC plan on a circle (the track's queries), so that
-    nothing compiles later. `notify(message)` is called once if this
-    takes longer than `after` seconds, which only a compile does (a cached load takes well under a
-    second). Returns the seconds taken; 0 where numba cannot be imported."""
+    nothing compiles later. `notify(message)` is called once if this takes longer than `after`
+    seconds, which only a compile does (a cached load takes well under a second). Returns the
+    seconds taken; 0 where numba cannot be imported."""
     if kernels() is None:
         return 0.0
     params = {name: GPParams.default(2 if name == "gp_theta" else 4) for name in GP_NAMES}

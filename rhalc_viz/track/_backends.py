@@ -93,8 +93,8 @@ class SegmentGeometry:
         """The arrays of `TrackArrays` that describe this back end (the spline's empty)."""
         s0, x0, y0, th0, kap = self._arrays
         ends = np.array([0.0, self.length])
-        return (0, np.stack([s0, x0, y0, th0, kap]), _zeros(0), _zeros(0, 4), _zeros(0), _zeros(0, 4, 2), 0.0,
-                ends, np.full(2, float(self.w_left)), np.full(2, float(self.w_right)))
+        return (0, np.stack([s0, x0, y0, th0, kap]), np.zeros(0), np.zeros((0, 4)), np.zeros(0), np.zeros((0, 4, 2)),
+                0.0, ends, np.full(2, float(self.w_left)), np.full(2, float(self.w_right)))
 
 
 def _advance(x: float, y: float, th: float, k: float, ds: float) -> tuple[float, float, float]:
@@ -197,9 +197,5 @@ class SplineGeometry:
     def kernel_arrays(self) -> tuple:
         """The arrays of `TrackArrays` that describe this back end (the segments' empty)."""
         off, cur = self._fast_offset, self._fast_curve
-        return (1, _zeros(5, 0), off.breaks, off.coefficients[:, :, 0].copy(), cur.breaks, cur.coefficients,
+        return (1, np.zeros((5, 0)), off.breaks, off.coefficients[:, :, 0].copy(), cur.breaks, cur.coefficients,
                 self._u_per_s, self.knot_s, self._w_left, self._w_right)
-
-
-def _zeros(*shape: int) -> np.ndarray:
-    return np.zeros(shape)
