@@ -140,11 +140,11 @@ def test_bad_grid_is_one_line_naming_it(argv, named, capsys, tmp_path):
 
 def test_study_file_schema_and_errors(tmp_path):
     study = S.Study.from_options(grid_file=REPO / "studies" / "objective_horizon.toml")
-    assert study.axes == {"objective": ("logdet", "marginal", "variance"), "horizon": (5, 10, 20),
+    assert study.axes == {"objective": ("logdet", "marginal", "variance"), "horizon": (5, 10, 20, 30),
                           "track": ("upenn", "ucb")}
     assert study.fixed == {"scenario": "online-al", "learning_only": True} and study.seeds == 20 and study.baseline == {"objective": "logdet"}
     cells = {c.name: c for c in study.cells()}
-    assert len(cells) == 18
+    assert len(cells) == 24
     assert study.reference(cells["objective=variance,horizon=10,track=ucb"]).name == "objective=logdet,horizon=10,track=ucb"
     # the command line adds to and overrides the file
     more = S.Study.from_options(grid=["horizon=5"], seeds=2, grid_file=REPO / "studies" / "objective_horizon.toml")
