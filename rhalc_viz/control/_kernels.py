@@ -574,9 +574,17 @@ def _wrap(s, length):
 
 
 @_jit
-def _piece(breaks, x):
-    """The cubic piece holding x (`FastCubic`): the last breakpoint <= x, within the pieces."""
-    return min(max(np.searchsorted(breaks, x, side="right") - 1, 0), breaks.shape[0] - 2)
+def _last_at_most(a, x, last):
+    """The index of the last entry of the sorted `a` that is <= x, clipped to [0, last]
+    (`bisect.bisect_right(a, x) - 1`, as the Python back ends do)."""
+    lo, hi = 0, a.shape[0]
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if x < a[mid]:
+            hi = mid
+        else:
+            lo = mid + 1
+    return min(max(lo - 1, 0), last)
 
 
 @_jit
@@ -584,7 +592,7 @@ def _eval1(t, s):
     """`SegmentGeometry.eval1` / `SplineGeometry.eval1` at a wrapped s: (x, y, tx, ty, curvature)."""
     if t.kind == 0:
         seg = t.segments
-        i = min(max(np.searchsorted(seg[0], s, side="right") - 1, 0), seg.shape[1] - 1)
+        i = _last_at_most(seg[0], s, seg.shape[1] - 1)
         ds, k = s - seg[0, i], seg[4, i]
         half = 0.5 * k * ds
         chord = ds * (math.sin(half) / half if half != 0.0 else 1.0)
@@ -592,11 +600,11 @@ def _eval1(t, s):
         x, y = seg[1, i] + chord * math.cos(th + half), seg[2, i] + chord * math.sin(th + half)
         th = th + k * ds
         return x, y, math.cos(th), math.sin(th), k
-    i = _piece(t.offset_breaks, s)
+    i = _last_at_most(t.offset_breaks, s, t.offset_breaks.shape[0] - 2)
     c = t.offset_coefficients[i]
     r = s - t.offset_breaks[i]
     u = s * t.u_per_s + (((c[0] * r + c[1]) * r + c[2]) * r + c[3])
-    i = _piece(t.curve_breaks, u)
+    i = _last_at_most(t.curve_breaks, u, t.curve_breaks.shape[0] - 2)
     c = t.curve_coefficients[i]
     r = u - t.curve_breaks[i]
     x = ((c[0, 0] * r + c[1, 0]) * r + c[2, 0]) * r + c[3, 0]
@@ -611,7 +619,7 @@ def _eval1(t, s):
 def _widths1(t, s):
     """(w_left, w_right) at a wrapped s, linear between the knots."""
     kn = t.width_knots
-    i = min(max(np.searchsorted(kn, s, side="right") - 1, 0), kn.shape[0] - 2)
+    i = _last_at_most(kn, s, kn.shape[0] - 2)
     f = (s - kn[i]) / (kn[i + 1] - kn[i])
     return t.w_left[i] + f * (t.w_left[i + 1] - t.w_left[i]), t.w_right[i] + f * (t.w_right[i + 1] - t.w_right[i])
 
