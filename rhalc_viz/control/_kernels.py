@@ -564,8 +564,9 @@ def linear_model(U, theta, pos, Xs, Ksx, Vt, Kss, LA, var, mean_grad, weights, s
 
 
 # The track's queries behind the starts and the reference (`Controller.starts`, `Controller.problem`):
-# `Track.project` with a hint, `Track.point`, `Track.half_planes` and the pure-pursuit driver of
-# `pilot.pursuit_inputs`, written once more on a track's `TrackArrays` (`Track.kernel_arrays`).
+# `Track.project` with a hint, `Track.reference`, `Track.half_planes` and the pure-pursuit driver of
+# `pilot.pursuit_inputs`, written once more on a track's `TrackArrays` (`Track.kernel_arrays`) and
+# tested against them (tests/control/test_engine.py).
 
 @_jit
 def _wrap(s, length):

@@ -141,6 +141,7 @@ class ViewerApp(ServedApp):
         """Set once the loop runs: when `compiled`, and with `wait_for_browser` a tab has connected."""
         self.compiled = threading.Event()
         """Set once the controller's kernels are compiled or loaded (`control.warm_up`), after `start`."""
+        self._compiling = threading.Event()  # set when the kernels take long enough to be a compile
         self._browser_seen = False
         self._start_lock = threading.Lock()
         self._stop = threading.Event()
@@ -216,11 +217,21 @@ class ViewerApp(ServedApp):
 
     # ------------------------------------------------------------------ clients and errors
 
+    @property
+    def compiling(self) -> bool:
+        """Whether the controller's kernels are being compiled (not just loaded from the cache): the
+        run waits for them, and the status says so."""
+        return self._compiling.is_set() and not self.compiled.is_set()
+
     def _compile(self) -> None:
         """The controller's kernels (`control.warm_up`, saying so on the command line when it compiles),
         then the loop, if nothing else holds it back."""
+        def notify(message: str) -> None:
+            print(f"rhalc viewer: {message}", file=sys.stderr, flush=True)
+            self._compiling.set()
+
         try:
-            warm_up(lambda message: print(f"rhalc viewer: {message}", file=sys.stderr, flush=True))
+            warm_up(notify)
         except Exception as exc:  # the controller then falls back on every step, which the status shows
             self.report_error(f"compiling the controller failed: {exc}")
         self.compiled.set()
@@ -238,8 +249,8 @@ class ViewerApp(ServedApp):
         if not self._browser_seen:
             self._browser_seen = True
             if self.wait_for_browser:
-                print("rhalc viewer: a browser connected; the run starts" + (
-                    "" if self.compiled.is_set() else " once the controller is compiled"), file=sys.stderr, flush=True)
+                when = "" if self.compiled.is_set() else " once the controller is compiled"
+                print(f"rhalc viewer: a browser connected; the run starts{when}", file=sys.stderr, flush=True)
             self._start_loop()
 
     def report_error(self, message: str, client: viser.ClientHandle | None = None,

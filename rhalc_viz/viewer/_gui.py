@@ -412,7 +412,7 @@ class ControlPanel:
             self._set(self.speed, label)
 
     def update_status(self, snap: Snapshot, rate: float | None) -> None:
-        text = status_table(snap, self.app.loop.paused, rate, compiling=not self.app.compiled.is_set())
+        text = status_table(snap, self.app.loop.paused, rate, compiling=self.app.compiling)
         if text != self._status_text:
             self.status.content = text
             self._status_text = text

@@ -88,13 +88,17 @@ def test_the_page_is_up_while_the_controller_compiles(monkeypatch):
     from rhalc_viz.viewer import _app
 
     release = threading.Event()
-    monkeypatch.setattr(_app, "warm_up", lambda notify=None: release.wait(30))
+    def slow_compile(notify):
+        notify("compiling the controller, first run only (about 20 s)")  # as warm_up does after 1 s
+        release.wait(30)
+
+    monkeypatch.setattr(_app, "warm_up", slow_compile)
     app = ViewerApp(CHEAP, port=0, speed=0).start()
     try:
         wait_for(lambda: "compiling the controller" in app.panel.status.content, timeout=10,
                  what="the status saying so")
         assert app.scene.node_names()
-        assert app.snapshot().step == 0 and not app.compiled.is_set() and not app.started.is_set()
+        assert app.snapshot().step == 0 and app.compiling and not app.started.is_set()
         release.set()
         wait_for(lambda: app.snapshot().step >= 5, timeout=30, what="5 steps after the compile")
         wait_for(lambda: "compiling" not in app.panel.status.content, timeout=10, what="the status")
