@@ -168,7 +168,7 @@ class Controller:
         without a track, a `guess` of the wrong shape, a state that is not (x, y, theta, v)) raises
         ValueError; a numerical fault never raises but gives `fallback`'s plan."""
         state = np.asarray(state, dtype=float)
-        _check_call(state, config, track, guess)
+        _check_call(state, config, track, guess, s_hint)
         t_start = time.perf_counter()
         timer = {"gp": 0.0, "qp": 0.0}
         try:
@@ -189,7 +189,7 @@ class Controller:
                 s_hint: float | None = None, timer: dict | None = None) -> StepProblem:
         """The step's problem: the state, the models, the config and (on a track) the reference."""
         state = np.asarray(state, dtype=float)
-        _check_call(state, config, track, None)
+        _check_call(state, config, track, None, s_hint)
         if not np.all(np.isfinite(state)):
             raise FloatingPointError("the state is not finite")
         reference = None
@@ -589,7 +589,7 @@ BACKENDS = {"dense": DenseQP, "native": NativeQP, "cvxpy": CvxpyQP}
 """The QP backends by `Backend` name."""
 
 
-def _check_call(state: np.ndarray, config: ControllerConfig, track, guess) -> None:
+def _check_call(state: np.ndarray, config: ControllerConfig, track, guess, s_hint) -> None:
     """The configuration errors of a `plan` call, as ValueError."""
     if state.shape != (4,):
         raise ValueError(f"state must be (x, y, theta, v), shape (4,), got shape {state.shape}")
@@ -597,6 +597,8 @@ def _check_call(state: np.ndarray, config: ControllerConfig, track, guess) -> No
         raise ValueError(f"mode {config.mode!r} needs a track: pass track=Track.from_name(...), or use mode 'oed'")
     if guess is not None and np.shape(guess) != (config.horizon, 2):
         raise ValueError(f"guess must have shape (horizon, 2) = ({config.horizon}, 2), got {np.shape(guess)}")
+    if s_hint is not None and not math.isfinite(s_hint):
+        raise ValueError(f"s_hint must be the car's arc length on the track (a finite number) or None, got {s_hint}")
 
 
 def _track_kernels(config: ControllerConfig, s_hint: float | None):

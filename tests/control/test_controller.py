@@ -217,6 +217,9 @@ def test_configuration_errors_raise_and_numerical_faults_fall_back(models, ucb):
         ctrl.plan(state, models, ControllerConfig(mode="oed"), guess=np.zeros((4, 2)))
     with pytest.raises(ValueError, match="state must be"):
         ctrl.plan(state[:3], models, ControllerConfig(mode="oed"))
+    for engine in ("compiled", "numpy"):
+        with pytest.raises(ValueError, match="s_hint must be the car's arc length"):
+            ctrl.plan(state, models, ControllerConfig(mode="tracking", engine=engine), track=ucb, s_hint=float("nan"))
     plan = ctrl.plan(np.array([0.0, 0.0, np.nan, 0.5]), models, ControllerConfig(mode="tracking"), track=ucb)
     assert plan.status == "fallback" and "not finite" in plan.reason
 
