@@ -146,6 +146,7 @@ class ViewerApp(ServedApp):
         self._start_lock = threading.Lock()
         self._stop = threading.Event()
         self._render_thread: threading.Thread | None = None
+        self._compile_thread: threading.Thread | None = None
         self._rate: float | None = None
         self.render_errors = 0
         """Errors of the render thread (also counted in the run's faults), to thin their notifications."""
@@ -184,18 +185,24 @@ class ViewerApp(ServedApp):
                 self.scene.update(self.snapshot())
             self._render_thread = threading.Thread(target=self._render_loop, name="rhalc-render", daemon=True)
             self._render_thread.start()
-            threading.Thread(target=self._compile, name="rhalc-compile", daemon=True).start()
+            self._compile_thread = threading.Thread(target=self._compile, name="rhalc-compile", daemon=True)
+            self._compile_thread.start()
         except BaseException:
             self._shutdown_server()
             raise
         return self
 
     def stop(self) -> None:
-        """Stop the loop and render threads (joined), then the server; the port is free afterwards."""
+        """Stop the loop and render threads (joined), then the server; the port is free afterwards. A
+        compile under way is waited for: numba cannot be interrupted, and an interpreter that exits
+        in the middle of one hangs."""
         with self._start_lock:  # no loop starts after this
             if self._stop.is_set():
                 return
             self._stop.set()
+        if self._compile_thread is not None and self._compile_thread.is_alive():
+            print("rhalc viewer: waiting for the controller's compile to finish ...", file=sys.stderr, flush=True)
+            self._compile_thread.join()
         errors = []
         try:
             self.loop.stop()

@@ -107,6 +107,19 @@ def test_the_page_is_up_while_the_controller_compiles(monkeypatch):
         app.stop()
 
 
+def test_stopping_during_the_compile_waits_for_it(monkeypatch):
+    """numba's compile cannot be interrupted, and an interpreter that exits in the middle of one hangs:
+    `stop` waits for it, and no run starts after it."""
+    from rhalc_viz.viewer import _app
+
+    done = []
+    monkeypatch.setattr(_app, "warm_up", lambda notify: (time.sleep(1.0), done.append(True)))
+    app = ViewerApp(CHEAP, port=0, speed=0).start()
+    app.stop()
+    assert done == [True] and app.compiled.is_set()
+    assert not app.started.is_set() and not app.loop.alive
+
+
 @pytest.mark.parametrize("args, says", [((), "waiting for a browser"), (("--start-now",), "running")])
 def test_the_command_says_whether_it_waits(args, says):
     root = Path(__file__).resolve().parents[2]
