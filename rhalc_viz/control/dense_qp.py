@@ -34,6 +34,7 @@ and wrong shapes raise ValueError.
 
 from __future__ import annotations
 
+import functools
 import time
 
 import daqp
@@ -92,9 +93,9 @@ class DenseQP:
         A, bu, bl = self._A, self._bu, self._bl
         k = self._kernels
         if k is not None:
-            P, q, finite = k.qp_assemble(*(np.ascontiguousarray(a, dtype=float) for a in (
-                data.W, data.w0, data.c, data.lb, data.ub, data.T)), float(data.rho),
-                np.ascontiguousarray(data.G, dtype=float), np.ascontiguousarray(data.h, dtype=float), A, bu, bl)
+            f = functools.partial(np.ascontiguousarray, dtype=float)  # what the kernel was compiled for
+            P, q, finite = k.qp_assemble(f(data.W), f(data.w0), f(data.c), f(data.lb), f(data.ub), f(data.T),
+                                         float(data.rho), f(data.G), f(data.h), A, bu, bl)
             usable = finite and _usable(data)
         else:
             W = data.W
