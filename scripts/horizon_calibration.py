@@ -9,8 +9,9 @@ calibrated Gaussian: 0.865) and the mean z_k^2 (calibrated: 2), first as recorde
 step's covariance multiplied by a prequential scale s_k: the mean of z_k^2 / 2 over the last
 `--window` earlier plans of the run (with `--prior` pseudo-observations at 1, in both directions,
 so too wide ellipses shrink as too narrow ones widen), reset at each phase when `--per-phase`;
-or a quantile of z_k^2 (`--quantile`, the larger of the two with `--at-least`). A scale is only ever
-fitted on plans before the one it grades. Then per phase (and per scenario with `--by-scenario`):
+or a quantile of z_k^2 (`--quantile`, the larger of the two with `--at-least`); or with `--tracking
+RATE` the loop's own scale (`HorizonScale`: the mean times a quantile tracker at that rate). A scale is only ever fitted on
+plans before the one it grades. Then per phase (and per scenario with `--by-scenario`):
 the runs' gaps from 0.865, the pooled share's, and the (run, k) cells outside the binomial 99 % band
 for their count of steps and outside `coverage_band`'s, which allows for steps correlated in time.
 """
@@ -26,7 +27,7 @@ import numpy as np
 from scipy.stats import binom
 
 from rhalc_viz.car import DT, X, Y, CarParams, step as car_step
-from rhalc_viz.models.calibration import coverage_band, expected_coverage, horizon_squared
+from rhalc_viz.models.calibration import HorizonScale, coverage_band, expected_coverage, horizon_squared, step_factors
 from rhalc_viz.sim.drivers import admissible
 from rhalc_viz.sim.replay import Replay
 
@@ -98,19 +99,24 @@ def print_summary(hits: dict[tuple[str, str, str], list[np.ndarray]]) -> None:
 
 
 def graded(errors, window: int, prior: float, per_phase: bool, quantile: float | None = None,
-           at_least: bool = False) -> dict[str, dict[str, np.ndarray]]:
+           at_least: bool = False, rate: float | None = None) -> dict[str, dict[str, np.ndarray]]:
     """{phase: {"raw": z^2 (n, H), "scaled": z^2 / s (n, H)}} with the prequential scales (the mean of
     z^2 / 2 with `prior` pseudo-observations at 1, or with `quantile` q the q-quantile of z^2 over its
     calibrated value, -2 ln(1 - q): 2 ln 2 for the median, 4 for q = 0.865, the 2-sigma ellipse's;
-    with `at_least` the larger of the two)."""
+    with `at_least` the larger of the two; with `rate` the loop's `HorizonScale`)."""
     recent: collections.deque = collections.deque(maxlen=window)
+    tracker = HorizonScale(rate, window, prior) if rate else None
     out: dict[str, dict[str, list]] = {}
     last_phase = None
     for phase, sq in errors:
         if per_phase and phase != last_phase:
             recent.clear()
+            tracker = HorizonScale(rate, window, prior) if rate else None
         last_phase = phase
-        if recent:
+        if tracker is not None:
+            scale = step_factors(tracker.value, len(sq))
+            tracker.add(sq)
+        elif recent:
             past = np.array([r for r in recent if len(r) == len(sq)])
             if not len(past):
                 scale = np.ones(len(sq))
@@ -138,6 +144,8 @@ def main() -> None:
                         help="scale by this quantile of z^2 (0.5: the median; 0.865: the 2-sigma share), not the mean")
     parser.add_argument("--by-scenario", action="store_true", help="pool the runs of each scenario apart")
     parser.add_argument("--at-least", action="store_true", help="with --quantile: the larger of the two scales")
+    parser.add_argument("--tracking", type=float, default=None, metavar="RATE",
+                        help="the loop's scale (HorizonScale: the mean times a quantile tracker at this rate)")
     args = parser.parse_args()
     target = expected_coverage(INSIDE, 2)
     print(f"share inside the {INSIDE:g}-sigma ellipse at k = 1..H (calibrated: {target:.3f}); mean z^2 (calibrated: 2)")
@@ -146,7 +154,8 @@ def main() -> None:
         replay = Replay.load(folder)
         group = json.loads((Path(folder) / "metrics.json").read_text())["scenario"] if args.by_scenario else "all"
         errors = plan_errors(replay)
-        for phase, e in graded(errors, args.window, args.prior, args.per_phase, args.quantile, args.at_least).items():
+        for phase, e in graded(errors, args.window, args.prior, args.per_phase, args.quantile, args.at_least,
+                               args.tracking).items():
             for kind, sq in e.items():
                 hits[group, phase, kind].append(print_grades(f"{folder} {phase:9s} {kind:6s}", sq))
     print_summary(hits)

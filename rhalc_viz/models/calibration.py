@@ -118,29 +118,61 @@ class VarianceScale:
 
 class HorizonScale:
     """Prequential recalibration of the horizon's position covariances, one factor per horizon step
-    (docs/modelling.md, "Calibration"). A plan predicts p_k with the first-order covariance P_k; the
-    true car, driven open loop with the plan's inputs, gives z_k^2, the squared Mahalanobis distance
-    under P_k, and E z_k^2 = 2 when P_k is right. The factor s_k = (prior + sum z_k^2 / 2) / (prior + n)
-    over the last `window` plans, with `prior` pseudo-observations at 1, widens or narrows P_k: the
-    errors that stay correlated over the steps, the inputs the true car clips and the terms the
-    first-order propagation leaves out all show in z_k. One `VarianceScale` per step, in 2-D and
-    both ways."""
+    (docs/modelling.md, "Calibration"). A plan predicts p_k with the first-order covariance P_k and
+    takes s_k P_k; the true car, driven open loop with the plan's inputs, gives z_k^2, the squared
+    Mahalanobis distance of where it lands under P_k. The factor s_k = m_k c_k has two parts:
 
-    def __init__(self, window: int = 50, prior: float = 3.0) -> None:
+    - m_k = (prior + sum z_k^2 / 2) / (prior + n) over the last `window` plans, with `prior`
+      pseudo-observations at 1 (E z_k^2 = 2 when P_k is right): it follows the errors' size within a
+      few plans, e.g. when the first plans of a run find P_k several times too small;
+    - c_k, a quantile tracker on the errors under m_k P_k: after each plan
+      log c_k <- log c_k + rate (miss_k - alpha), a miss being a position outside the 2-sigma
+      ellipse of s_k P_k and alpha = exp(-2) = 0.135 the calibrated share of misses (adaptive
+      conformal inference: Gibbs and Candes 2021, "Adaptive conformal inference under distribution
+      shift"; Angelopoulos, Candes and Tibshirani 2023, "Conformal PID control for time series
+      prediction"). The errors are heavy-tailed, so m_k alone, which makes their mean right, leaves
+      too many outside the ellipse.
+
+    Summing c_k's updates, the share of misses over any T plans is
+    alpha + (log c_k after them - log c_k before) / (rate T), whatever the errors do (m_k only
+    rescales them, from earlier plans): each run's own ellipses hold at the calibrated rate, not only
+    the pool of many runs'. s_k absorbs what the first-order propagation leaves out: errors that stay
+    correlated over the steps, the inputs the true car clips and the second-order terms."""
+
+    ALPHA = 1.0 - expected_coverage(BAND_SIGMA, 2)
+    """The calibrated share of misses of the BAND_SIGMA ellipse, exp(-2)."""
+
+    def __init__(self, rate: float = 0.3, window: int = 50, prior: float = 3.0) -> None:
+        if not (math.isfinite(rate) and rate > 0):
+            raise ValueError(f"rate must be a finite number > 0, got {rate}")
+        self.rate = float(rate)
         self._window, self._prior = window, prior
-        self._steps: list[VarianceScale] = []
+        self._means: list[VarianceScale] = []
+        self._log_c: list[float] = []
 
     def add(self, squared: np.ndarray) -> None:
-        """One plan's z_k^2, k = 1..H, under the unscaled covariances."""
+        """One plan's z_k^2, k = 1..H, under the unscaled covariances P_k (NaN: not graded)."""
         for k, sq in enumerate(np.asarray(squared, dtype=float)):
-            if k == len(self._steps):
-                self._steps.append(VarianceScale(self._window, self._prior, dim=2, widen_only=False))
-            self._steps[k].add(sq)
+            if k == len(self._means):
+                self._means.append(VarianceScale(self._window, self._prior, dim=2, widen_only=False))
+                self._log_c.append(0.0)
+            if math.isfinite(sq):
+                miss = sq > BAND_SIGMA**2 * self._factor(k)
+                self._log_c[k] += self.rate * (miss - self.ALPHA)
+                self._means[k].add(sq)
+
+    def _factor(self, k: int) -> float:
+        return self._means[k].value * math.exp(self._log_c[k])
 
     @property
     def value(self) -> tuple[float, ...]:
         """s_1, s_2, ... up to the longest horizon seen (none before the first plan)."""
-        return tuple(step.value for step in self._steps)
+        return tuple(self._factor(k) for k in range(len(self._means)))
+
+    @property
+    def tracker(self) -> tuple[float, ...]:
+        """c_1, c_2, ...: the quantile tracker's part of each factor."""
+        return tuple(math.exp(c) for c in self._log_c)
 
 
 def step_factors(scale: tuple[float, ...], horizon: int) -> np.ndarray:

@@ -57,9 +57,10 @@ class SimConfig:
     (`VarianceScale`), so that the margins and the exploration see calibrated uncertainty; False =
     the maximum-likelihood variances as they are."""
     recalibrate_horizon: bool = True
-    """Scale the position covariance of each horizon step by the prequential factor of its own past
-    errors (`HorizonScale`, both ways), so that the margins and the drawn ellipses hold as often as they
-    say; False = the first-order covariances as they are."""
+    """Scale the position covariance of each horizon step by the mean size of its own past errors
+    times a factor that tracks their misses of the 2-sigma ellipse (`HorizonScale`), so that the
+    margins and the drawn ellipses hold as often as they say; False = the first-order covariances as
+    they are."""
     gp_inputs: GPInputs = "mid-speed"
     """Speed input of the GPs: mid-speed, v_mid = (v_k + v_{k+1}) / 2, which carries the acceleration
     held over the step, or paper, v_k (paper Sec. IV-A). A loaded --dataset keeps its own."""

@@ -213,14 +213,26 @@ def test_variance_scale_is_the_prior_weighted_mean_and_never_below_one():
     assert s.value == pytest.approx((2 + 50) / 5)
 
 
-def test_horizon_scale_is_each_steps_prior_weighted_mean_both_ways():
-    s = HorizonScale(window=2, prior=1.0)
+def test_horizon_scale_is_each_steps_mean_times_its_miss_tracker():
+    """s_k = m_k c_k: m_k the prior-weighted mean of z_k^2 / 2 over the window, both ways, and
+    log c_k moved by rate (miss_k - alpha), a miss judged against the 2-sigma ellipse of the scaled
+    covariance the plan took; each step on its own errors."""
+    alpha = math.exp(-2.0)
+    wide, narrow = math.exp(0.5 * (1 - alpha)), math.exp(-0.5 * alpha)
+    s = HorizonScale(rate=0.5, window=2, prior=1.0)
     assert s.value == ()
-    s.add(np.array([0.0, 8.0, 2.0]))
-    s.add(np.array([0.0, 8.0]))  # a shorter horizon adds to its own steps only
-    assert s.value == pytest.approx(((1 + 0) / 3, (1 + 8) / 3, (1 + 1) / 2))  # too wide shrinks, too narrow widens
-    s.add(np.array([2.0, 2.0, np.nan]))  # the window keeps the newest two; NaN is left out
-    assert s.value == pytest.approx(((1 + 1) / 3, (1 + 5) / 3, (1 + 1) / 2))
+    s.add(np.array([5.0, 1.0, 3.0]))  # at s = 1: outside, inside, inside the 2-sigma ellipse (z^2 <= 4)
+    assert s.tracker == pytest.approx((wide, narrow, narrow))
+    assert s.value == pytest.approx((3.5 / 2 * wide, 1.5 / 2 * narrow, 2.5 / 2 * narrow))
+    s.add(np.array([5.0, 4.0]))  # 5 <= 4 * 2.70: inside; 4 > 4 * 0.70: outside; a shorter horizon
+    assert s.tracker == pytest.approx((wide * narrow, narrow * wide, narrow))  # adds to its own steps only
+    assert s.value == pytest.approx((6 / 3 * wide * narrow, 3.5 / 3 * narrow * wide, 2.5 / 2 * narrow))
+    s.add(np.array([np.nan, np.nan, 100.0]))  # NaN is left out; 100 > 4 * 1.17
+    assert s.value[2] == pytest.approx(52.5 / 3 * narrow * wide)  # the window keeps the newest two
+    s.add(np.array([2.0, 2.0]))
+    assert s.value[:2] == pytest.approx((4.5 / 3 * wide * narrow**2, 4 / 3 * narrow**2 * wide))  # two hits
+    with pytest.raises(ValueError, match="rate"):
+        HorizonScale(rate=0.0)
 
 
 def test_a_runs_one_step_coverage_matches_a_recount_from_its_records(tmp_path, rng):

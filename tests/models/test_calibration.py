@@ -1,4 +1,5 @@
-"""`HorizonScale` corrects a planted miscalibration; `coverage_band`, the band for one run's share of
+"""`HorizonScale` corrects a planted miscalibration and holds the calibrated share of misses
+whatever the errors do; `coverage_band`, the band for one run's share of
 hits, allows for hits correlated over steps and still flags a miscalibrated forecaster."""
 
 import numpy as np
@@ -36,8 +37,9 @@ def _rejected(rng, runs: int, n: int, rho: float, scale: float = 1.0) -> tuple[f
 @pytest.mark.parametrize("true_over_predicted", [3.0, 0.3])
 def test_the_horizon_scale_corrects_a_planted_miscalibration(true_over_predicted):
     """Covariances 3x too small (0.3x: too large) at every step of a 2-step horizon: the scale finds
-    the ratio (pulled towards 1 by its prior), and each plan graded under the scale fitted on the plans
-    before it holds 0.865 of the positions once the window is full (unscaled: 0.49 and 1.00)."""
+    the ratio r (for Gaussian errors the 2-sigma ellipse of s P misses at the rate alpha exactly when
+    s = r), and each plan graded under the scale fitted on the plans before it holds 0.865 of the
+    positions once the window is full (unscaled: 0.49 and 1.00)."""
     rng = np.random.default_rng(4)
     scale, factors, inside = HorizonScale(), [], []
     for _ in range(300):
@@ -45,9 +47,38 @@ def test_the_horizon_scale_corrects_a_planted_miscalibration(true_over_predicted
         factors.append(np.array(scale.value) if scale.value else np.ones(2))
         inside.append(squared / factors[-1] <= 4.0)
         scale.add(squared)
-    pulled = (3.0 + 50 * true_over_predicted) / (3.0 + 50)  # the default prior's 3 pseudo-observations at 1
-    np.testing.assert_allclose(np.mean(factors[50:], axis=0), pulled, rtol=0.1)
-    np.testing.assert_allclose(np.mean(inside[50:], axis=0), P, atol=0.06)  # 3.3 standard errors
+    # the tracker moves by up to rate = 0.3 in log a plan, so its factor wanders about r
+    np.testing.assert_allclose(np.exp(np.mean(np.log(factors[50:]), axis=0)), true_over_predicted, rtol=0.2)
+    np.testing.assert_allclose(np.mean(inside[50:], axis=0), P, atol=0.03)
+
+
+@pytest.mark.parametrize("rate", [0.05, 0.3, 1.0])
+def test_each_runs_share_of_misses_is_calibrated_whatever_the_errors_do(rate):
+    """The quantile tracker's guarantee, on errors that no fixed scale fits (a spread that drifts
+    over two orders of magnitude, heavy tails, a stretch of outliers): over any T plans the share of
+    misses is alpha + (log c_T - log c_0) / (rate T); and with the scores under the mean part,
+    |log(z^2 / (4 m))| <= B, log c stays within B + rate of 0, so that share is within
+    2 (B + rate) / (rate T) of alpha."""
+    rng = np.random.default_rng(5)
+    T = 2000
+    spread = np.exp(np.linspace(-2.5, 2.5, T) + np.sin(np.arange(T) / 40.0))
+    squared = spread * rng.standard_t(3, size=T) ** 2 + 1e-3  # heavy-tailed, bounded away from 0
+    squared[1700:1760] *= 50.0  # a stretch the model knew nothing about
+    scale, missed, means, logs = HorizonScale(rate), [], [], [0.0]
+    for sq in squared:
+        factor = scale.value[0] if scale.value else 1.0
+        missed.append(sq > 4.0 * factor)
+        means.append(factor / (scale.tracker[0] if scale.tracker else 1.0))
+        scale.add(np.array([sq]))
+        logs.append(np.log(scale.tracker[0]))
+    missed, logs = np.array(missed), np.array(logs)
+    alpha = 1.0 - P
+    B = np.max(np.abs(np.log(squared / (4.0 * np.array(means)))))
+    assert np.max(np.abs(logs)) <= B + rate
+    for t0, t1 in ((0, T), (0, 100), (500, 900), (1500, T)):
+        share = np.mean(missed[t0:t1])
+        assert share == pytest.approx(alpha + (logs[t1] - logs[t0]) / (rate * (t1 - t0)), abs=1e-12)
+        assert abs(share - alpha) <= 2 * (B + rate) / (rate * (t1 - t0))
 
 
 def test_tau_of_repeated_blocks():

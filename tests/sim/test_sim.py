@@ -1,5 +1,6 @@
 import csv
 import json
+import math
 import re
 
 import numpy as np
@@ -321,17 +322,18 @@ def test_learning_only_ends_after_the_learning_phase_with_the_same_steps(scenari
 
 def test_the_horizon_scale_is_fitted_on_the_unscaled_errors_of_earlier_plans():
     """With `recalibrate_horizon` each plan's covariances carry the scale fitted before it, and the
-    scale is the prior-weighted mean of z_k^2 / 2 under the first-order (unscaled) covariances."""
+    scale is the prior-weighted mean of z_k^2 / 2 under the first-order (unscaled) covariances times
+the tracker of the misses of each plan's scaled 2-sigma ellipse: log c_k = rate sum (miss - alpha)."""
     from rhalc_viz.car import DT
     from rhalc_viz.car import step as car_step
-    from rhalc_viz.models.calibration import horizon_squared
+    from rhalc_viz.models.calibration import HorizonScale, horizon_squared
     from rhalc_viz.sim.drivers import admissible
 
     sim = Simulation(SimConfig(scenario="online-al", track="ucb", steps=12, recalibrate_horizon=True))
     while sim.phase.name != "learning":
         sim.step()
     assert sim.learner.horizon_scale == ()
-    unscaled = []
+    log_tracker, unscaled = np.zeros(5), []
     for _ in range(8):
         used = np.ones(5)
         used[: len(sim.learner.horizon_scale)] = sim.learner.horizon_scale
@@ -342,11 +344,12 @@ def test_the_horizon_scale_is_fitted_on_the_unscaled_errors_of_earlier_plans():
         for u in snap.plan.inputs:
             state = car_step(state, admissible(state, u, sim.car), DT, sim.car)
             truth.append(state[:2])
-        sq = horizon_squared(np.array(truth), snap.plan.states[1:, :2], snap.plan.position_cov / used[:, None, None])
-        unscaled.append(sq)
+        unscaled.append(horizon_squared(np.array(truth), snap.plan.states[1:, :2],
+                                        snap.plan.position_cov / used[:, None, None]))
+        log_tracker += HorizonScale().rate * ((unscaled[-1] > 4.0 * used) - math.exp(-2.0))
         assert sim.controller_config().horizon_scale == sim.learner.horizon_scale
-    expected = (3.0 + 0.5 * np.sum(unscaled, axis=0)) / (3.0 + len(unscaled))
-    np.testing.assert_allclose(sim.learner.horizon_scale, expected, rtol=1e-6)
+    mean = (3.0 + 0.5 * np.sum(unscaled, axis=0)) / (3.0 + len(unscaled))
+    np.testing.assert_allclose(sim.learner.horizon_scale, mean * np.exp(log_tracker), rtol=1e-6)
     off = Simulation(SimConfig(scenario="online-al", track="ucb", steps=12, recalibrate_horizon=False))
     off.run(max_steps=58)
     assert off.learner.horizon_scale == () and off.controller_config().horizon_scale == ()
