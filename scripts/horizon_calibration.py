@@ -10,8 +10,8 @@ step's covariance multiplied by a prequential scale s_k: the mean of z_k^2 / 2 o
 `--window` earlier plans of the run (with `--prior` pseudo-observations at 1, in both directions,
 so too wide ellipses shrink as too narrow ones widen), reset at each phase when `--per-phase`;
 or a quantile of z_k^2 (`--quantile`, the larger of the two with `--at-least`); or with `--tracking
-RATE` the loop's own scale (`HorizonScale`: the mean times a quantile tracker at that rate). A scale is only ever fitted on
-plans before the one it grades. Then per phase (and per scenario with `--by-scenario`):
+RATE` the loop's own scale (`HorizonScale`: the mean times a quantile tracker at that rate). A scale
+is only ever fitted on plans before the one it grades. Then per phase (and per scenario with `--by-scenario`):
 the runs' gaps from 0.865, the pooled share's, and the (run, k) cells outside the binomial 99 % band
 for their count of steps and outside `coverage_band`'s, which allows for steps correlated in time.
 """

@@ -1,6 +1,6 @@
-"""`HorizonScale` corrects a planted miscalibration and holds the calibrated share of misses
-whatever the errors do; `coverage_band`, the band for one run's share of
-hits, allows for hits correlated over steps and still flags a miscalibrated forecaster."""
+"""`HorizonScale` corrects a planted miscalibration and holds the calibrated share of misses whatever
+the errors do; `coverage_band`, the band for one run's share of hits, allows for hits correlated over
+steps and still flags a miscalibrated forecaster."""
 
 import numpy as np
 import pytest

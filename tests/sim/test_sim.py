@@ -323,7 +323,7 @@ def test_learning_only_ends_after_the_learning_phase_with_the_same_steps(scenari
 def test_the_horizon_scale_is_fitted_on_the_unscaled_errors_of_earlier_plans():
     """With `recalibrate_horizon` each plan's covariances carry the scale fitted before it, and the
     scale is the prior-weighted mean of z_k^2 / 2 under the first-order (unscaled) covariances times
-the tracker of the misses of each plan's scaled 2-sigma ellipse: log c_k = rate sum (miss - alpha)."""
+    the tracker of the misses of each plan's scaled 2-sigma ellipse: log c_k = rate sum (miss - alpha)."""
     from rhalc_viz.car import DT
     from rhalc_viz.car import step as car_step
     from rhalc_viz.models.calibration import HorizonScale, horizon_squared
