@@ -302,7 +302,7 @@ def _dispatch(cmd) -> None:
             raise ValueError(f"--speed must be >= 0 (0 = as fast as possible), got {cmd.speed}")
         from .viewer import check_port_free, serve
 
-        check_port_free(cmd.host, cmd.port)
+        check_port_free(cmd.host, cmd.port)  # before the app fits a --dataset's models, not after
         serve(config, host=cmd.host, port=cmd.port, speed=cmd.speed, start_now=cmd.start_now)
     elif isinstance(cmd, Run):
         config = cmd.sim.config()
