@@ -19,10 +19,12 @@ is also faster than the wrapper's call.
 
 from __future__ import annotations
 
+import functools
 import math
 
+import numba
 import numpy as np
-from numba import njit
+from numba import njit, types
 
 from .engine import LOGDET, MARGINAL, NONE, VARIANCE
 
@@ -786,3 +788,38 @@ def kkt_ok(P, q, A, x, lam, bu, bl, nt, tau, tol_p, tol_d):
         if not abs(grad[i]) <= tol:
             return False
     return True
+
+
+# The kernels' argument types, exactly as the controller passes them, so that each can be compiled on
+# its own, before its first call (`compile_kernels`): in a second process while the cache is empty
+# (`engine.compile_kernels`). A<n>: a writable C-contiguous float64 array of n dimensions, R<n>: a
+# read-only one (the controller's constant maps). tests/control/test_engine.py checks that a plan after
+# `compile_kernels` compiles nothing more, i.e. that these are the types of every call.
+_F, _I, _B = types.float64, types.int64, types.boolean
+_A1, _A2, _A3 = (types.Array(_F, n, "C") for n in (1, 2, 3))
+_R1, _R2 = (types.Array(_F, n, "C", readonly=True) for n in (1, 2))
+
+
+@functools.lru_cache(maxsize=1)
+def signatures() -> dict:
+    """Each top-level kernel's one signature, by name."""
+    from ..track import Segment, Track
+
+    track = numba.typeof(Track.from_segments([Segment(2 * math.pi, 1.0)], 0.5).kernel_arrays)
+    return {
+        "evaluate": (_A2, _A1, _F, _B, _R2, _A2, _A3, _A2, _A3, _A2, _A1, _A1, _A2, _I, _F, _B, _A1, _A1, _A2,
+                     _B, _A2, _A2, _A1, _A2, _A1, _A1, _F),
+        "linear_model": (_A2, _A1, _A2, _A2, _A3, _A3, _A3, _A3, _A2, _A3, _A3, _A1, _A1, _R2, _A3, _A3, _A2,
+                         _A1, _R2, _R2, _R2, _I, _F, _B, _B, _R1, _R1, _A2, _A2, _A2, _A1, _A1),
+        "qp_assemble": (_A2, _A1, _A1, _A1, _A1, _A2, _F, _A2, _A1, _A2, _A1, _A1),
+        "kkt_ok": (_A2, _A1, _A2, _A1, _A1, _A1, _A1, _I, _F, _F, _F),
+        "track_reference": (track, _F, _F, _F, _F, _F, _I),
+        "half_planes": (track, _A2, _F),
+        "pursuit_inputs": (track, _A1, _F, _F, _F, _I, _F, _F, _F, _F, _F, _F),
+    }
+
+
+def compile_kernels(names) -> None:
+    """Compile the named kernels for their `signatures`, or load them from numba's cache."""
+    for name in names:
+        globals()[name].compile(signatures()[name])

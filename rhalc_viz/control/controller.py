@@ -39,7 +39,7 @@ from ..track import HalfPlanes, Segment, Track
 from .config import Backend, ControllerConfig, Plan, SCPParams
 from .curvature import psd_factor
 from .dense_qp import DenseQP
-from .engine import KernelLinearization, kernels
+from .engine import KernelLinearization, compile_kernels, kernels
 from .information import INFORMATION_TERMS, InformationTerm
 from .margins import Margins, PenalisedRows, penalised_rows, position_covariance
 from .pilot import drive_off_inputs, pursuit_inputs
@@ -692,11 +692,12 @@ def rejected_radius(rho: float, du: np.ndarray, T: np.ndarray, p: SCPParams) -> 
 
 
 def warm_up(notify=None, after: float = 1.0) -> float:
-    """Compile the kernels, or load them from numba's cache, with one small OED plan (its types are
-    every mode's and objective's) and one RHALC plan on a circle (the track's queries), so that
-    nothing compiles later. `notify(message)` is called once if this takes longer than `after`
-    seconds, which only a compile does (a cached load takes well under a second). Returns the
-    seconds taken; 0 where numba cannot be imported."""
+    """Compile the kernels, or load them from numba's cache (`engine.compile_kernels`, on two cores
+    where the cache is empty), then make one small OED plan and one RHALC plan on a circle, whose
+    types are every mode's, objective's and track's, so that nothing compiles later.
+    `notify(message)` is called once if this takes longer than `after` seconds, which only a compile
+    does (a cached load takes well under a second). Returns the seconds taken; 0 where numba cannot
+    be imported."""
     if kernels() is None:
         return 0.0
     params = {name: GPParams.default(2 if name == "gp_theta" else 4) for name in GP_NAMES}
@@ -707,6 +708,7 @@ def warm_up(notify=None, after: float = 1.0) -> float:
         timer.daemon = True
         timer.start()
     try:
+        compile_kernels()
         Controller().plan(np.array([0.0, 0.0, 0.0, 0.5]), models, ControllerConfig(mode="oed"))
         circle = Track.from_segments([Segment(4 * math.pi, 2.0)], 0.5)
         Controller().plan(np.array([0.0, 0.0, 0.0, 0.5]), models, ControllerConfig(), track=circle, s_hint=0.0)

@@ -4,14 +4,19 @@ the definition that the kernels are tested against (tests/control/test_engine.py
 
 numba compiles on the first call and caches the machine code on disk, beside the package (or, where
 that folder is read-only, in a user-wide cache folder that numba picks; `NUMBA_CACHE_DIR` sets
-another). Where numba cannot be imported, the numpy engine runs, with a one-line warning.
+another). `compile_kernels` compiles them all before the first call, on two cores where it can. Where
+numba cannot be imported, the numpy engine runs, with a one-line warning.
 """
 
 from __future__ import annotations
 
 import functools
 import importlib
+import os
+import subprocess
+import sys
 import warnings
+from pathlib import Path
 from typing import Literal
 
 Engine = Literal["compiled", "numpy"]
@@ -29,6 +34,40 @@ def kernels():
         warnings.warn(f"rhalc_viz: numba cannot be imported ({exc}); the controller runs its numpy engine",
                       RuntimeWarning, stacklevel=2)
         return None
+
+
+HELPER_KERNELS = ("evaluate", "track_reference", "half_planes", "pursuit_inputs")
+"""What a second process compiles while the cache is empty: about half of the work (docs/speed.md,
+"Cold start")."""
+
+
+def compile_kernels() -> None:
+    """Compile every kernel for the types the controller passes (`_kernels.signatures`), or load it
+    from numba's cache. numba compiles under one lock per process, so with an empty cache and a second
+    core a second Python process compiles `HELPER_KERNELS` into the cache meanwhile, and this one then
+    loads them. The machine code is the same whichever process compiled it."""
+    k = kernels()
+    if k is None:
+        return
+    k.compile_kernels(["kkt_ok"])  # the smallest kernel: whether the cache holds this version's kernels
+    cold = not k.kkt_ok.stats.cache_hits and not k.evaluate.signatures  # nor compiled here before
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    helper = None
+    if cold and cores > 1 and sys.executable:
+        root = str(Path(__file__).resolve().parents[2])  # the folder this package is imported from
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])))
+        code = f"from {__package__}._kernels import compile_kernels; compile_kernels({list(HELPER_KERNELS)!r})"
+        helper = subprocess.Popen([sys.executable, "-c", code], env=env, stdin=subprocess.DEVNULL,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        k.compile_kernels([name for name in k.signatures() if name not in HELPER_KERNELS])
+        if helper is not None:
+            helper.wait()
+    finally:
+        if helper is not None and helper.poll() is None:  # interrupted here: the helper goes too
+            helper.kill()
+            helper.wait()
+    k.compile_kernels(HELPER_KERNELS)  # from the cache the helper filled, or compiled here if it failed
 
 
 class KernelLinearization:

@@ -4,6 +4,10 @@ objective, horizon and margin setting; and whole plans of both engines at the sa
 
 import dataclasses
 import itertools
+import json
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -200,3 +204,42 @@ def test_the_track_queries_agree_with_the_track(name, rng):
         got, want = HalfPlanes.at(*k.half_planes(arrays, positions, hint), 0.1), track.half_planes(positions, 0.1, hint)
         for field in ("normal", "lower", "upper"):
             close(getattr(got, field), getattr(want, field), field, 1e-12)
+
+
+def test_the_declared_signatures_are_the_plans_types(models, ucb):
+    """`compile_kernels` compiles each kernel for its declared types; plans of every mode after it
+    compile nothing more (a type that differed would add a second signature)."""
+    from rhalc_viz.control import warm_up
+    from rhalc_viz.control.engine import compile_kernels
+
+    compile_kernels()
+    warm_up()
+    state = start_state(ucb, 1.0, 0.7)
+    for mode in ("rhalc", "tracking", "oed"):
+        Controller().plan(state, models, ControllerConfig(mode=mode), track=None if mode == "oed" else ucb, s_hint=1.0)
+    k = kernels()
+    for name, signature in k.signatures().items():
+        assert getattr(k, name).signatures == [signature], name
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2 if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1) < 2,
+                    reason="the second process needs a second core")
+def test_an_empty_cache_is_filled_by_two_processes(tmp_path):
+    """With an empty cache, `warm_up` compiles half of the kernels in a second process: this one then
+    loads them from the cache (a cache hit, which a compile here would not be) and compiles the rest."""
+    child = """
+import json
+from rhalc_viz.control import warm_up
+from rhalc_viz.control import _kernels as k
+from rhalc_viz.control.engine import HELPER_KERNELS
+warm_up()
+hits = {name: sum(getattr(k, name).stats.cache_hits.values()) for name in k.signatures()}
+assert all(len(getattr(k, name).signatures) == 1 for name in k.signatures())
+print(json.dumps([sorted(name for name, n in hits.items() if n), sorted(HELPER_KERNELS)]))
+"""
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
+    out = subprocess.run([sys.executable, "-c", child], env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    loaded, helper = json.loads(out.stdout)
+    assert loaded == helper
