@@ -251,6 +251,31 @@ class GP:
         Xs = self._inputs(Xs)
         return self._kcross(Xs * self._inv_l) @ self._alpha
 
+    def grid_mean(self, *blocks) -> np.ndarray:
+        """mu on the Cartesian product of `blocks`, shape (n_1, ..., n_B): block b is an (n_b, d_b)
+        array of values of the next d_b inputs, in input order (d_1 + ... + d_B = d). The SE kernel
+        is a product over inputs, so K(x*, X) is a product of one small kernel matrix per block and
+        the mean a contraction of those (Kronecker structure, Saatci 2012, ch. 5): about n_1 ... n_B
+        N multiplications instead of the n_1 ... n_B x N exponentials of `mean` on the whole grid."""
+        parts, start = [], 0
+        for b in blocks:
+            b = np.atleast_1d(np.asarray(b, dtype=float))
+            b = b[:, None] if b.ndim == 1 else b
+            stop = start + b.shape[1]
+            if b.ndim != 2 or stop > self.dim or not np.isfinite(b).all():
+                raise ValueError(f"blocks must be finite (n_b, d_b) arrays of the next inputs, got shape "
+                                 f"{np.shape(b)} for inputs {start}..{stop - 1} of {self.dim}")
+            Z, Zn = b * self._inv_l[start:stop], self._Z[:, start:stop]
+            parts.append(np.exp(Z @ Zn.T - 0.5 * (Z**2).sum(axis=1)[:, None] - 0.5 * (Zn**2).sum(axis=1)))
+            start = stop
+        if start != self.dim:
+            raise ValueError(f"blocks cover {start} of the GP's {self.dim} inputs")
+        rows = parts[0] * (self._params.signal_var * self._alpha)
+        for part in parts[1:-1]:
+            rows = (rows[:, None, :] * part[None, :, :]).reshape(-1, self.n)
+        out = rows @ parts[-1].T if len(parts) > 1 else rows.sum(axis=1)
+        return out.reshape([len(p) for p in parts])
+
     def mean_grad(self, Xs) -> np.ndarray:
         """d mu(x_i) / d x_i = sum_n alpha_n k(x_i, x_n) (x_n - x_i) / l^2, shape (M, d)."""
         Xs = self._inputs(Xs)

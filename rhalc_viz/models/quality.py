@@ -14,29 +14,29 @@ GRID_POINTS = 20
 
 @functools.lru_cache(maxsize=4)
 def quality_grid(params: CarParams, dt: float = DT, n: int = GRID_POINTS):
-    """(x_p grid (n^3, 4), true dx, true dy; x_a grid (n^2, 2), true dtheta), with a = 0 (docs/modelling.md, "Scenarios")."""
+    """The grid's axes (cos and sin of theta (n, 2), v (n,), alpha (n,)) and the true increments on
+    it, with a = 0 (docs/modelling.md, "Scenarios"): dx and dy over (theta, v, alpha), (n, n, n), and
+    dtheta over (v, alpha), (n, n)."""
     theta = np.linspace(-np.pi, np.pi, n)
     v = np.linspace(0.0, params.v_max, n)
     alpha = np.linspace(params.steer_min, params.steer_max, n)
     T, Vg, A = np.meshgrid(theta, v, alpha, indexing="ij")
-    xp = features_p(T.ravel(), Vg.ravel(), A.ravel())
-    dx, dy, _ = true_increments(xp, dt, params)
+    dx, dy, _ = true_increments(features_p(T.ravel(), Vg.ravel(), A.ravel()), dt, params)
     Vv, Aa = np.meshgrid(v, alpha, indexing="ij")
-    xa_p = features_p(np.zeros(Vv.size), Vv.ravel(), Aa.ravel())
-    _, _, dth = true_increments(xa_p, dt, params)
-    return xp, dx, dy, xa_p[:, 2:], dth
+    _, _, dth = true_increments(features_p(np.zeros(Vv.size), Vv.ravel(), Aa.ravel()), dt, params)
+    return features_p(theta, v, alpha)[:, :2], v, alpha, dx.reshape(T.shape), dy.reshape(T.shape), dth.reshape(Vv.shape)
 
 
 def model_quality(models, params: CarParams = CarParams(), dt: float = DT) -> dict[str, dict[str, float]]:
     """{gp_x | gp_y | gp_theta: {rmse, mae}}; mae is the maximum absolute error, as in the paper."""
-    xp, dx, dy, xa, dth = quality_grid(params, dt)
+    heading, v, alpha, dx, dy, dth = quality_grid(params, dt)
     out = {}
-    for name, gp, X, truth in (
-        ("gp_x", models.gp_x, xp, dx),
-        ("gp_y", models.gp_y, xp, dy),
-        ("gp_theta", models.gp_theta, xa, dth),
+    for name, mean, truth in (
+        ("gp_x", models.gp_x.grid_mean(heading, v, alpha), dx),
+        ("gp_y", models.gp_y.grid_mean(heading, v, alpha), dy),
+        ("gp_theta", models.gp_theta.grid_mean(v, alpha), dth),
     ):
-        err = gp.mean(X) - truth
+        err = mean - truth
         out[name] = {"rmse": float(np.sqrt(np.mean(err**2))), "mae": float(np.max(np.abs(err)))}
     return out
 

@@ -90,6 +90,29 @@ def test_linearize_agrees_with_the_single_queries(rng):
     assert lin.entropy == pytest.approx(gp.entropy(Xs), rel=1e-12)
 
 
+
+@pytest.mark.parametrize("widths", [(4,), (2, 1, 1), (1, 3), (1, 1, 1, 1)])
+def test_grid_mean_is_the_mean_on_the_whole_grid(rng, widths):
+    """The mean on a Cartesian product of blocks of inputs, from one kernel matrix per block, equals
+    `mean` on every point of the product grid, in C order."""
+    gp, _ = _problem(rng, 4, 40, noise_var=1e-2)
+    blocks = [rng.uniform(-2.0, 2.0, (int(rng.integers(2, 6)), w)) for w in widths]
+    grid = np.stack(np.meshgrid(*[np.arange(len(b)) for b in blocks], indexing="ij"), -1).reshape(-1, len(blocks))
+    points = np.hstack([b[grid[:, i]] for i, b in enumerate(blocks)])
+    got = gp.grid_mean(*blocks)
+    assert got.shape == tuple(len(b) for b in blocks)
+    np.testing.assert_allclose(got.ravel(), gp.mean(points), rtol=1e-10, atol=1e-12 * np.abs(gp.y).max())
+
+
+def test_grid_mean_says_which_inputs_are_wrong(rng):
+    gp, _ = _problem(rng, 4, 10)
+    with pytest.raises(ValueError, match="cover 3 of the GP's 4 inputs"):
+        gp.grid_mean(np.zeros((3, 2)), np.zeros(3))
+    with pytest.raises(ValueError, match="inputs 2..4 of 4"):
+        gp.grid_mean(np.zeros((3, 2)), np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="finite"):
+        gp.grid_mean(np.full((3, 4), np.nan))
+
 def test_single_point_gives_m_equals_one(rng):
     gp, Xs = _problem(rng, 4, 20)
     lin = gp.linearize(Xs[0])
