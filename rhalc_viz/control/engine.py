@@ -36,7 +36,7 @@ def kernels():
         return None
 
 
-HELPER_KERNELS = ("evaluate", "track_reference", "half_planes", "pursuit_inputs")
+HELPER_KERNELS = ("evaluate", "track_reference", "half_planes", "pursuit_inputs", "qp_assemble")
 """What a second process compiles while the cache is empty: about half of the work (docs/speed.md,
 "Cold start")."""
 
