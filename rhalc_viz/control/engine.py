@@ -54,10 +54,10 @@ def compile_kernels() -> None:
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
     helper = None
     if cold and cores > 1 and sys.executable:
-        root = str(Path(__file__).resolve().parents[2])  # the folder this package is imported from
-        env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])))
-        code = f"from {__package__}._kernels import compile_kernels; compile_kernels({list(HELPER_KERNELS)!r})"
-        helper = subprocess.Popen([sys.executable, "-c", code], env=env, stdin=subprocess.DEVNULL,
+        root = str(Path(__file__).resolve().parents[2])  # this package's folder, first, whatever the cwd
+        code = (f"import sys; sys.path.insert(0, {root!r}); from {__package__}._kernels import compile_kernels; "
+                f"compile_kernels({list(HELPER_KERNELS)!r})")
+        helper = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.DEVNULL,
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         k.compile_kernels([name for name in k.signatures() if name not in HELPER_KERNELS])
