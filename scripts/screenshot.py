@@ -26,15 +26,24 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=OUT)
     args = parser.parse_args()
     config = SimConfig(scenario="online-al", track=args.track, endless=True, quality_every=10)
-    app = ViewerApp(config, port=0, speed=0).start()
+    app = ViewerApp(config, port=0, speed=0, wait_for_browser=True)  # as `serve`: from the first tab on
+    step = app.sim.step
+
+    def step_and_hold():
+        snap = step()
+        if snap.step >= args.step:
+            app.loop.pause()  # from the loop's own thread: the picture shows exactly this step
+        return snap
+
+    app.sim.step = step_and_hold
+    app.start()
     try:
         with open_page(app.url, width=1280, height=800) as page:
             print(f"panel after {page.first_frame_s:.1f} s")
             deadline = time.monotonic() + args.seconds
             while time.monotonic() < deadline and app.snapshot().step < args.step:
-                time.sleep(0.2)
-                close_notifications(page)
-            app.loop.pause()  # hold still: the picture shows one consistent step
+                time.sleep(0.05)
+            app.loop.pause()  # or at the deadline
             time.sleep(1.5)
             close_notifications(page)
             page.mouse.move(5, 5)

@@ -47,7 +47,11 @@ def open_page(url: str, width: int = 1400, height: int = 900, timeout_s: float =
             browser.close()
 
 
-def close_notifications(page) -> None:
-    """Close viser's toasts (e.g. "Software WebGL rendering detected") before a screenshot."""
+def close_notifications(page, timeout_s: float = 2.0) -> None:
+    """Close viser's toasts (e.g. "Software WebGL rendering detected") before a screenshot, and wait
+    (up to `timeout_s`) until they have slid out of the picture."""
     page.evaluate("""() => document.querySelectorAll('.mantine-Notification-closeButton')
                                    .forEach((b) => b.click())""")
+    with contextlib.suppress(Exception):  # a toast still there after the wait is only cosmetic
+        page.wait_for_function("() => !document.querySelector('.mantine-Notification-root')",
+                               timeout=timeout_s * 1e3)
