@@ -9,10 +9,16 @@ and their numbers without changing anything global: importing this package chang
 from __future__ import annotations
 
 import functools
+import os
 import threading
 from typing import Callable, TypeVar
 
 F = TypeVar("F", bound=Callable)
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the system has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def limit_blas_threads(n: int = 1) -> None:

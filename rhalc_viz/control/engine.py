@@ -12,12 +12,13 @@ from __future__ import annotations
 
 import functools
 import importlib
-import os
 import subprocess
 import sys
 import warnings
 from pathlib import Path
 from typing import Literal
+
+from ..threads import usable_cores
 
 Engine = Literal["compiled", "numpy"]
 
@@ -51,9 +52,8 @@ def compile_kernels() -> None:
         return
     k.compile_kernels(["kkt_ok"])  # the smallest kernel: whether the cache holds this version's kernels
     cold = not k.kkt_ok.stats.cache_hits and not k.evaluate.signatures  # nor compiled here before
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
     helper = None
-    if cold and cores > 1 and sys.executable:
+    if cold and usable_cores() > 1 and sys.executable:
         root = str(Path(__file__).resolve().parents[2])  # this package's folder, first, whatever the cwd
         code = (f"import sys; sys.path.insert(0, {root!r}); from {__package__}._kernels import compile_kernels; "
                 f"compile_kernels({list(HELPER_KERNELS)!r})")

@@ -17,6 +17,7 @@ from rhalc_viz.car import CarParams, features_p, true_increments
 from rhalc_viz.control import Controller, ControllerConfig
 from rhalc_viz.control.engine import KernelLinearization, kernels
 from rhalc_viz.models.dynamics import Dataset, DynamicsModels
+from rhalc_viz.threads import usable_cores
 
 pytestmark = pytest.mark.skipif(kernels() is None, reason="numba cannot be imported here")
 
@@ -210,9 +211,7 @@ def test_the_declared_signatures_are_the_plans_types(models, ucb):
     """`compile_kernels` compiles each kernel for its declared types; plans of every mode after it
     compile nothing more (a type that differed would add a second signature)."""
     from rhalc_viz.control import warm_up
-    from rhalc_viz.control.engine import compile_kernels
 
-    compile_kernels()
     warm_up()
     state = start_state(ucb, 1.0, 0.7)
     for mode in ("rhalc", "tracking", "oed"):
@@ -223,8 +222,7 @@ def test_the_declared_signatures_are_the_plans_types(models, ucb):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2 if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1) < 2,
-                    reason="the second process needs a second core")
+@pytest.mark.skipif(usable_cores() < 2, reason="the second process needs a second core")
 def test_an_empty_cache_is_filled_by_two_processes(tmp_path):
     """With an empty cache, `warm_up` compiles half of the kernels in a second process: this one then
     loads them from the cache (a cache hit, which a compile here would not be) and compiles the rest."""

@@ -21,7 +21,7 @@ from importlib import metadata
 from pathlib import Path
 
 from ...files import write_json
-from ...threads import limit_blas_threads
+from ...threads import limit_blas_threads, usable_cores
 from .ipopt import IPOPT_OPTIONS, casadi_available
 from .problems import H_CAPTURE, RUN_ROWS, capture_problems
 from .report import TARGETS, evaluate_target, format_growth, format_table, format_target, growth_fits
@@ -49,7 +49,7 @@ def bench(out: Path, quick: bool = False, settings: BenchSettings | None = None)
              if p.get("user_api") == "blas"]
     settings = settings or (BenchSettings.quick_settings() if quick else BenchSettings())
     have_casadi = casadi_available()
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    cores = usable_cores()
     machine = dict(platform=platform.platform(), python=platform.python_version(), cpu_count=os.cpu_count(),
                    cpus_available=cores, load_average_start=_load())
     print("bench: SCP solvers " + ", ".join(s.name for s in SCP_SOLVERS)
