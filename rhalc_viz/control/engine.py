@@ -48,7 +48,7 @@ def compile_kernels() -> None:
     core a second Python process compiles `HELPER_KERNELS` into the cache meanwhile, and this one then
     loads them. The machine code is the same whichever process compiled it."""
     k = kernels()
-    if k is None:
+    if k is None or not hasattr(k.kkt_ok, "compile"):  # no numba, or its JIT disabled (NUMBA_DISABLE_JIT)
         return
     k.compile_kernels(["kkt_ok"])  # the smallest kernel: whether the cache holds this version's kernels
     cold = not k.kkt_ok.stats.cache_hits and not k.evaluate.signatures  # nor compiled here before

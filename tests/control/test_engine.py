@@ -221,6 +221,15 @@ def test_the_declared_signatures_are_the_plans_types(models, ucb):
         assert getattr(k, name).signatures == [signature], name
 
 
+def test_with_numbas_jit_disabled_there_is_nothing_to_compile():
+    """Under NUMBA_DISABLE_JIT (debugging the kernels as Python) the kernels are plain functions:
+    `compile_kernels` leaves them be."""
+    code = "from rhalc_viz.control.engine import compile_kernels; compile_kernels()"
+    out = subprocess.run([sys.executable, "-c", code], env=dict(os.environ, NUMBA_DISABLE_JIT="1"),
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(usable_cores() < 2, reason="the second process needs a second core")
 def test_an_empty_cache_is_filled_by_two_processes(tmp_path):
