@@ -31,11 +31,10 @@ from typing import NamedTuple
 import numpy as np
 
 from ..car import ACCEL, STEER, THETA, V, X, Y, CarParams, feature_speed
-from ..models.dynamics import GP_NAMES, DynamicsModels, random_dataset
-from ..models.gp import GPParams
+from ..models.dynamics import DynamicsModels
 from ..models.stack import StackLinearization
 from ..threads import one_blas_thread
-from ..track import HalfPlanes, Segment, Track
+from ..track import HalfPlanes
 from .config import Backend, ControllerConfig, Plan, SCPParams
 from .curvature import psd_factor
 from .dense_qp import DenseQP
@@ -693,15 +692,12 @@ def rejected_radius(rho: float, du: np.ndarray, T: np.ndarray, p: SCPParams) -> 
 
 def warm_up(notify=None, after: float = 1.0) -> float:
     """Compile the kernels, or load them from numba's cache (`engine.compile_kernels`, on two cores
-    where the cache is empty), then make one small OED plan and one RHALC plan on a circle, whose
-    types are every mode's, objective's and track's, so that nothing compiles later.
-    `notify(message)` is called once if this takes longer than `after` seconds, which only a compile
-    does (a cached load takes well under a second). Returns the seconds taken; 0 where numba cannot
-    be imported."""
+    where the cache is empty), for the types every mode, objective and track passes, so that nothing
+    compiles later. `notify(message)` is called once if this takes longer than `after` seconds, which
+    only a compile does (a cached load takes well under a second). Returns the seconds taken; 0 where
+    numba cannot be imported."""
     if kernels() is None:
         return 0.0
-    params = {name: GPParams.default(2 if name == "gp_theta" else 4) for name in GP_NAMES}
-    models = DynamicsModels.with_params(random_dataset(np.random.default_rng(0), 8), params)
     timer = threading.Timer(after, notify, ("compiling the controller, first run only (about 20 s)",)) if notify else None
     t0 = time.perf_counter()
     if timer is not None:
@@ -709,9 +705,6 @@ def warm_up(notify=None, after: float = 1.0) -> float:
         timer.start()
     try:
         compile_kernels()
-        Controller().plan(np.array([0.0, 0.0, 0.0, 0.5]), models, ControllerConfig(mode="oed"))
-        circle = Track.from_segments([Segment(4 * math.pi, 2.0)], 0.5)
-        Controller().plan(np.array([0.0, 0.0, 0.0, 0.5]), models, ControllerConfig(), track=circle, s_hint=0.0)
     finally:
         if timer is not None:
             timer.cancel()

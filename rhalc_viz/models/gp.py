@@ -265,8 +265,7 @@ class GP:
             if b.ndim != 2 or stop > self.dim or not np.isfinite(b).all():
                 raise ValueError(f"blocks must be finite (n_b, d_b) arrays of the next inputs, got shape "
                                  f"{np.shape(b)} for inputs {start}..{stop - 1} of {self.dim}")
-            Z, Zn = b * self._inv_l[start:stop], self._Z[:, start:stop]
-            parts.append(np.exp(Z @ Zn.T - 0.5 * (Z**2).sum(axis=1)[:, None] - 0.5 * (Zn**2).sum(axis=1)))
+            parts.append(se_kernel(sq_dist(b * self._inv_l[start:stop], self._Z[:, start:stop]), 1.0))
             start = stop
         if start != self.dim:
             raise ValueError(f"blocks cover {start} of the GP's {self.dim} inputs")

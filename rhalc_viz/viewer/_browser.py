@@ -50,8 +50,10 @@ def open_page(url: str, width: int = 1400, height: int = 900, timeout_s: float =
 def close_notifications(page, timeout_s: float = 2.0) -> None:
     """Close viser's toasts (e.g. "Software WebGL rendering detected") before a screenshot, and wait
     (up to `timeout_s`) until they have slid out of the picture."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
     page.evaluate("""() => document.querySelectorAll('.mantine-Notification-closeButton')
                                    .forEach((b) => b.click())""")
-    with contextlib.suppress(Exception):  # a toast still there after the wait is only cosmetic
+    with contextlib.suppress(PlaywrightTimeout):  # a toast still there after the wait is only cosmetic
         page.wait_for_function("() => !document.querySelector('.mantine-Notification-root')",
                                timeout=timeout_s * 1e3)
