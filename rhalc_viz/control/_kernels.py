@@ -77,10 +77,11 @@ def _spd_inverse(L):
 
 
 @_jit
-def _gp_query(Xs, inv_l, Zt, c, LinvT, alpha, sf2, noise):
+def _gp_query(Xs, inv_l, Zt, c, LinvT, alpha, sf2, noise, K_last, mean_last):
     """Every GP's posterior at X* (M, d) (`GPStack.linearize`): K(X*, X), V^T = K(X*, X) L^-T,
     K(X*, X*), the latent covariance and its diagonal, the means, the Cholesky factor of
-    A = cov + sn2 I and log det A; and whether every A was numerically positive definite."""
+    A = cov + sn2 I and log det A; and whether every A was numerically positive definite. The last
+    GP's K(X*, X) and means are given (`evaluate` computes them first)."""
     G, d, N = Zt.shape
     M = Xs.shape[0]
     Ksx = np.empty((G, M, N))
@@ -98,18 +99,23 @@ def _gp_query(Xs, inv_l, Zt, c, LinvT, alpha, sf2, noise):
         for m in range(M):
             for k in range(d):
                 Zs[m, k] = Xs[m, k] * inv_l[g, k]
-        for m in range(M):
-            zz = 0.0
-            for k in range(d):
-                zz += Zs[m, k] * Zs[m, k]
-            mu = 0.0
-            for n in range(N):
-                s = 0.0
+        if g == G - 1:
+            K = K_last
+            for m in range(M):
+                mean[g, m] = mean_last[m]
+        else:
+            for m in range(M):
+                zz = 0.0
                 for k in range(d):
-                    s += Zs[m, k] * Zt[g, k, n]
-                K[m, n] = math.exp(s - 0.5 * zz + c[g, n])
-                mu += K[m, n] * alpha[g, n]
-            mean[g, m] = mu
+                    zz += Zs[m, k] * Zs[m, k]
+                mu = 0.0
+                for n in range(N):
+                    s = 0.0
+                    for k in range(d):
+                        s += Zs[m, k] * Zt[g, k, n]
+                    K[m, n] = math.exp(s - 0.5 * zz + c[g, n])
+                    mu += K[m, n] * alpha[g, n]
+                mean[g, m] = mu
         V = np.dot(K, LinvT[g])
         VV = np.dot(V, V.T)
         A = np.empty((M, M))
@@ -220,9 +226,12 @@ def evaluate(U, state, dt, mid_speed, X, inv_l, Zt, c, LinvT, alpha, sf2, noise,
     for k in range(H):
         Xs[k, 2] = v[k] + 0.5 * dt * U[k, 0] if mid_speed else v[k]
         Xs[k, 3] = U[k, 1]
-    # GP_theta's means first (it ignores the cos/sin columns): its headings are the others' inputs.
+    # GP_theta's kernel row and means first (it ignores the cos/sin columns, where its inverse length
+    # scales are 0, so these are the numbers _gp_query would compute): its headings are the others' inputs.
     theta = np.empty(H + 1)
     theta[0] = state[2]
+    K_theta = np.empty((H, N))
+    mu_theta = np.empty(H)
     for k in range(H):
         zz = 0.0
         for j in range(2, d):
@@ -232,10 +241,13 @@ def evaluate(U, state, dt, mid_speed, X, inv_l, Zt, c, LinvT, alpha, sf2, noise,
             s = 0.0
             for j in range(2, d):
                 s += Xs[k, j] * inv_l[2, j] * Zt[2, j, n]
-            mu += math.exp(s - 0.5 * zz + c[2, n]) * alpha[2, n]
+            K_theta[k, n] = math.exp(s - 0.5 * zz + c[2, n])
+            mu += K_theta[k, n] * alpha[2, n]
+        mu_theta[k] = mu
         theta[k + 1] = theta[k] + mu
         Xs[k, 0], Xs[k, 1] = math.cos(theta[k]), math.sin(theta[k])
-    Ksx, Vt, Kss, cov, LA, var, mean, logdet, ok = _gp_query(Xs, inv_l, Zt, c, LinvT, alpha, sf2, noise)
+    Ksx, Vt, Kss, cov, LA, var, mean, logdet, ok = _gp_query(Xs, inv_l, Zt, c, LinvT, alpha, sf2, noise,
+                                                             K_theta, mu_theta)
     pos = np.empty((H + 1, 2))
     pos[0, 0], pos[0, 1] = state[0], state[1]
     for k in range(H):

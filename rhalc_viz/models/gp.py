@@ -69,8 +69,9 @@ class Posterior:
 class GP:
     """Immutable: a GP conditioned on data with fixed hyperparameters.
 
-    Stores L = chol(K + (sn2 + jitter) I), L^-1 and alpha = K^-1 y (RW2006 Alg. 2.1, lines 2-3);
-    never K^-1 itself. Query inputs may be (M, d) or a single point (d,).
+    Stores L^-1 and alpha = K^-1 y, L = chol(K + (sn2 + jitter) I) (RW2006 Alg. 2.1, lines 2-3), and
+    of L itself only its diagonal (for log det K; nothing else reads L, and a block update of L^-1 needs
+    only L^-1); never K^-1 itself. Query inputs may be (M, d) or a single point (d,).
     """
 
     def __init__(self, X, y, params: GPParams):
@@ -80,14 +81,14 @@ class GP:
         Z = X / params.length_scales
         K = se_kernel(sq_dist(Z, Z), params.signal_var)
         L, jitter = _jittered_cholesky(K, params.noise_var, params.signal_var)
-        self._setup(X, y, params, L, _tril_inv(L), jitter)
+        self._setup(X, y, params, L.diagonal().copy(), _tril_inv(L), jitter)
 
-    def _setup(self, X, y, params, L, Linv, jitter) -> None:
+    def _setup(self, X, y, params, L_diag, Linv, jitter) -> None:
         self._X, self._y, self._params, self._jitter = X, y, params, float(jitter)
-        self._L, self._Linv = L, Linv
+        self._L_diag, self._Linv = L_diag, Linv
         beta = Linv @ y
         self._alpha = Linv.T @ beta  # RW2006 Alg. 2.1 line 3
-        half_log_det = float(np.log(L.diagonal()).sum())
+        half_log_det = float(np.log(L_diag).sum())
         self._lml = -0.5 * float(beta @ beta) - half_log_det - 0.5 * X.shape[0] * _LOG_2PI  # Alg. 2.1 line 7
         self._inv_l = 1.0 / params.length_scales
         self._inv_l2 = self._inv_l**2
@@ -96,15 +97,15 @@ class GP:
         # k(x*, x_n) = exp(z* . z_n - |z*|^2/2 + c_n),  c_n = log sf2 - |z_n|^2/2
         self._c = np.log(params.signal_var) - 0.5 * np.einsum("nc,nc->n", self._Z, self._Z)
         self._X_l2 = X * self._inv_l2
-        for a in (L, Linv, self._alpha):
+        for a in (L_diag, Linv, self._alpha):
             a.setflags(write=False)
         self.posterior = Posterior(self._inv_l, self._Zt, self._X_l2, self._c, Linv, self._alpha)
         """The arrays a query of this GP reads (a `GPStack` stacks them)."""
 
     @classmethod
-    def _from_factor(cls, X, y, params, L, Linv, jitter) -> GP:
+    def _from_factor(cls, X, y, params, L_diag, Linv, jitter) -> GP:
         gp = cls.__new__(cls)
-        gp._setup(X, y, params, L, Linv, jitter)
+        gp._setup(X, y, params, L_diag, Linv, jitter)
         return gp
 
     # -- properties
@@ -171,8 +172,9 @@ class GP:
     def condition_on(self, X_new, y_new) -> GP:
         """The same GP with (X_new, y_new) appended, by a block Cholesky update (O(N^2 m)).
 
-        [[L, 0], [S^T, L22]] with S = L^-1 K12 and L22 = chol(K22 - S^T S); falls back to a full
-        factorisation (possibly with a larger jitter) if the Schur complement is not numerically PD.
+        The factor is [[L, 0], [S^T, L22]] with S = L^-1 K12 and L22 = chol(K22 - S^T S), so its inverse
+        is [[L^-1, 0], [-L22^-1 S^T L^-1, L22^-1]]; falls back to a full factorisation (possibly with a
+        larger jitter) if the Schur complement is not numerically PD.
         """
         Xn, yn = _check_data(X_new, y_new, self.dim)
         X_all = np.concatenate([self._X, Xn])
@@ -194,14 +196,12 @@ class GP:
         except np.linalg.LinAlgError:
             return GP(X_all, y_all, p)
         L22inv = _tril_inv(L22)
-        L = np.zeros((n + m, n + m))
-        L[:n, :n], L[n:, :n], L[n:, n:] = self._L, S.T, L22
         Linv = np.zeros((n + m, n + m))
         Linv[:n, :n], Linv[n:, n:] = self._Linv, L22inv
         Linv[n:, :n] = -L22inv @ (S.T @ self._Linv)
         for a in (X_all, y_all):
             a.setflags(write=False)
-        return GP._from_factor(X_all, y_all, p, L, Linv, self._jitter)
+        return GP._from_factor(X_all, y_all, p, np.concatenate([self._L_diag, L22.diagonal()]), Linv, self._jitter)
 
     def with_params(self, params: GPParams) -> GP:
         """The same data conditioned under other hyperparameters (a full refactorisation)."""
@@ -216,7 +216,7 @@ class GP:
         p = self._params
         params = GPParams(p.length_scales, c * p.signal_var, c * p.noise_var)
         root = np.sqrt(c)
-        return GP._from_factor(self._X, self._y, params, self._L * root, self._Linv / root, c * self._jitter)
+        return GP._from_factor(self._X, self._y, params, self._L_diag * root, self._Linv / root, c * self._jitter)
 
     # -- queries
 
