@@ -23,10 +23,13 @@ def std_grid(gp, n: int = 48) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 class Picture:
     """An (H, W, 3) uint8 picture of std(dtheta) over (v, alpha) with the training inputs on it.
 
-    The figure is built once and redrawn with each model's numbers (`draw`): building its axes,
-    ticks and labels afresh was half of a 110 ms picture, drawn on the render thread under the GIL,
-    which the simulation thread waits for meanwhile. Drawn with matplotlib's Agg canvas directly (no
-    pyplot), so it is safe off the main thread.
+    The figure is built once and redrawn with each model's numbers (`draw`), by blitting: the axes,
+    ticks, labels and title are drawn once into a background, and each picture restores it and draws
+    only the artists that change (`animated`: the std image, the data, the frame over them, the legend
+    and the colour bar, whose ticks follow the image's range). A full redraw of the figure was 66 ms,
+    two thirds of it the tick labels' text, on the render thread under the GIL that the simulation
+    thread then waits for. Drawn with matplotlib's Agg canvas directly (no pyplot), so it is safe off
+    the main thread.
     """
 
     def __init__(self, width_px: int = 420, height_px: int = 300) -> None:
@@ -54,6 +57,12 @@ class Picture:
         ax.set_ylabel("steering alpha (deg)", fontsize=8)
         ax.tick_params(labelsize=7)
         self.ax = ax
+        self.animated = (self.mesh, self.initial, self.collected, *ax.spines.values(), self.legend, self.cax)
+        """What each picture draws over the background, in the order a full draw of the figure puts them."""
+        for artist in self.animated:
+            artist.set_animated(True)
+        self._background = None
+        self._background_key = None
 
     def draw(self, gp, data_xa: np.ndarray, collected: np.ndarray) -> np.ndarray:
         """The picture of `gp` (None: no model yet) with the training inputs `data_xa` (N, 2)."""
@@ -61,15 +70,22 @@ class Picture:
             std = std_grid(gp)[2]
             self.mesh.set_data(std)
             self.mesh.set_clim(std.min(), std.max())
-        self.mesh.set_visible(gp is not None)
-        self.cax.set_visible(gp is not None)
-        self.ax.set_title("GP_theta predictive std (rad)" if gp is not None else "GP_theta: no model yet", fontsize=9)
         xa = np.asarray(data_xa, dtype=float).reshape(-1, 2)
         col = np.asarray(collected, dtype=bool).reshape(-1)
         self.initial.set_offsets(np.column_stack([xa[~col, 0], np.degrees(xa[~col, 1])]))
         self.collected.set_offsets(np.column_stack([xa[col, 0], np.degrees(xa[col, 1])]))
-        self.legend.set_visible(len(xa) > 0)
-        self.canvas.draw()
+        for artist, visible in ((self.mesh, gp is not None), (self.cax, gp is not None), (self.legend, len(xa) > 0)):
+            artist.set_visible(visible)
+        if self._background_key != (gp is not None):  # the title: a new background
+            self._background_key = gp is not None
+            self.ax.set_title("GP_theta predictive std (rad)" if gp is not None else "GP_theta: no model yet",
+                              fontsize=9)
+            self.canvas.draw()  # everything but `animated`
+            self._background = self.canvas.copy_from_bbox(self.fig.bbox)
+        self.canvas.restore_region(self._background)
+        for artist in self.animated:
+            if artist.get_visible():
+                self.fig.draw_artist(artist)
         return np.asarray(self.canvas.buffer_rgba())[:, :, :3].copy()
 
 

@@ -462,3 +462,26 @@ def test_an_uploaded_track_is_read_as_the_cli_reads_it(tmp_path, capsys):
     ucb = Path(__file__).resolve().parents[2] / "tracks" / "ucb.toml"
     path = save_uploaded_track("../my ucb.toml", ucb.read_bytes(), uploads)
     assert path.parent.parent == uploads and path.name == "my_ucb.toml"
+
+
+def test_the_model_picture_is_a_full_draw_of_its_figure():
+    """Each picture restores the drawn background and draws only what changes over it (`Picture`):
+    the pixels are those of drawing the whole figure, and nothing of an earlier picture (another
+    model, fewer points, no model yet) is left in them."""
+    from rhalc_viz.models.dynamics import DynamicsModels, random_dataset
+    from rhalc_viz.viewer._heatmap import Picture
+
+    rng = np.random.default_rng(3)
+    small, large = (DynamicsModels.fit(random_dataset(rng, n, noise_std=0.01), restarts=0) for n in (40, 90))
+    pic = Picture()
+    pic.draw(None, np.zeros((0, 2)), np.zeros(0, dtype=bool))
+    first = pic.draw(small.gp_theta, small.gp_theta.X, np.arange(40) >= 20)
+    pic.draw(large.gp_theta, large.gp_theta.X, np.arange(90) >= 30)
+    again = pic.draw(small.gp_theta, small.gp_theta.X, np.arange(40) >= 20)
+    for artist in pic.animated:
+        artist.set_animated(False)
+    pic.canvas.draw()
+    full = np.asarray(pic.canvas.buffer_rgba())[:, :, :3]
+    assert np.array_equal(again, full)
+    assert np.array_equal(first, again)
+    assert len({tuple(c) for c in full.reshape(-1, 3)}) > 100  # the std image, not a blank picture
