@@ -90,7 +90,6 @@ def test_linearize_agrees_with_the_single_queries(rng):
     assert lin.entropy == pytest.approx(gp.entropy(Xs), rel=1e-12)
 
 
-
 @pytest.mark.parametrize("widths", [(4,), (2, 1, 1), (1, 3), (1, 1, 1, 1)])
 def test_grid_mean_is_the_mean_on_the_whole_grid(rng, widths):
     """The mean on a Cartesian product of blocks of inputs, from one kernel matrix per block, equals
@@ -112,6 +111,7 @@ def test_grid_mean_says_which_inputs_are_wrong(rng):
         gp.grid_mean(np.zeros((3, 2)), np.zeros((3, 3)))
     with pytest.raises(ValueError, match="finite"):
         gp.grid_mean(np.full((3, 4), np.nan))
+
 
 def test_single_point_gives_m_equals_one(rng):
     gp, Xs = _problem(rng, 4, 20)
