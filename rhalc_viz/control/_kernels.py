@@ -77,7 +77,60 @@ def _spd_inverse(L):
 
 
 @_jit
-def _gp_query(Xs, inv_l, Zt, c, LinvT, alpha, sf2, noise, K_last, mean_last):
+def _transpose(A):
+    """A^T, C-contiguous."""
+    m, n = A.shape
+    out = np.empty((n, m))
+    for i in range(m):
+        for j in range(n):
+            out[j, i] = A[i, j]
+    return out
+
+
+@_jit
+def _times_upper(A, panels, width):
+    """A L^-T (m, N) from one GP's `KernelArrays.LinvT_panels`: block column j0..j1 of the product
+    is A's columns 0..j1 times L^-T's rows 0..j1 there (one block of width N: the full product)."""
+    m, N = A.shape
+    if width >= N:
+        return np.dot(A, panels[:N * N].reshape((N, N)))
+    AT = _transpose(A)
+    out = np.empty((m, N))
+    off = 0
+    for j0 in range(0, N, width):
+        j1 = min(j0 + width, N)
+        w = j1 - j0
+        block = np.dot(AT[:j1].T, panels[off:off + j1 * w].reshape((j1, w)))
+        for i in range(m):
+            for j in range(w):
+                out[i, j0 + j] = block[i, j]
+        off += j1 * w
+    return out
+
+
+@_jit
+def _times_lower(A, panels, width):
+    """A L^-1 (m, N) from one GP's `KernelArrays.Linv_panels` (block column j0..j1: A's columns
+    j0..N times L^-1's rows j0..N there; see `_times_upper`)."""
+    m, N = A.shape
+    if width >= N:
+        return np.dot(A, panels[:N * N].reshape((N, N)))
+    AT = _transpose(A)
+    out = np.empty((m, N))
+    off = 0
+    for j0 in range(0, N, width):
+        j1 = min(j0 + width, N)
+        w = j1 - j0
+        block = np.dot(AT[j0:].T, panels[off:off + (N - j0) * w].reshape((N - j0, w)))
+        for i in range(m):
+            for j in range(w):
+                out[i, j0 + j] = block[i, j]
+        off += (N - j0) * w
+    return out
+
+
+@_jit
+def _gp_query(Xs, inv_l, Zt, c, LinvT_panels, width, alpha, sf2, noise, K_last, mean_last):
     """Every GP's posterior at X* (M, d) (`GPStack.linearize`): K(X*, X), V^T = K(X*, X) L^-T,
     K(X*, X*), the latent covariance and its diagonal, the means, the Cholesky factor of
     A = cov + sn2 I and log det A; and whether every A was numerically positive definite. The last
@@ -116,7 +169,7 @@ def _gp_query(Xs, inv_l, Zt, c, LinvT, alpha, sf2, noise, K_last, mean_last):
                     K[m, n] = math.exp(s - 0.5 * zz + c[g, n])
                     mu += K[m, n] * alpha[g, n]
                 mean[g, m] = mu
-        V = np.dot(K, LinvT[g])
+        V = _times_upper(K, LinvT_panels[g], width)
         VV = np.dot(V, V.T)
         A = np.empty((M, M))
         for i in range(M):
@@ -210,7 +263,7 @@ def _normal_std(theta, mean_grad, cov, normal):
 
 
 @_jit
-def evaluate(U, state, dt, mid_speed, X, inv_l, Zt, c, LinvT, alpha, sf2, noise, il2,
+def evaluate(U, state, dt, mid_speed, X, inv_l, Zt, c, LinvT_panels, width, alpha, sf2, noise, il2,
              objective, info_weight, tracking, q_weight, r_weight, reference,
              rows, Mv, Mp, e, normal, kappa, cap, penalty):
     """The GP-mean rollout of the inputs U (H, 2) from `state` and everything a `Rollout` holds
@@ -246,7 +299,7 @@ def evaluate(U, state, dt, mid_speed, X, inv_l, Zt, c, LinvT, alpha, sf2, noise,
         mu_theta[k] = mu
         theta[k + 1] = theta[k] + mu
         Xs[k, 0], Xs[k, 1] = math.cos(theta[k]), math.sin(theta[k])
-    Ksx, Vt, Kss, cov, LA, var, mean, logdet, ok = _gp_query(Xs, inv_l, Zt, c, LinvT, alpha, sf2, noise,
+    Ksx, Vt, Kss, cov, LA, var, mean, logdet, ok = _gp_query(Xs, inv_l, Zt, c, LinvT_panels, width, alpha, sf2, noise,
                                                              K_theta, mu_theta)
     pos = np.empty((H + 1, 2))
     pos[0, 0], pos[0, 1] = state[0], state[1]
@@ -297,7 +350,7 @@ def evaluate(U, state, dt, mid_speed, X, inv_l, Zt, c, LinvT, alpha, sf2, noise,
 
 
 @_jit
-def _second_derivatives(Xs, K, X, il2, LinvT):
+def _second_derivatives(Xs, K, X, il2, LinvT_panels, width):
     """One GP's pieces of the input Hessians (`GPStack._second_derivatives`): Rt[i, c, n] =
     (x_ic - X_nc) / l_c^2 and DKD = D K^-1 D^T as (M d, M d), D = -K(X*, X) o Rt. The columns a GP
     does not see (1 / l^2 = 0) have D = 0 and are left out of the product."""
@@ -319,7 +372,7 @@ def _second_derivatives(Xs, K, X, il2, LinvT):
         for a in range(nc):
             for n in range(N):
                 D[i * nc + a, n] = -K[i, n] * Rt[i, cols[a], n]
-    E = np.dot(D, LinvT)
+    E = _times_upper(D, LinvT_panels, width)
     EE = np.dot(E, E.T)
     DKD = np.zeros((M * d, M * d))
     for p in range(M * nc):
@@ -347,11 +400,11 @@ def _weighted_d2k(w, K, Rt, il2):
 
 
 @_jit
-def _add_entropy_hessian(Xs, K, Kss, Wt, B, X, il2, LinvT, out):
+def _add_entropy_hessian(Xs, K, Kss, Wt, B, X, il2, LinvT_panels, width, out):
     """out += d^2 log det(Sigma(X*) + sn2 I) / dX*^2 of one GP as (M d, M d) (`GPStack.entropy_hessian`)."""
     M, N = K.shape
     d = Xs.shape[1]
-    Rt, DKD = _second_derivatives(Xs, K, X, il2, LinvT)
+    Rt, DKD = _second_derivatives(Xs, K, X, il2, LinvT_panels, width)
     Rs = np.empty((M, M, d))
     for i in range(M):
         for j in range(M):
@@ -398,10 +451,10 @@ def _add_entropy_hessian(Xs, K, Kss, Wt, B, X, il2, LinvT, out):
 
 
 @_jit
-def _var_hessian(Xs, K, Wt, X, il2, LinvT):
+def _var_hessian(Xs, K, Wt, X, il2, LinvT_panels, width):
     """d^2 Sigma_ii / dx_i^2 of one GP, shape (M, d, d) (`GPStack.var_hessian`)."""
     M, d = Xs.shape
-    Rt, DKD = _second_derivatives(Xs, K, X, il2, LinvT)
+    Rt, DKD = _second_derivatives(Xs, K, X, il2, LinvT_panels, width)
     out = _weighted_d2k(Wt, K, Rt, il2)
     for i in range(M):
         for k in range(d):
@@ -412,7 +465,7 @@ def _var_hessian(Xs, K, Wt, X, il2, LinvT):
 
 @_jit
 def linear_model(U, theta, pos, Xs, Ksx, Vt, Kss, LA, var, mean_grad, weights, std, violation,
-                 X, Linv, LinvT, il2, noise, Dv, Dal, Dvf, objective, info_weight, curvature,
+                 X, Linv_panels, LinvT_panels, width, il2, noise, Dv, Dal, Dvf, objective, info_weight, curvature,
                  tracking, sq, sr, reference, Mv, Mp, kappa, cap):
     """The QP data at a rollout that do not depend on rho (`Controller._linear_model`, with the
     curvature rows of `Controller._curvature_rows` appended to W): W, w0, c, T, G and h."""
@@ -469,7 +522,7 @@ def linear_model(U, theta, pos, Xs, Ksx, Vt, Kss, LA, var, mean_grad, weights, s
     Wt = np.empty((G_, M, N))
     B = np.empty((G_, M, M))
     for g in range(G_):
-        Wg = np.dot(Vt[g], Linv[g])
+        Wg = _times_lower(Vt[g], Linv_panels[g], width)
         Bg = _spd_inverse(LA[g])
         for i in range(M):
             for n in range(N):
@@ -553,9 +606,9 @@ def linear_model(U, theta, pos, Xs, Ksx, Vt, Kss, LA, var, mean_grad, weights, s
     Hx = np.zeros((M * d, M * d))
     for g in range(G_):
         if objective == LOGDET:
-            _add_entropy_hessian(Xs, Ksx[g], Kss[g], Wt[g], B[g], X, il2[g], LinvT[g], Hx)
+            _add_entropy_hessian(Xs, Ksx[g], Kss[g], Wt[g], B[g], X, il2[g], LinvT_panels[g], width, Hx)
         else:
-            vh = _var_hessian(Xs, Ksx[g], Wt[g], X, il2[g], LinvT[g])
+            vh = _var_hessian(Xs, Ksx[g], Wt[g], X, il2[g], LinvT_panels[g], width)
             for i in range(M):
                 den = var[g, i] + noise[g] if objective == MARGINAL else 1.0
                 for a_ in range(d):
@@ -819,9 +872,9 @@ def signatures() -> dict:
 
     track = numba.typeof(Track.from_segments([Segment(2 * math.pi, 1.0)], 0.5).kernel_arrays)
     return {
-        "evaluate": (_A2, _A1, _F, _B, _R2, _A2, _A3, _A2, _A3, _A2, _A1, _A1, _A2, _I, _F, _B, _A1, _A1, _A2,
+        "evaluate": (_A2, _A1, _F, _B, _R2, _A2, _A3, _A2, _A2, _I, _A2, _A1, _A1, _A2, _I, _F, _B, _A1, _A1, _A2,
                      _B, _A2, _A2, _A1, _A2, _A1, _A1, _F),
-        "linear_model": (_A2, _A1, _A2, _A2, _A3, _A3, _A3, _A3, _A2, _A3, _A3, _A1, _A1, _R2, _A3, _A3, _A2,
+        "linear_model": (_A2, _A1, _A2, _A2, _A3, _A3, _A3, _A3, _A2, _A3, _A3, _A1, _A1, _R2, _A2, _A2, _I, _A2,
                          _A1, _R2, _R2, _R2, _I, _F, _B, _B, _R1, _R1, _A2, _A2, _A2, _A1, _A1),
         "qp_assemble": (_A2, _A1, _A1, _A1, _A1, _A2, _F, _A2, _A1, _A2, _A1, _A1),
         "kkt_ok": (_A2, _A1, _A2, _A1, _A1, _A1, _A1, _I, _F, _F, _F),

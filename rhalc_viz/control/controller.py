@@ -355,8 +355,8 @@ class Controller:
         t0 = time.perf_counter()
         (v, theta, Xs, pos, Ksx, Vt, Kss, cov, LA, var, mean, logdet, ok, mean_grad, info, cost, violation,
          merit, weights, std, tightening) = k.evaluate(
-            U, problem.state, config.dt, models.input_set == "mid-speed", a.X, a.inv_l, a.Zt, a.c, a.LinvT,
-            a.alpha, a.sf2, a.noise_var, a.il2, problem.term.kernel_code, config.info_weight,
+            U, problem.state, config.dt, models.input_set == "mid-speed", a.X, a.inv_l, a.Zt, a.c, a.LinvT_panels,
+            a.panel_width, a.alpha, a.sf2, a.noise_var, a.il2, problem.term.kernel_code, config.info_weight,
             config.mode != "oed", _weights(config.q_weight), _weights(config.r_weight),
             np.ascontiguousarray(reference, dtype=float), has_rows, Mv, Mp, e, normal, kappa, cap,
             config.scp.penalty)
@@ -391,7 +391,7 @@ class Controller:
         t0 = time.perf_counter()
         W, w0, c, T, G, h = problem.compiled.linear_model(
             rollout.U, rollout.theta, rollout.pos, lin.Xs, lin.Ksx, lin.Vt, lin.Kss, lin.LA, lin.var,
-            lin.mean_grad, weights, std, rollout.violation, a.X, a.Linv, a.LinvT, a.il2, a.noise_var, Dv, Dal,
+            lin.mean_grad, weights, std, rollout.violation, a.X, a.Linv_panels, a.LinvT_panels, a.panel_width, a.il2, a.noise_var, Dv, Dal,
             Dvf, problem.term.kernel_code, config.info_weight, curved, tracking, sq, sr,
             np.ascontiguousarray(reference, dtype=float), rows.Mv, rows.Mp, kappa, cap)
         problem.timer["gp"] += time.perf_counter() - t0

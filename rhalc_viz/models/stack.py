@@ -25,9 +25,31 @@ from .hyper import _logdet_and_inverse
 __all__ = ["GPStack", "KernelArrays", "Linearization", "StackLinearization"]
 
 
+PANEL_WIDTH = 32
+"""Columns per block of the factors' panels (`KernelArrays.Linv_panels`)."""
+PANELS_FROM = 160
+"""Rows from which the factors are cut into panels; below, one block holds the whole matrix (the
+panels' extra products cost more than the zeros they skip, docs/speed.md)."""
+
+
+def triangular_panels(Linv: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """The nonzero blocks of a lower-triangular L^-1 (N, N) and of L^-T, block column by block
+    column (columns j0..j1, `width` wide): L^-1's rows j0..N and L^-T's rows 0..j1, each block
+    C-contiguous, one after another in a flat array (`KernelArrays.Linv_panels`)."""
+    N = Linv.shape[0]
+    lower, upper = [], []
+    for j0 in range(0, N, width):
+        j1 = min(j0 + width, N)
+        lower.append(Linv[j0:, j0:j1].ravel())
+        upper.append(Linv[j0:j1, :j1].T.ravel())
+    return np.concatenate(lower or [np.zeros(0)]), np.concatenate(upper or [np.zeros(0)])
+
+
 class KernelArrays(NamedTuple):
     """A stack's arrays, C-contiguous float64 with the GP axis first, for compiled code
-    (`GPStack.kernel_arrays`): k(x*, x_n) = exp(z* . z_n - |z*|^2 / 2 + c_n), z = x / l."""
+    (`GPStack.kernel_arrays`): k(x*, x_n) = exp(z* . z_n - |z*|^2 / 2 + c_n), z = x / l. The
+    triangular factors come as their nonzero blocks (`triangular_panels`), so that a product with
+    one skips the zeros: about half the multiplications of a product with the square matrix."""
 
     X: np.ndarray
     """(N, d) the common inputs."""
@@ -37,10 +59,10 @@ class KernelArrays(NamedTuple):
     """(G, d, N) the inputs over the length scales, transposed."""
     c: np.ndarray
     """(G, N) log sf2 - |z_n|^2 / 2."""
-    Linv: np.ndarray
-    """(G, N, N) L^-1, L = chol(K + sn2 I)."""
-    LinvT: np.ndarray
-    """(G, N, N) L^-T."""
+    Linv_panels: np.ndarray
+    """(G, P) L^-1's block columns below the diagonal, L = chol(K + sn2 I) (`triangular_panels`)."""
+    LinvT_panels: np.ndarray
+    """(G, P) L^-T's block columns above the diagonal (`triangular_panels`)."""
     alpha: np.ndarray
     """(G, N) K^-1 y."""
     sf2: np.ndarray
@@ -49,6 +71,8 @@ class KernelArrays(NamedTuple):
     """(G,) noise variances."""
     il2: np.ndarray
     """(G, d) 1 / l^2."""
+    panel_width: int
+    """Columns per block of the panels (N or more: one block, the whole matrix)."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -213,9 +237,12 @@ class GPStack:
     @functools.cached_property
     def kernel_arrays(self) -> KernelArrays:
         """The stack's arrays for compiled code (`KernelArrays`)."""
-        arrays = (self._X, self._inv_l, self._Zt, self._c[:, 0, :], self.Linv, self._LinvT, self.alpha[:, :, 0],
-                  self._sf2[:, 0, 0], self.noise_var, self.il2)
-        return KernelArrays(*(np.ascontiguousarray(a, dtype=float) for a in arrays))
+        N = self._X.shape[0]
+        width = PANEL_WIDTH if N >= PANELS_FROM else max(N, 1)
+        lower, upper = zip(*(triangular_panels(Linv, width) for Linv in self.Linv))
+        arrays = (self._X, self._inv_l, self._Zt, self._c[:, 0, :], np.stack(lower), np.stack(upper),
+                  self.alpha[:, :, 0], self._sf2[:, 0, 0], self.noise_var, self.il2)
+        return KernelArrays(*(np.ascontiguousarray(a, dtype=float) for a in arrays), width)
 
     def linearize(self, Xs: np.ndarray) -> StackLinearization:
         """Mean, variance, entropy and (on use) their input gradients of every GP at X* (M, d)."""

@@ -17,6 +17,7 @@ from rhalc_viz.car import CarParams, features_p, true_increments
 from rhalc_viz.control import Controller, ControllerConfig
 from rhalc_viz.control.engine import KernelLinearization, kernels
 from rhalc_viz.models.dynamics import Dataset, DynamicsModels
+from rhalc_viz.models.stack import PANELS_FROM, triangular_panels
 from rhalc_viz.threads import usable_cores
 
 pytestmark = pytest.mark.skipif(kernels() is None, reason="numba cannot be imported here")
@@ -114,6 +115,38 @@ def test_each_piece_of_an_iteration_agrees_with_the_numpy_reference(models, ucb,
     close(qgot["W"].T @ qgot["W"], qref["W"].T @ qref["W"], "W^T W")
     close(qgot["W"].T @ qgot["w0"], qref["W"].T @ qref["w0"], "W^T w0")
     close(qgot["w0"] @ qgot["w0"], qref["w0"] @ qref["w0"], "|w0|^2")
+
+
+@pytest.mark.parametrize("n", [1, 31, 33, 100, 200])
+@pytest.mark.parametrize("width", [1, 7, 32])
+def test_products_with_the_factors_panels_are_the_full_products(rng, n, width):
+    """`triangular_panels` cut L^-1 into blocks, and the kernels' products with them skip the zero
+    blocks: the same numbers as with the square matrices, for any width, including a last block
+    narrower than the others (and one block of width n or more: the whole matrix)."""
+    k = kernels()
+    A = rng.normal(size=(n, n))
+    Linv = np.linalg.inv(np.linalg.cholesky(A @ A.T + n * np.eye(n)))
+    Q = rng.normal(size=(6, n))
+    for w in (width, n):
+        lower, upper = triangular_panels(Linv, w)
+        close(k._times_lower(Q, lower, w), Q @ Linv, "Q L^-1", 1e-12)
+        close(k._times_upper(Q, upper, w), Q @ Linv.T, "Q L^-T", 1e-12)
+
+
+@pytest.fixture(scope="module")
+def large_models():
+    """As `models`, on more rows than `PANELS_FROM`: the kernels take the factors in panels."""
+    models = noisy_models(PANELS_FROM + 40, 5e-2)
+    assert models.stack.kernel_arrays.panel_width < models.n_data
+    return models
+
+
+@pytest.mark.parametrize("mode, objective, horizon, kappa", [
+    ("rhalc", "logdet", 5, 4.0), ("rhalc", "variance", 5, 0.0), ("rhalc", "marginal", 20, 0.0),
+    ("oed", "logdet", 20, 0.0)])
+def test_the_pieces_agree_with_the_factors_in_panels(large_models, ucb, rng, mode, objective, horizon, kappa):
+    test_each_piece_of_an_iteration_agrees_with_the_numpy_reference(large_models, ucb, rng, mode, objective,
+                                                                    horizon, kappa)
 
 
 def test_ill_conditioned_models_agree_to_their_rounding(ucb, rng):
