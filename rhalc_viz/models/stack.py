@@ -33,16 +33,23 @@ panels' extra products cost more than the zeros they skip, docs/speed.md)."""
 
 
 def triangular_panels(Linv: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """The nonzero blocks of a lower-triangular L^-1 (N, N) and of L^-T, block column by block
-    column (columns j0..j1, `width` wide): L^-1's rows j0..N and L^-T's rows 0..j1, each block
-    C-contiguous, one after another in a flat array (`KernelArrays.Linv_panels`)."""
-    N = Linv.shape[0]
-    lower, upper = [], []
-    for j0 in range(0, N, width):
-        j1 = min(j0 + width, N)
-        lower.append(Linv[j0:, j0:j1].ravel())
-        upper.append(Linv[j0:j1, :j1].T.ravel())
-    return np.concatenate(lower or [np.zeros(0)]), np.concatenate(upper or [np.zeros(0)])
+    """The nonzero blocks of lower-triangular factors L^-1 (G, N, N) and of L^-T, block column by
+    block column (columns j0..j1, `width` wide): L^-1's rows j0..N and L^-T's rows 0..j1, each block
+    C-contiguous, one after another, as (G, P) arrays (`KernelArrays.Linv_panels`)."""
+    G, N = Linv.shape[:2]
+    if width >= N:  # one block: the matrices themselves
+        return Linv.reshape(G, N * N), np.swapaxes(Linv, 1, 2).reshape(G, N * N)
+    blocks = [(j0, min(j0 + width, N)) for j0 in range(0, N, width)]
+    lower = np.empty((G, sum((N - j0) * (j1 - j0) for j0, j1 in blocks)))
+    upper = np.empty((G, sum(j1 * (j1 - j0) for j0, j1 in blocks)))
+    lo = up = 0
+    for j0, j1 in blocks:
+        w = j1 - j0
+        lower[:, lo:lo + (N - j0) * w].reshape(G, N - j0, w)[...] = Linv[:, j0:, j0:j1]
+        upper[:, up:up + j1 * w].reshape(G, j1, w)[...] = np.swapaxes(Linv[:, j0:j1, :j1], 1, 2)
+        lo += (N - j0) * w
+        up += j1 * w
+    return lower, upper
 
 
 class KernelArrays(NamedTuple):
@@ -239,8 +246,7 @@ class GPStack:
         """The stack's arrays for compiled code (`KernelArrays`)."""
         N = self._X.shape[0]
         width = PANEL_WIDTH if N >= PANELS_FROM else max(N, 1)
-        lower, upper = zip(*(triangular_panels(Linv, width) for Linv in self.Linv))
-        arrays = (self._X, self._inv_l, self._Zt, self._c[:, 0, :], np.stack(lower), np.stack(upper),
+        arrays = (self._X, self._inv_l, self._Zt, self._c[:, 0, :], *triangular_panels(self.Linv, width),
                   self.alpha[:, :, 0], self._sf2[:, 0, 0], self.noise_var, self.il2)
         return KernelArrays(*(np.ascontiguousarray(a, dtype=float) for a in arrays), width)
 

@@ -128,9 +128,10 @@ def test_products_with_the_factors_panels_are_the_full_products(rng, n, width):
     Linv = np.linalg.inv(np.linalg.cholesky(A @ A.T + n * np.eye(n)))
     Q = rng.normal(size=(6, n))
     for w in (width, n):
-        lower, upper = triangular_panels(Linv, w)
-        close(k._times_lower(Q, lower, w), Q @ Linv, "Q L^-1", 1e-12)
-        close(k._times_upper(Q, upper, w), Q @ Linv.T, "Q L^-T", 1e-12)
+        lower, upper = triangular_panels(np.stack([Linv, 2.0 * Linv]), w)
+        for g, scale in enumerate((1.0, 2.0)):
+            close(k._times_lower(Q, lower[g], w), scale * Q @ Linv, "Q L^-1", 1e-12)
+            close(k._times_upper(Q, upper[g], w), scale * Q @ Linv.T, "Q L^-T", 1e-12)
 
 
 @pytest.fixture(scope="module")
