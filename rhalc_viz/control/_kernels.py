@@ -88,9 +88,10 @@ def _transpose(A):
 
 
 @_jit
-def _times_upper(A, panels, width):
-    """A L^-T (m, N) from one GP's `KernelArrays.LinvT_panels`: block column j0..j1 of the product
-    is A's columns 0..j1 times L^-T's rows 0..j1 there (one block of width N: the full product)."""
+def _times_factor(A, panels, width, lower):
+    """A L^-1 (`lower`) or A L^-T (m, N) from one GP's `KernelArrays.Linv_panels` or `LinvT_panels`:
+    block column j0..j1 of the product is A's columns times the factor's rows that can be nonzero
+    there, j0..N of L^-1 or 0..j1 of L^-T (one block of width N: the full product)."""
     m, N = A.shape
     if width >= N:
         return np.dot(A, panels[:N * N].reshape((N, N)))
@@ -99,33 +100,13 @@ def _times_upper(A, panels, width):
     off = 0
     for j0 in range(0, N, width):
         j1 = min(j0 + width, N)
-        w = j1 - j0
-        block = np.dot(AT[:j1].T, panels[off:off + j1 * w].reshape((j1, w)))
+        r0, r1 = (j0, N) if lower else (0, j1)
+        w, rows = j1 - j0, r1 - r0
+        block = np.dot(AT[r0:r1].T, panels[off:off + rows * w].reshape((rows, w)))
         for i in range(m):
             for j in range(w):
                 out[i, j0 + j] = block[i, j]
-        off += j1 * w
-    return out
-
-
-@_jit
-def _times_lower(A, panels, width):
-    """A L^-1 (m, N) from one GP's `KernelArrays.Linv_panels` (block column j0..j1: A's columns
-    j0..N times L^-1's rows j0..N there; see `_times_upper`)."""
-    m, N = A.shape
-    if width >= N:
-        return np.dot(A, panels[:N * N].reshape((N, N)))
-    AT = _transpose(A)
-    out = np.empty((m, N))
-    off = 0
-    for j0 in range(0, N, width):
-        j1 = min(j0 + width, N)
-        w = j1 - j0
-        block = np.dot(AT[j0:].T, panels[off:off + (N - j0) * w].reshape((N - j0, w)))
-        for i in range(m):
-            for j in range(w):
-                out[i, j0 + j] = block[i, j]
-        off += (N - j0) * w
+        off += rows * w
     return out
 
 
@@ -169,7 +150,7 @@ def _gp_query(Xs, inv_l, Zt, c, LinvT_panels, width, alpha, sf2, noise, K_last, 
                     K[m, n] = math.exp(s - 0.5 * zz + c[g, n])
                     mu += K[m, n] * alpha[g, n]
                 mean[g, m] = mu
-        V = _times_upper(K, LinvT_panels[g], width)
+        V = _times_factor(K, LinvT_panels[g], width, False)
         VV = np.dot(V, V.T)
         A = np.empty((M, M))
         for i in range(M):
@@ -372,7 +353,7 @@ def _second_derivatives(Xs, K, X, il2, LinvT_panels, width):
         for a in range(nc):
             for n in range(N):
                 D[i * nc + a, n] = -K[i, n] * Rt[i, cols[a], n]
-    E = _times_upper(D, LinvT_panels, width)
+    E = _times_factor(D, LinvT_panels, width, False)
     EE = np.dot(E, E.T)
     DKD = np.zeros((M * d, M * d))
     for p in range(M * nc):
@@ -522,7 +503,7 @@ def linear_model(U, theta, pos, Xs, Ksx, Vt, Kss, LA, var, mean_grad, weights, s
     Wt = np.empty((G_, M, N))
     B = np.empty((G_, M, M))
     for g in range(G_):
-        Wg = _times_lower(Vt[g], Linv_panels[g], width)
+        Wg = _times_factor(Vt[g], Linv_panels[g], width, True)
         Bg = _spd_inverse(LA[g])
         for i in range(M):
             for n in range(N):

@@ -130,8 +130,8 @@ def test_products_with_the_factors_panels_are_the_full_products(rng, n, width):
     for w in (width, n):
         lower, upper = triangular_panels(np.stack([Linv, 2.0 * Linv]), w)
         for g, scale in enumerate((1.0, 2.0)):
-            close(k._times_lower(Q, lower[g], w), scale * Q @ Linv, "Q L^-1", 1e-12)
-            close(k._times_upper(Q, upper[g], w), scale * Q @ Linv.T, "Q L^-T", 1e-12)
+            close(k._times_factor(Q, lower[g], w, True), scale * Q @ Linv, "Q L^-1", 1e-12)
+            close(k._times_factor(Q, upper[g], w, False), scale * Q @ Linv.T, "Q L^-T", 1e-12)
 
 
 @pytest.fixture(scope="module")
