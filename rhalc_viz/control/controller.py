@@ -391,8 +391,8 @@ class Controller:
         t0 = time.perf_counter()
         W, w0, c, T, G, h = problem.compiled.linear_model(
             rollout.U, rollout.theta, rollout.pos, lin.Xs, lin.Ksx, lin.Vt, lin.Kss, lin.LA, lin.var,
-            lin.mean_grad, weights, std, rollout.violation, a.X, a.Linv_panels, a.LinvT_panels, a.panel_width, a.il2, a.noise_var, Dv, Dal,
-            Dvf, problem.term.kernel_code, config.info_weight, curved, tracking, sq, sr,
+            lin.mean_grad, weights, std, rollout.violation, a.X, a.Linv_panels, a.LinvT_panels, a.panel_width,
+            a.il2, a.noise_var, Dv, Dal, Dvf, problem.term.kernel_code, config.info_weight, curved, tracking, sq, sr,
             np.ascontiguousarray(reference, dtype=float), rows.Mv, rows.Mp, kappa, cap)
         problem.timer["gp"] += time.perf_counter() - t0
         return dict(W=W, w0=w0, c=c, T=T, G=G, h=h), curved

@@ -120,9 +120,9 @@ def test_each_piece_of_an_iteration_agrees_with_the_numpy_reference(models, ucb,
 @pytest.mark.parametrize("n", [1, 31, 33, 100, 200])
 @pytest.mark.parametrize("width", [1, 7, 32])
 def test_products_with_the_factors_panels_are_the_full_products(rng, n, width):
-    """`triangular_panels` cut L^-1 into blocks, and the kernels' products with them skip the zero
-    blocks: the same numbers as with the square matrices, for any width, including a last block
-    narrower than the others (and one block of width n or more: the whole matrix)."""
+    """`triangular_panels` cut each L^-1 into blocks, and the kernels' products with them skip the
+    zero blocks: the products with the square matrices, to rounding, for any width, including a last
+    block narrower than the others (and one block of width n or more: the whole matrix)."""
     k = kernels()
     A = rng.normal(size=(n, n))
     Linv = np.linalg.inv(np.linalg.cholesky(A @ A.T + n * np.eye(n)))
