@@ -92,10 +92,9 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize("mode, objective, horizon, kappa", CASES)
-def test_each_piece_of_an_iteration_agrees_with_the_numpy_reference(models, ucb, rng, mode, objective, horizon,
-                                                                    kappa):
-    out = iterate(models, ucb, mode, objective, horizon, kappa, rng)
+def check_pieces(models, track, rng, mode, objective, horizon, kappa):
+    """Each piece of one iteration of the compiled engine against the numpy reference's, to TOL."""
+    out = iterate(models, track, mode, objective, horizon, kappa, rng)
     (ref, qref, curved_ref), (got, qgot, curved) = out["numpy"], out["compiled"]
     # The rollout and its GP quantities.
     for name in ("v", "theta", "pos", "violation"):
@@ -115,6 +114,12 @@ def test_each_piece_of_an_iteration_agrees_with_the_numpy_reference(models, ucb,
     close(qgot["W"].T @ qgot["W"], qref["W"].T @ qref["W"], "W^T W")
     close(qgot["W"].T @ qgot["w0"], qref["W"].T @ qref["w0"], "W^T w0")
     close(qgot["w0"] @ qgot["w0"], qref["w0"] @ qref["w0"], "|w0|^2")
+
+
+@pytest.mark.parametrize("mode, objective, horizon, kappa", CASES)
+def test_each_piece_of_an_iteration_agrees_with_the_numpy_reference(models, ucb, rng, mode, objective, horizon,
+                                                                    kappa):
+    check_pieces(models, ucb, rng, mode, objective, horizon, kappa)
 
 
 @pytest.mark.parametrize("n", [1, 31, 33, 100, 200])
@@ -146,8 +151,7 @@ def large_models():
     ("rhalc", "logdet", 5, 4.0), ("rhalc", "variance", 5, 0.0), ("rhalc", "marginal", 20, 0.0),
     ("oed", "logdet", 20, 0.0)])
 def test_the_pieces_agree_with_the_factors_in_panels(large_models, ucb, rng, mode, objective, horizon, kappa):
-    test_each_piece_of_an_iteration_agrees_with_the_numpy_reference(large_models, ucb, rng, mode, objective,
-                                                                    horizon, kappa)
+    check_pieces(large_models, ucb, rng, mode, objective, horizon, kappa)
 
 
 def test_ill_conditioned_models_agree_to_their_rounding(ucb, rng):
