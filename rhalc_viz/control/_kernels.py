@@ -367,14 +367,18 @@ def _weighted_d2k(w, K, Rt, il2):
     """sum_n w_in k(x_i, x_n) (r r^T - diag(1/l^2)),  r = (x_i - x_n) / l^2, shape (M, d, d)."""
     M, d, N = Rt.shape
     out = np.zeros((M, d, d))
+    r = np.empty(d)
     for i in range(M):
         tot = 0.0
         for n in range(N):
             wk = w[i, n] * K[i, n]
             tot += wk
             for a in range(d):
+                r[a] = Rt[i, a, n]
+            for a in range(d):
+                wr = wk * r[a]
                 for b in range(d):
-                    out[i, a, b] += wk * Rt[i, a, n] * Rt[i, b, n]
+                    out[i, a, b] += wr * r[b]
         for a in range(d):
             out[i, a, a] -= tot * il2[a]
     return out
@@ -495,11 +499,9 @@ def linear_model(U, theta, pos, Xs, Ksx, Vt, Kss, LA, var, mean_grad, weights, s
     h = np.empty(n_pen)
     for r in range(n_pen):
         h[r] = -violation[r]
-        for n in range(nd):
-            s = 0.0
-            for k in range(H):
-                s += Mv[r, k] * Dv[k + 1, n] + Mp[r, 2 * k] * Dp[2 * k, n] + Mp[r, 2 * k + 1] * Dp[2 * k + 1, n]
-            Gm[r, n] = s
+        for k in range(H):  # each entry's own sum over k, in order, along the maps' rows
+            for n in range(nd):
+                Gm[r, n] += Mv[r, k] * Dv[k + 1, n] + Mp[r, 2 * k] * Dp[2 * k, n] + Mp[r, 2 * k + 1] * Dp[2 * k + 1, n]
     Wt = np.empty((G_, M, N))
     B = np.empty((G_, M, M))
     for g in range(G_):
@@ -772,18 +774,17 @@ def qp_assemble(W, w0, c, lb, ub, T, rho, G, h, A, bu, bl):
     bl = [lb; -rho; -inf] written in place; and whether every number of the subproblem is finite."""
     nq, n = W.shape
     nt = T.shape[0]
-    P, q = np.empty((n, n)), np.empty(n)
+    P, q = np.zeros((n, n)), np.zeros(n)
+    for r in range(nq):  # each entry's own sum over r, in order, along W's rows
+        for i in range(n):
+            q[i] += W[r, i] * w0[r]
+            for j in range(i + 1):
+                P[i, j] += W[r, i] * W[r, j]
     finite = math.isfinite(rho)
     for i in range(n):
-        s = 0.0
-        for r in range(nq):
-            s += W[r, i] * w0[r]
-        q[i] = 2.0 * s + c[i]
+        q[i] = 2.0 * q[i] + c[i]
         for j in range(i + 1):
-            s = 0.0
-            for r in range(nq):
-                s += W[r, i] * W[r, j]
-            P[i, j] = P[j, i] = 2.0 * s
+            P[i, j] = P[j, i] = 2.0 * P[i, j]
             finite = finite and math.isfinite(P[i, j])
         bu[i], bl[i] = ub[i], lb[i]
         finite = finite and math.isfinite(q[i]) and math.isfinite(ub[i]) and math.isfinite(lb[i])
