@@ -128,6 +128,7 @@ def test_rows_have_the_documented_keys(problems):
             split = r["qp_ms_median"] + r["gp_ms_median"] + r["other_ms_median"]
             # the plan's own split covers its time; the wall time adds only the call around it
             assert 0 < split <= r["step_ms_median"] * (1 + 1e-9) + 1e-6
+            assert 0 < r["kernel_ms_median"] <= r["step_ms_median"]  # a part of every step, so of the median
             assert (r["objective_gap_median"] is None) == (not with_casadi)
         if with_casadi and r["backend"] in ("ipopt", "native"):
             assert isinstance(r["objective_gap_median"], float) and math.isfinite(r["objective_gap_median"])
@@ -172,7 +173,8 @@ def test_growth_fits_use_each_axis_of_the_rows():
 
 def test_targets_report_pass_miss_and_margin():
     rows = [_row(m, "native", 5, n, 1.5) for m in ("oed", "rhalc") for n in (25, 150)]
-    rows[-1].update(step_ms_median=2.5, step_ms_p90=3.75)  # rhalc N=150: the median 0.5 ms over, p90 inside
+    rows[-1].update(step_ms_median=2.5, step_ms_p90=3.75, kernel_ms_median=2.25)  # rhalc N=150: the median
+    # 0.5 ms over, p90 inside
     rows.append(_row("rhalc", "native", 5, 300, 90.0))  # beyond N <= 150: not judged
     rows += [_row("rhalc", "ipopt", 5, 25, 80.0, objective_gap_median=-0.002, time_ratio_vs_native=19.0),
              _row("rhalc", "ipopt", 10, 75, 900.0, objective_gap_median=0.004, time_ratio_vs_native=30.0),
@@ -190,7 +192,9 @@ def test_targets_report_pass_miss_and_margin():
     h20 = next(r for label, r in res.items() if "H=20" in label)
     assert h20["passed"] is None and h20["rows"] == 0
     lines = [format_target(t, res[t.label]) for t in TARGETS]
-    assert any("MISS" in l and "missed by 0.5 ms" in l for l in lines)
+    assert any("MISS" in l and "missed by 0.5 ms; its GP kernels and QP solves alone 2.2 ms" in l for l in lines)
+    assert median5["worst_kernel_ms"] == 2.25 and p90["worst_kernel_ms"] == 2.25 and gap["worst_kernel_ms"] is None
+    assert not any("kernels" in l for l in lines if "PASS" in l)
     assert any("no rows" in l for l in lines)
 
 

@@ -84,20 +84,22 @@ TARGETS: tuple[Target, ...] = (
 def evaluate_target(target: Target, rows: list[dict]) -> dict:
     """The target on the rows of one run: passed (None without rows), the worst value of the rows
     it applies to, where, its margin inside the limit (negative = missed by that much), the number
-    of rows, the modes without a row and, for a time, the worst row's median CPU ms."""
+    of rows, the modes without a row and, for a time, the worst row's median CPU ms and the median ms
+    of its GP kernels and QP solves (a time target below that needs less arithmetic, not less Python)."""
     sel = [r for r in rows if r["backend"] == target.backend and (target.H is None or r["H"] in target.H)
            and (target.max_N is None or r["N"] <= target.max_N) and r.get(target.key) is not None
            and np.isfinite(r[target.key])]
     out = dict(target=target.label, backend=target.backend, key=target.key, limit=target.limit, upper=target.upper,
-               passed=None, worst=None, where="", margin=None, rows=len(sel), worst_cpu_ms=None,
+               passed=None, worst=None, where="", margin=None, rows=len(sel), worst_cpu_ms=None, worst_kernel_ms=None,
                missing_modes=[m for m in target.modes if not any(r["mode"] == m for r in sel)])
     if sel:
         worst = (max if target.upper else min)(sel, key=lambda r: r[target.key])
         value = float(worst[target.key])
         margin = target.limit - value if target.upper else value - target.limit
-        cpu = worst.get("step_cpu_ms_median") if target.key.startswith("step_ms") else None
+        timed = target.key.startswith("step_ms")
         out.update(passed=margin >= 0, worst=value, where=f"{worst['mode']} H={worst['H']} N={worst['N']}",
-                   margin=margin, worst_cpu_ms=cpu)
+                   margin=margin, worst_cpu_ms=worst.get("step_cpu_ms_median") if timed else None,
+                   worst_kernel_ms=worst.get("kernel_ms_median") if timed else None)
     return out
 
 
@@ -106,9 +108,11 @@ def format_target(target: Target, res: dict) -> str:
         return f"target {target.label}: no rows"
     cpu = f", cpu median {res['worst_cpu_ms']:.1f} ms" if res["worst_cpu_ms"] is not None else ""
     missing = f"; no rows for {', '.join(res['missing_modes'])}" if res["missing_modes"] else ""
+    kernels = (f"; its GP kernels and QP solves alone {res['worst_kernel_ms']:.1f} ms"
+               if not res["passed"] and res["worst_kernel_ms"] is not None else "")
     return (f"target {target.label}: {'PASS' if res['passed'] else 'MISS'}, worst {target.fmt.format(res['worst'])} "
             f"({res['where']}{cpu}) of {res['rows']} row(s), {'margin' if res['passed'] else 'missed by'} "
-            f"{target.fmt.format(abs(res['margin']))}{missing}")
+            f"{target.fmt.format(abs(res['margin']))}{kernels}{missing}")
 
 
 def _fmt(v, spec: str) -> str:

@@ -217,7 +217,8 @@ def time_ipopt(peer_for, car, problem: Problem, models: DynamicsModels, horizon:
 
 
 ROW_KEYS = ("mode", "backend", "H", "N", "problems", "step_ms_median", "step_ms_p90", "step_cpu_ms_median",
-            "iterations_median", "qp_ms_median", "gp_ms_median", "other_ms_median", "objective_gap_median")
+            "iterations_median", "qp_ms_median", "gp_ms_median", "other_ms_median", "kernel_ms_median",
+            "objective_gap_median")
 """Keys every row has (ipopt rows and the other SCP rows add a few more; see `rows_for`)."""
 GAP_TIE = 1e-4
 """A relative objective gap within this counts as a tie (neither solver better)."""
@@ -239,7 +240,8 @@ def _gaps(recs: list[Record], ref: dict[Problem, float]) -> list[float]:
 
 
 def rows_for(mode: str, H: int, N: int, records: dict[str, list[Record]], build_s: float | None) -> list[dict]:
-    """One row per solver: medians, the 90th percentile of the wall time, statuses and
+    """One row per solver: medians (kernel_ms: the GP kernels and the QP solves of a step together,
+    what the step costs before any Python around them), the 90th percentile of the wall time, statuses and
     the per-problem records; the other rows' time ratios and merit (`_gaps`) to the native default's;
     each SCP row's objective gap to IPOPT. The ipopt row carries the native default's gap, with its
     spread, counts and IPOPT's build time."""
@@ -254,6 +256,7 @@ def rows_for(mode: str, H: int, N: int, records: dict[str, list[Record]], build_
             step_ms_p90=percentile([r.ms for r in recs], 90), step_cpu_ms_median=_median([r.cpu_ms for r in recs]),
             iterations_median=_median([r.iterations for r in recs]), qp_ms_median=_median([r.qp_ms for r in recs]),
             gp_ms_median=_median([r.gp_ms for r in recs]), other_ms_median=_median([r.other_ms for r in recs]),
+            kernel_ms_median=_median([r.gp_ms + r.qp_ms for r in recs if r.gp_ms is not None]),
             objective_gap_median=None, merit_median=_median([r.phi for r in recs]),
             statuses={s: sum(r.status == s for r in recs) for s in sorted({r.status for r in recs})},
             per_problem=[dict(problem=f"{r.problem.source}/step{r.problem.step}", ms=r.ms, cpu_ms=r.cpu_ms,
