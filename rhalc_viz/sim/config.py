@@ -106,7 +106,7 @@ class SimConfig:
                 raise ValueError(f"{name} ({_flag(name)}) must be one of {', '.join(get_args(choices))}, "
                                  f"got {getattr(self, name)!r}")
         try:  # the controller's fields are checked where they are used
-            ControllerConfig(gamma=self.gamma or 0.0, **{name: getattr(self, name) for name in _CONTROLLER_FIELDS})
+            ControllerConfig(gamma=self.gamma or 0.0, **{name: getattr(self, name) for name in CONTROLLER_OPTIONS})
         except ValueError as exc:
             name, rest = str(exc).split(" ", 1)
             raise ValueError(f"{name} ({_flag(name)}) {rest}") from None
@@ -129,7 +129,7 @@ class SimConfig:
             raise ValueError("the race scenario needs --dataset FILE (a dataset.npz written by `run`)")
 
 
-_CONTROLLER_FIELDS = ("objective", "v_ref", "kappa", "allowance_speed", "horizon", "max_iterations", "engine", "scp")
+CONTROLLER_OPTIONS = ("objective", "v_ref", "kappa", "allowance_speed", "horizon", "max_iterations", "engine", "scp")
 """The `SimConfig` fields that are `ControllerConfig` fields of the same name (gamma aside: None there
 means the scenario's)."""
 

@@ -24,7 +24,7 @@ from ..models.quality import model_quality
 from ..threads import one_blas_thread
 from ..track import Track
 from .commands import Command, CommandQueue
-from .config import SimConfig
+from .config import CONTROLLER_OPTIONS, SimConfig
 from .drivers import admissible, pilot_input, pose_on_centre, random_input
 from .laps import Laps, Progress
 from .learning import Learner
@@ -167,15 +167,15 @@ class Simulation:
         mode = phase.mode
         if mode != "oed":
             mode = "rhalc" if settings.gamma > 0 else "tracking"
+        live = {name: getattr(settings, name) for name in SETTINGS if name in _CONTROLLER_FIELDS}
+        fixed = {name: getattr(self.config, name) for name in CONTROLLER_OPTIONS if name not in live}
         return ControllerConfig(
             mode=mode,
-            **{name: getattr(settings, name) for name in SETTINGS if name in _CONTROLLER_FIELDS},
+            **live,
+            **fixed,
             margin=self.car.width / 2,
             horizon_scale=self.learner.horizon_scale,
-            allowance_speed=self.config.allowance_speed,
             area=self.area if phase.track is None else ControllerConfig.area,
-            scp=self.config.scp,
-            engine=self.config.engine,
         )
 
     # ------------------------------------------------------------ the parts' values, by their old names

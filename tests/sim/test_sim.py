@@ -230,6 +230,25 @@ def test_record_log_keeps_the_newest_and_indexes_by_step():
     assert list(unbounded) == list(range(10)) and unbounded[2:4] == [2, 3]
 
 
+def test_a_live_setting_named_like_a_controller_field_reaches_the_controller(monkeypatch):
+    """docs/extending.md's example, allowance_speed made a live setting: the controller takes the
+    setting's value, not the run's config's, and every other field as before."""
+    import dataclasses
+
+    import rhalc_viz.sim.simulation as simulation
+    from rhalc_viz.sim.settings import SETTINGS, Settings
+
+    sim = Simulation(SimConfig(scenario="online-al", track="ucb", steps=5, allowance_speed=0.5))
+    before = sim.controller_config()
+    live = dataclasses.make_dataclass("LiveAllowance", [("allowance_speed", float, 0.9)], bases=(Settings,),
+                                      frozen=True)
+    monkeypatch.setattr(simulation, "SETTINGS", (*SETTINGS, "allowance_speed"))
+    sim.settings = live(**{name: getattr(sim.settings, name) for name in SETTINGS})
+    after = sim.controller_config()
+    assert before.allowance_speed == 0.5 and after.allowance_speed == 0.9
+    assert after == dataclasses.replace(before, allowance_speed=0.9)
+
+
 def test_post_returns_ids_and_the_snapshot_says_the_last_applied():
     sim = Simulation(SimConfig(scenario="online-al", track="ucb", steps=5))
     assert sim.snapshot().applied == 0
