@@ -173,8 +173,8 @@ def test_growth_fits_use_each_axis_of_the_rows():
 
 def test_targets_report_pass_miss_and_margin():
     rows = [_row(m, "native", 5, n, 1.5) for m in ("oed", "rhalc") for n in (25, 150)]
-    rows[-1].update(step_ms_median=2.5, step_ms_p90=3.75, kernel_ms_median=2.25)  # rhalc N=150: the median
-    # 0.5 ms over, p90 inside
+    # rhalc N=150: the median 0.5 ms over, p90 inside
+    rows[-1].update(step_ms_median=2.5, step_ms_p90=3.75, kernel_ms_median=2.25)
     rows.append(_row("rhalc", "native", 5, 300, 90.0))  # beyond N <= 150: not judged
     rows += [_row("rhalc", "ipopt", 5, 25, 80.0, objective_gap_median=-0.002, time_ratio_vs_native=19.0),
              _row("rhalc", "ipopt", 10, 75, 900.0, objective_gap_median=0.004, time_ratio_vs_native=30.0),

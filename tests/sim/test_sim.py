@@ -1,4 +1,5 @@
 import csv
+import dataclasses
 import json
 import math
 import re
@@ -9,8 +10,10 @@ import pytest
 from rhalc_viz.experiments.run import TRAJECTORY_COLUMNS, run_scenario
 from rhalc_viz.models.dynamics import Dataset
 from rhalc_viz.models.gp import GP
+from rhalc_viz.sim import simulation
 from rhalc_viz.sim.config import SimConfig
 from rhalc_viz.sim.laps import Laps
+from rhalc_viz.sim.settings import SETTINGS, Settings
 from rhalc_viz.sim.simulation import Simulation
 from rhalc_viz.track import Track
 
@@ -233,11 +236,6 @@ def test_record_log_keeps_the_newest_and_indexes_by_step():
 def test_a_live_setting_named_like_a_controller_field_reaches_the_controller(monkeypatch):
     """docs/extending.md's example, allowance_speed made a live setting: the controller takes the
     setting's value, not the run's config's, and every other field as before."""
-    import dataclasses
-
-    import rhalc_viz.sim.simulation as simulation
-    from rhalc_viz.sim.settings import SETTINGS, Settings
-
     sim = Simulation(SimConfig(scenario="online-al", track="ucb", steps=5, allowance_speed=0.5))
     before = sim.controller_config()
     live = dataclasses.make_dataclass("LiveAllowance", [("allowance_speed", float, 0.9)], bases=(Settings,),
