@@ -95,6 +95,8 @@ def _times_factor(A, panels, width, lower):
     m, N = A.shape
     if width >= N:
         return np.dot(A, panels[:N * N].reshape((N, N)))
+    # AT[r0:r1].T is A's columns r0..r1 as an F-ordered view, which np.dot takes; a column slice of A
+    # itself is neither C- nor F-contiguous.
     AT = _transpose(A)
     out = np.empty((m, N))
     off = 0
